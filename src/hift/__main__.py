@@ -1,0 +1,5 @@
+import sys
+
+from hift.cli.main import main
+
+sys.exit(main())

@@ -1,0 +1,70 @@
+"""``hift`` entry point: one sub-command per module ``hift.cli.<name>_cmd``.
+
+Each command module provides ``add_parser(subparsers)`` (returns its parser) and ``run(args)``
+(returns an exit code). Errors derived from :class:`hift.errors.HiftError` are printed as one
+line (``hift: error: ...``) with their exit code; ``--debug`` shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from hift import __version__
+from hift.errors import HiftError
+
+# Order is the order of ``hift --help``.
+COMMANDS = ["track", "demo", "test", "eval", "train", "prepare", "bench", "export"]
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line and exit code 2, like every other input error
+        self.print_usage(sys.stderr)
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        sys.exit(2)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="hift", description="HiFT tracker: track, test, evaluate, train, deploy.")
+    parser.add_argument("--version", action="version", version=f"hift {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for name in COMMANDS:
+        try:
+            module = importlib.import_module(f"hift.cli.{name}_cmd")
+        except ModuleNotFoundError as error:
+            if error.name == f"hift.cli.{name}_cmd":
+                continue  # command not part of this build
+            raise
+        sub = module.add_parser(subparsers)
+        sub.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                         help="show tracebacks instead of one-line errors")
+        sub.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return 2
+    debug = getattr(args, "debug", False)
+    try:
+        code = args._run(args)
+    except HiftError as error:
+        if debug:
+            raise
+        print(f"hift: error: {error}", file=sys.stderr)
+        return error.exit_code
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print("hift: interrupted", file=sys.stderr)
+        return 130
+    return int(code or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Data: dataset readers, pair sampling, augmentation, training labels, synthetic data."""

@@ -1,0 +1,1 @@
+"""Deployment: fused exact inference, ONNX export, onnxruntime and int8 backends."""

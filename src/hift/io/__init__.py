@@ -1,0 +1,1 @@
+"""File input and output: checkpoints, frame sources, atomic writes."""

@@ -1,0 +1,1 @@
+"""Networks: backbones, hierarchical feature transformer, heads. No file I/O here."""

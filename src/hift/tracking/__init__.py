@@ -1,0 +1,1 @@
+"""Tracking: crops, the HiFT tracker (init/update), peer trackers."""
