@@ -1,0 +1,41 @@
+"""Architecture configuration of a HiFT network (typed; stored in every checkpoint hift writes)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+
+@dataclass
+class ModelConfig:
+    """What network to build. The defaults are the published HiFT (AlexNet-BN, ICCV 2021).
+
+    ``modulation_layout`` selects how the encoder turns the (cells, batch, channels) sequences
+    into maps for the modulation layer: ``"published"`` reproduces the released code's plain
+    reshape (channels and cells scrambled by a fixed permutation; samples of a batch mix when
+    batch > 1), which the released checkpoints depend on; ``"fixed"`` moves the axes properly
+    and keeps samples independent, which is what new training runs should use.
+    """
+
+    architecture: str = "hift"
+    backbone: Literal["alexnet", "efficientnet_lite0"] = "alexnet"
+    backbone_pretrained: bool = False
+    d_model: int = 192
+    num_heads: int = 6
+    num_encoder_layers: int = 1
+    num_decoder_layers: int = 2
+    feedforward_dim: int = 2048
+    dropout: float = 0.1
+    modulation_hidden: int = 32
+    head_groups: int = 32
+    head_channels: int = 192
+    position_table_size: int = 50
+    modulation_layout: Literal["published", "fixed"] = "published"
+    # Ablation variants of the paper's Table (see hift.models.hift for what each changes).
+    variant: Literal["hift", "baseline", "ot", "ft", "hft_pe", "hft_rl"] = "hift"
+
+    def __post_init__(self):
+        if self.d_model % self.num_heads:
+            raise ValueError(f"d_model {self.d_model} is not divisible by num_heads {self.num_heads}")
+        if self.d_model % 2:
+            raise ValueError("d_model must be even (half column, half row position embedding)")

@@ -1,0 +1,118 @@
+"""The HiFT network: backbone, per-level correlation, hierarchical feature transformer, heads.
+
+Input pixels are BGR float 0..255 without mean/std normalisation (published convention).
+Template 127 x 127, search 287 x 287; outputs on an 11 x 11 grid.
+
+Ablation variants (``ModelConfig.variant``), the rows of the paper's ablation table as we read it:
+- ``baseline``: no transformer, the three down-sampled correlation maps summed into the heads;
+- ``ot``: a standard transformer with learned object queries over the summed levels;
+- ``ft``: the feature-map transformer without the modulation layer;
+- ``hft_pe``: HiFT with the position encoding also added to the low-resolution map;
+- ``hft_rl``: HiFT trained with the rectangle label (the network is HiFT's; the label differs);
+- ``hift``: the full model.
+"""
+
+from __future__ import annotations
+
+from typing import Dict, List
+
+import torch
+from torch import nn
+
+from hift.models.backbones import build_backbone
+from hift.models.config import ModelConfig
+from hift.models.correlation import depthwise_xcorr
+from hift.models.heads import HiFTHead
+from hift.models.transformer import HierarchicalFeatureTransformer, ObjectQueryTransformer, map_to_sequence
+
+
+def _downsample(in_channels: int, out_channels: int) -> nn.Sequential:
+    # 21 x 21 correlation map -> 11 x 11, as the published conv 3x3 stride 2 (no bias) + BN + ReLU
+    return nn.Sequential(
+        nn.Conv2d(in_channels, out_channels, 3, stride=2, padding=1, bias=False),
+        nn.BatchNorm2d(out_channels),
+        nn.ReLU(inplace=True),
+    )
+
+
+class PositionEmbedding(nn.Module):
+    """Learned 2-D position embedding: at cell (i, j), column table row j then row table row i."""
+
+    def __init__(self, channels: int, table_size: int = 50):
+        super().__init__()
+        self.column = nn.Embedding(table_size, channels // 2)
+        self.row = nn.Embedding(table_size, channels // 2)
+        nn.init.uniform_(self.column.weight)
+        nn.init.uniform_(self.row.weight)
+
+    def forward(self, height: int, width: int) -> torch.Tensor:
+        """Embedding map (1, C, H, W)."""
+        columns = self.column.weight[:width]
+        rows = self.row.weight[:height]
+        grid = torch.cat([columns[None, :, :].expand(height, -1, -1), rows[:, None, :].expand(-1, width, -1)], dim=-1)
+        return grid.permute(2, 0, 1)[None]
+
+
+class HiFT(nn.Module):
+    """HiFT network. ``extract`` runs the backbone; ``head`` the rest on (search, template) features."""
+
+    def __init__(self, config: ModelConfig = None):
+        super().__init__()
+        self.config = config = config or ModelConfig()
+        self.backbone = build_backbone(config.backbone, config.backbone_pretrained)
+        high_channels, middle_channels, low_channels = self.backbone.out_channels
+        d_model = config.d_model
+        self.downsample_high = _downsample(high_channels, d_model)
+        self.downsample_middle = _downsample(middle_channels, d_model)
+        self.downsample_low = _downsample(low_channels, d_model)
+        self.position = PositionEmbedding(d_model, config.position_table_size)
+        self.transformer = None
+        if config.variant in ("hift", "ft", "hft_pe", "hft_rl"):
+            self.transformer = HierarchicalFeatureTransformer(
+                d_model, config.num_heads, config.num_encoder_layers, config.num_decoder_layers,
+                config.feedforward_dim, config.dropout, config.modulation_hidden, config.modulation_layout,
+                use_modulation=config.variant != "ft",
+            )
+        elif config.variant == "ot":
+            self.transformer = ObjectQueryTransformer(
+                d_model, config.num_heads, config.num_encoder_layers, config.num_decoder_layers,
+                config.feedforward_dim, config.dropout,
+            )
+        self.head = HiFTHead(d_model, config.head_groups)
+        nn.init.normal_(self.downsample_high[0].weight, std=0.01)  # as published
+
+    def extract(self, image: torch.Tensor) -> List[torch.Tensor]:
+        """Backbone features (high, middle, low resolution) of a template or search crop."""
+        return self.backbone(image)
+
+    def head_forward(self, search_features: List[torch.Tensor], template_features: List[torch.Tensor]) -> Dict[str, torch.Tensor]:
+        """Correlation, transformer and heads: dict of ``cls1`` (B,2,11,11), ``cls2`` (B,1,11,11), ``loc`` (B,4,11,11)."""
+        high = self.downsample_high(depthwise_xcorr(search_features[0], template_features[0]))
+        middle = self.downsample_middle(depthwise_xcorr(search_features[1], template_features[1]))
+        low = self.downsample_low(depthwise_xcorr(search_features[2], template_features[2]))
+        batch, channels, height, width = low.shape
+        variant = self.config.variant
+        if variant == "baseline":
+            fused = high + middle + low
+        else:
+            position = self.position(height, width)
+            if variant == "ot":
+                source = map_to_sequence(high + middle + low)
+                position_sequence = map_to_sequence(position.expand(batch, -1, -1, -1))
+                output = self.transformer(source, position_sequence)
+            else:
+                low_input = low + position if variant == "hft_pe" else low
+                output = self.transformer(
+                    map_to_sequence(high + position), map_to_sequence(middle + position), map_to_sequence(low_input)
+                )
+            fused = output.permute(1, 2, 0).reshape(batch, channels, height, width)
+        return self.head(fused)
+
+    def forward(self, template: torch.Tensor, search: torch.Tensor) -> Dict[str, torch.Tensor]:
+        """Raw outputs for a batch of (template, search) crops, as used in training."""
+        return self.head_forward(self.extract(search), self.extract(template))
+
+
+def build_model(config: ModelConfig = None) -> HiFT:
+    """Build the network described by ``config`` (defaults: the published HiFT)."""
+    return HiFT(config or ModelConfig())

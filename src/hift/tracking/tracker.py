@@ -1,0 +1,151 @@
+"""The HiFT tracker: crop, score, penalties, cosine window, smoothed size update.
+
+Arithmetic is the published tracker's (``pysot/tracker/hift_tracker.py`` of the ICCV 2021
+release), as pinned down by ``shared/reference``; see ``TrackerParams`` for the parameters.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+
+from hift.models.grid import decode_loc_to_center_boxes
+from hift.tracking.crop import context_size, crop_patch, patch_to_tensor_layout
+from hift.tracking.scoring import combined_score, cosine_window, scale_ratio_penalty, windowed_score
+
+
+@dataclass
+class TrackerParams:
+    """Inference parameters; the defaults are the published ones.
+
+    ``cls1_weight`` and ``cls2_weight`` are the published ``w2`` and ``w3`` (weights of the
+    two-class softmax score and of the circular-label score).
+    """
+
+    exemplar_size: int = 127
+    instance_size: int = 287
+    context_amount: float = 0.5
+    penalty_k: float = 0.08
+    window_influence: float = 0.42
+    lr: float = 0.30
+    cls1_weight: float = 1.0
+    cls2_weight: float = 1.0
+    min_size: float = 10.0
+
+
+def resolve_device(device: str = "auto") -> torch.device:
+    """``auto`` -> CUDA when present, else CPU; ``cpu``; ``cuda`` (an error when absent)."""
+    from hift.errors import InputError
+
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError("device 'cuda' requested but no CUDA device is available (use --device cpu)")
+    if device not in ("cpu",) and not device.startswith("cuda"):
+        raise InputError(f"unknown device {device!r} (use auto, cpu or cuda)")
+    return torch.device(device)
+
+
+class TorchBackend:
+    """Runs the network in PyTorch; the template features are computed once per ``init``."""
+
+    def __init__(self, model: torch.nn.Module, device: str = "auto"):
+        self.device = resolve_device(device)
+        self.model = model.to(self.device).eval()
+        self.template_features = None
+
+    @torch.inference_mode()
+    def set_template(self, template_patch: np.ndarray) -> None:
+        self.template_features = self.model.extract(self._tensor(template_patch))
+
+    @torch.inference_mode()
+    def predict(self, search_patch: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(cls1 (2,H,W), cls2 (1,H,W), loc (4,H,W)) as float32 numpy arrays."""
+        outputs = self.model.head_forward(self.model.extract(self._tensor(search_patch)), self.template_features)
+        return tuple(outputs[k][0].float().cpu().numpy() for k in ("cls1", "cls2", "loc"))
+
+    def _tensor(self, patch: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(patch_to_tensor_layout(patch)).to(self.device)
+
+
+class HiFTTracker:
+    """Two-method tracker: ``init(frame, box)`` then ``update(frame) -> (box, score)``.
+
+    Frames are BGR uint8 (H, W, 3) (grayscale is converted); boxes are (x, y, w, h), 0-based.
+    ``backend`` is anything with ``set_template(patch)`` and ``predict(patch)``; by default the
+    network runs in PyTorch on ``device``.
+    """
+
+    name = "hift"
+
+    def __init__(self, model: Optional[torch.nn.Module] = None, params: Optional[TrackerParams] = None,
+                 device: str = "auto", backend=None):
+        if backend is None:
+            if model is None:
+                raise ValueError("HiFTTracker needs a model or a backend")
+            backend = TorchBackend(model, device)
+        self.backend = backend
+        self.params = params or TrackerParams()
+        self.window = None
+        self.center = None
+        self.size = None
+
+    @staticmethod
+    def _as_bgr(frame: np.ndarray) -> np.ndarray:
+        if frame.ndim == 2 or (frame.ndim == 3 and frame.shape[2] != 3) or frame.dtype != np.uint8:
+            from hift.io.frames import to_bgr_uint8
+
+            return to_bgr_uint8(frame)
+        return frame
+
+    def init(self, frame: np.ndarray, box: Sequence[float]) -> None:
+        frame = self._as_bgr(frame)
+        x, y, w, h = (float(v) for v in box)
+        p = self.params
+        self.center = np.array([x + (w - 1) / 2, y + (h - 1) / 2])
+        self.size = np.array([w, h])
+        # The first frame's rounded template side is reused for the search crop of large targets.
+        self.template_side = round(context_size(w, h, p.context_amount))
+        self.channel_mean = np.mean(frame, axis=(0, 1))
+        template = crop_patch(frame, self.center, p.exemplar_size, self.template_side, self.channel_mean)
+        self.backend.set_template(template)
+        self.window = None
+
+    def update(self, frame: np.ndarray) -> Tuple[Tuple[float, float, float, float], float]:
+        if self.center is None:
+            raise RuntimeError("call init() before update()")
+        frame = self._as_bgr(frame)
+        p = self.params
+        frame_height, frame_width = frame.shape[:2]
+        side = context_size(self.size[0], self.size[1], p.context_amount)
+        if self.size[0] * self.size[1] > 0.5 * frame_height * frame_width:
+            side = self.template_side
+        scale = p.exemplar_size / side
+        search_side = round(side * (p.instance_size / p.exemplar_size))
+        search = crop_patch(frame, self.center, p.instance_size, search_side, self.channel_mean)
+
+        cls1, cls2, loc = self.backend.predict(search)
+        boxes = decode_loc_to_center_boxes(loc)  # (4, cells): cx, cy offsets, w, h in crop pixels
+        score = combined_score(cls1, cls2, p.cls1_weight, p.cls2_weight)
+        if self.window is None or self.window.size != score.size:
+            self.window = cosine_window(int(math.isqrt(score.size)))
+        penalty = scale_ratio_penalty(boxes[2], boxes[3], self.size[0] * scale, self.size[1] * scale, p.penalty_k)
+        best = int(np.argmax(windowed_score(score, penalty, self.window, p.window_influence)))
+
+        box = boxes[:, best] / scale
+        lr = penalty[best] * score[best] * p.lr
+        cx = box[0] + self.center[0]
+        cy = box[1] + self.center[1]
+        width = self.size[0] * (1 - lr) + box[2] * lr
+        height = self.size[1] * (1 - lr) + box[3] * lr
+        cx = max(0.0, min(cx, frame_width))
+        cy = max(0.0, min(cy, frame_height))
+        width = max(p.min_size, min(width, frame_width))
+        height = max(p.min_size, min(height, frame_height))
+        self.center = np.array([cx, cy])
+        self.size = np.array([width, height])
+        return (float(cx - width / 2), float(cy - height / 2), float(width), float(height)), float(score[best])
