@@ -113,9 +113,15 @@ class FrameSource:
         return f"{self.source} frame {index}"
 
     def __iter__(self) -> Iterator:
+        """Yield ``(index, frame)``; a frame that fails to decode is yielded as its FrameError
+        (folders only: a video stream ends at the first frame it cannot decode)."""
         if self.files is not None:
             for index, path in enumerate(self.files):
-                yield index, read_image(path)
+                try:
+                    yield index, read_image(path)
+                except FrameError as error:
+                    error.index = index
+                    yield index, error
             return
         index = 0
         while True:

@@ -1,0 +1,85 @@
+"""Running a tracker over a stream of frames, keeping what was tracked when something fails."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from hift.errors import FrameError
+from hift.tracking.boxes import check_init_box
+
+
+@dataclass
+class TrackRun:
+    """Boxes (x, y, w, h) per frame, the first being the init box; scores (None for frame 0)."""
+
+    boxes: List[Tuple[float, float, float, float]] = field(default_factory=list)
+    scores: List[Optional[float]] = field(default_factory=list)
+    tracker_seconds: float = 0.0
+    wall_seconds: float = 0.0
+    skipped: List[int] = field(default_factory=list)
+    error: Optional[FrameError] = None
+
+    @property
+    def frames(self) -> int:
+        return len(self.boxes)
+
+    @property
+    def fps(self) -> float:
+        """Frames per second of the tracker alone (init and updates, no decoding or writing)."""
+        return self.frames / self.tracker_seconds if self.tracker_seconds > 0 else float("nan")
+
+
+def run_tracker(tracker, frames: Iterable[Tuple[int, Union[np.ndarray, FrameError]]], init_box: Sequence[float],
+                skip_bad_frames: bool = False, frame_name: Callable[[int], str] = str,
+                on_frame: Optional[Callable[[int, np.ndarray, Tuple[float, ...]], None]] = None) -> TrackRun:
+    """Init ``tracker`` on the first frame with ``init_box`` and update it on every later frame.
+
+    A frame that does not decode, or whose size differs from the first frame's, stops the run:
+    ``run.error`` holds the reason and ``run.boxes`` what was tracked before it. With
+    ``skip_bad_frames`` such a frame repeats the last box instead and its index is counted in
+    ``run.skipped``. The first frame must be good.
+    """
+    run = TrackRun()
+    start = time.perf_counter()
+    first_shape = None
+    for index, frame in frames:
+        problem = None
+        if isinstance(frame, FrameError):
+            problem = frame
+        elif first_shape is not None and frame.shape[:2] != first_shape:
+            problem = FrameError(
+                f"{frame_name(index)}: frame is {frame.shape[1]}x{frame.shape[0]}, the first frame "
+                f"{first_shape[1]}x{first_shape[0]}", index)
+        if problem is not None:
+            if first_shape is None or not skip_bad_frames:
+                run.error = problem
+                break
+            run.skipped.append(index)
+            run.boxes.append(run.boxes[-1])
+            run.scores.append(None)
+            continue
+        tick = time.perf_counter()
+        if first_shape is None:
+            first_shape = frame.shape[:2]
+            box = tuple(float(v) for v in init_box)
+            check_init_box(box, frame.shape)
+            tracker.init(frame, box)
+            score = None
+        else:
+            box, score = tracker.update(frame)
+        run.tracker_seconds += time.perf_counter() - tick
+        run.boxes.append(tuple(box))
+        run.scores.append(score)
+        if on_frame is not None:
+            on_frame(index, frame, box)
+    run.wall_seconds = time.perf_counter() - start
+    return run
+
+
+def format_boxes(boxes: Iterable[Sequence[float]]) -> str:
+    """pysot result format: one ``x,y,w,h`` line per frame, full float precision."""
+    return "".join(",".join(repr(float(v)) for v in box) + "\n" for box in boxes)
