@@ -1,0 +1,160 @@
+"""Result files in the pysot format: one ``x,y,w,h`` line per frame, and ``<seq>_time.txt``.
+
+Reading is tolerant of what other toolkits write: commas, tabs or spaces (mixed too) between
+values, ``nan``/``NaN`` values (kept as NaN, with a warning, and scored as a failed frame) and
+trailing blank lines. Anything else (a word, a line with other than 4 values, a blank line
+between boxes) is an InputError naming ``file:line``, because a silently skipped line would shift
+every later frame against its ground truth.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import re
+import warnings
+from pathlib import Path
+from typing import Iterable, List, Optional, Sequence, Union
+
+import numpy as np
+
+from hift.errors import InputError
+from hift.io.atomic import write_text_atomic
+
+_SEPARATORS = re.compile(r"[,\s]+")
+_LINE_SEPARATORS = re.compile(r"[ \t]*[,\t ][ \t]*")
+
+
+class ResultWarning(UserWarning):
+    """Something odd but usable in a result or annotation file (NaN values)."""
+
+
+def parse_boxes(text: str, source: str = "<text>", values_per_line: int = 4,
+                allow_nan: bool = True, warn_nan: bool = True) -> np.ndarray:
+    """Parse box lines of ``text`` into an (N, values_per_line) float array.
+
+    ``source`` names the file in messages (``source:line``).
+    """
+    fast = _parse_fast(text, values_per_line)
+    if fast is not None and (allow_nan or not np.isnan(fast).any()):
+        if warn_nan and np.isnan(fast).any():
+            rows = np.flatnonzero(np.isnan(fast).any(axis=1))
+            warnings.warn(ResultWarning(
+                f"{source}:{rows[0] + 1}: {len(rows)} line(s) with NaN values, scored as failed frames"))
+        return fast
+    lines = text.splitlines()
+    while lines and not lines[-1].strip():
+        lines.pop()
+    rows: List[List[float]] = []
+    nan_lines: List[int] = []
+    for number, line in enumerate(lines, start=1):
+        stripped = line.strip().strip("[]")
+        if not stripped:
+            raise InputError(f"{source}:{number}: blank line between boxes")
+        fields = [f for f in _SEPARATORS.split(stripped) if f]
+        if len(fields) != values_per_line:
+            raise InputError(
+                f"{source}:{number}: expected {values_per_line} numbers (x,y,w,h), "
+                f"got {len(fields)}: {line.strip()[:60]!r}")
+        try:
+            row = [float(f) for f in fields]
+        except ValueError:
+            raise InputError(f"{source}:{number}: not a number in {line.strip()[:60]!r}") from None
+        if any(math.isinf(v) for v in row):
+            raise InputError(f"{source}:{number}: infinite value in {line.strip()[:60]!r}")
+        if any(math.isnan(v) for v in row):
+            if not allow_nan:
+                raise InputError(f"{source}:{number}: NaN value in {line.strip()[:60]!r}")
+            nan_lines.append(number)
+        rows.append(row)
+    if not rows:
+        raise InputError(f"{source}: no boxes in this file")
+    if nan_lines and warn_nan:
+        warnings.warn(ResultWarning(
+            f"{source}:{nan_lines[0]}: {len(nan_lines)} line(s) with NaN values, scored as failed frames"))
+    return np.asarray(rows, dtype=np.float64)
+
+
+def _parse_fast(text: str, values_per_line: int) -> Optional[np.ndarray]:
+    """numpy's C parser on well-formed text; None whenever anything is unusual (then parse line by line)."""
+    normalized = text.strip()
+    if "\n\n" in normalized or "\n\r\n" in normalized:  # loadtxt would skip a blank line
+        return None
+    if " " in normalized or "\t" in normalized:  # the regular expression is slow: only when needed
+        normalized = _LINE_SEPARATORS.sub(",", normalized)
+    if not normalized:
+        return None
+    try:
+        array = np.loadtxt(io.StringIO(normalized), delimiter=",", dtype=np.float64, ndmin=2)
+    except ValueError:
+        return None
+    if array.shape[1] != values_per_line or np.isinf(array).any():
+        return None
+    return array
+
+
+def read_boxes(path: Union[str, Path], expected_frames: Optional[int] = None,
+               warn_nan: bool = True) -> np.ndarray:
+    """Read a result or annotation file as an (N, 4) array; check N when ``expected_frames`` is given."""
+    path = Path(path)
+    try:
+        text = path.read_text(errors="replace")
+    except OSError as error:
+        raise InputError(f"{path}: cannot read ({error.strerror or error})") from None
+    boxes = parse_boxes(text, str(path), warn_nan=warn_nan)
+    if expected_frames is not None and len(boxes) != expected_frames:
+        raise InputError(f"{path}: {len(boxes)} boxes but the ground truth has {expected_frames} frames")
+    return boxes
+
+
+def format_boxes(boxes: Iterable[Sequence[float]]) -> str:
+    """pysot text: ``x,y,w,h`` per line, 4 decimals (rounding changes no score by 1e-5)."""
+    return "".join(",".join(f"{float(v):.4f}" for v in box) + "\n" for box in boxes)
+
+
+def write_boxes(path: Union[str, Path], boxes: Iterable[Sequence[float]]) -> None:
+    """Write a result file atomically."""
+    write_text_atomic(path, format_boxes(boxes))
+
+
+def write_times(path: Union[str, Path], seconds: Iterable[float]) -> None:
+    """Write seconds per frame, one per line, atomically."""
+    write_text_atomic(path, "".join(f"{float(t):.6f}\n" for t in seconds))
+
+
+def read_times(path: Union[str, Path]) -> np.ndarray:
+    """Read a time file (seconds per frame, one per line)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as error:
+        raise InputError(f"{path}: cannot read ({error.strerror or error})") from None
+    values = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            values.append(float(line.strip().split(",")[0]))
+        except ValueError:
+            raise InputError(f"{path}:{number}: not a number: {line.strip()[:60]!r}") from None
+    return np.asarray(values, dtype=np.float64)
+
+
+def result_path(results_dir: Union[str, Path], dataset: str, tracker: str, sequence: str) -> Path:
+    """``results_dir/<dataset>/<tracker>/<sequence>.txt``."""
+    return Path(results_dir) / dataset / tracker / f"{sequence}.txt"
+
+
+def time_path(result_file: Union[str, Path]) -> Path:
+    """``<seq>_time.txt`` beside the result file."""
+    result_file = Path(result_file)
+    return result_file.with_name(result_file.stem + "_time.txt")
+
+
+def find_time_file(result_file: Union[str, Path]) -> Optional[Path]:
+    """The time file of a result: ``<seq>_time.txt`` beside it, or got10k's ``times/<seq>_time.txt``."""
+    result_file = Path(result_file)
+    for candidate in (time_path(result_file), result_file.parent / "times" / (result_file.stem + "_time.txt")):
+        if candidate.is_file():
+            return candidate
+    return None
