@@ -9,12 +9,14 @@ every later frame against its ground truth.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import math
 import re
+import sys
 import warnings
 from pathlib import Path
-from typing import Iterable, List, Optional, Sequence, Union
+from typing import Iterable, Iterator, List, Optional, Sequence, Union
 
 import numpy as np
 
@@ -158,3 +160,23 @@ def find_time_file(result_file: Union[str, Path]) -> Optional[Path]:
         if candidate.is_file():
             return candidate
     return None
+
+
+@contextlib.contextmanager
+def warnings_to_stderr() -> Iterator[None]:
+    """Show :class:`ResultWarning` as one ``hift: warning: ...`` line each on stderr (for the CLI)."""
+    previous = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, ResultWarning):
+            print(f"hift: warning: {message}", file=sys.stderr)
+        else:
+            previous(message, category, filename, lineno, file, line)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", ResultWarning)
+        warnings.showwarning = show
+        try:
+            yield
+        finally:
+            warnings.showwarning = previous

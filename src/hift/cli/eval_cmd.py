@@ -1,0 +1,75 @@
+"""``hift eval``: score result files against a benchmark's annotations (no frames needed)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from hift.errors import InputError
+
+
+def add_parser(subparsers):
+    from hift.evaluation.benchmarks import DATASETS
+    from hift.evaluation.conventions import CONVENTIONS
+
+    parser = subparsers.add_parser(
+        "eval", help="score result files: success AUC, precision, normalized precision, FPS; tables and plots",
+        description="Score RESULTS/<dataset>/<tracker>/<seq>.txt against the benchmark's annotations. Only the "
+                    "annotations are read, so --root may be the benchmark folder or an annotation-only folder "
+                    "of <seq>.txt files. Every report names the convention used.")
+    parser.add_argument("--dataset", action="append", required=True, metavar="NAME",
+                        help=f"benchmark ({', '.join(DATASETS)}); repeat for several, which adds their mean")
+    parser.add_argument("--root", action="append", required=True, metavar="DIR",
+                        help="benchmark or annotation folder: one per --dataset in the same order, or one folder "
+                             "holding a <dataset>/ subfolder for each")
+    parser.add_argument("--results", required=True, metavar="DIR", help="results folder (RESULTS)")
+    parser.add_argument("--trackers", nargs="+", metavar="NAME", help="trackers to score (default: all folders)")
+    parser.add_argument("--sequences", action="append", metavar="A,B", help="only these sequences")
+    parser.add_argument("--convention", default="hift", choices=CONVENTIONS,
+                        help="hift (default: HiFT's bundled toolkit, the paper's numbers), pysot (pysot-toolkit) "
+                             "or got10k (got10k 0.1.3)")
+    parser.add_argument("--attributes", action="store_true", help="also per-attribute tables (and plots)")
+    parser.add_argument("--plots", metavar="DIR", help="write success and precision plots (PNG and PDF) here")
+    parser.add_argument("--json", metavar="FILE", help="write the scores as JSON")
+    parser.add_argument("--markdown", metavar="FILE", help="write Markdown tables")
+    parser.add_argument("--latex", metavar="FILE", help="write LaTeX tables")
+    return parser
+
+
+def _roots(datasets, roots):
+    if len(roots) == len(datasets):
+        return [Path(r) for r in roots]
+    if len(roots) == 1:
+        root = Path(roots[0])
+        return [root / d if (root / d).is_dir() else root for d in datasets]
+    raise InputError(f"give one --root per --dataset ({len(datasets)}) or a single --root, not {len(roots)}")
+
+
+def run(args) -> int:
+    from hift.evaluation import report as rep
+    from hift.evaluation.benchmarks import canonical_name, load_benchmark
+    from hift.evaluation.results import warnings_to_stderr
+    from hift.io.atomic import write_text_atomic
+
+    datasets = [canonical_name(d) for d in args.dataset]
+    reports = []
+    with warnings_to_stderr():
+        for dataset, root in zip(datasets, _roots(datasets, args.root)):
+            benchmark = load_benchmark(dataset, root, args.sequences, frames=False)
+            reports.append(rep.evaluate(benchmark, args.results, args.trackers, args.convention))
+    mean = rep.mean_report(reports) if len(reports) > 1 else None
+    shown = reports + ([mean] if mean is not None else [])
+    print("\n\n".join(rep.format_terminal(r, attributes=args.attributes and r is not mean) for r in shown))
+    if args.json:
+        write_text_atomic(args.json, rep.format_json(reports, mean))
+    if args.markdown:
+        write_text_atomic(args.markdown, rep.format_markdown(shown, attributes=args.attributes))
+    if args.latex:
+        write_text_atomic(args.latex, rep.format_latex(shown))
+    if args.plots:
+        from hift.evaluation.plots import plot_all
+
+        paths = []
+        for r in shown:
+            paths += plot_all(r, args.plots, attributes=args.attributes and r is not mean)
+        print(f"hift eval: {len(paths)} plot files in {args.plots}")
+    return 0

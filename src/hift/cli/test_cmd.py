@@ -1,0 +1,67 @@
+"""``hift test``: run one tracker over a benchmark and write pysot-format result files."""
+
+from __future__ import annotations
+
+import sys
+
+from hift.errors import InputError
+
+TRACKERS = ("hift", "csrt", "kcf", "mil", "mosse", "medianflow", "tld", "boosting", "nano")
+
+
+def add_parser(subparsers):
+    from hift.evaluation.benchmarks import DATASETS
+
+    parser = subparsers.add_parser(
+        "test", help="run a tracker over a benchmark (one-pass evaluation), writing result files",
+        description="Run a tracker over a benchmark. Writes RESULTS/<dataset>/<name>/<seq>.txt (one x,y,w,h "
+                    "line per frame, the first being the init box, as in HiFT's test script) and <seq>_time.txt "
+                    "(seconds per frame). Evaluate them with `hift eval`.")
+    parser.add_argument("--dataset", required=True, help=f"benchmark: {', '.join(DATASETS)}")
+    parser.add_argument("--root", required=True, help="benchmark folder (official or HiFT's flattened layout)")
+    parser.add_argument("--tracker", required=True, choices=TRACKERS, metavar="NAME",
+                        help=f"tracker: {', '.join(TRACKERS)}")
+    parser.add_argument("--results", required=True, metavar="DIR", help="results folder (RESULTS)")
+    parser.add_argument("--name", help="folder name of this run under RESULTS/<dataset>/ (default: the tracker name)")
+    parser.add_argument("--weights", help="HiFT checkpoint (hift only; default: the shipped model, if any)")
+    parser.add_argument("--device", default="auto", help="hift only: auto (CUDA when present), cpu or cuda")
+    parser.add_argument("--backend", default="eager", help="hift only: eager (default), fused, onnxruntime or int8")
+    parser.add_argument("--sequences", action="append", metavar="A,B",
+                        help="only these sequences (comma-separated, may repeat)")
+    parser.add_argument("--resume", action="store_true", help="skip sequences whose result is already complete")
+    parser.add_argument("--threads", type=int, help="CPU threads for PyTorch and OpenCV")
+    parser.add_argument("--nano-backbone", metavar="ONNX", help="nano: NanoTrack backbone ONNX file")
+    parser.add_argument("--nano-neckhead", metavar="ONNX", help="nano: NanoTrack neck/head ONNX file "
+                        "(default for both: $HIFT_NANOTRACK_DIR or ../shared/peers/nanotrack_v2 beside the checkout)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    return parser
+
+
+def _tracker_factory(args):
+    if args.tracker == "hift":
+        from hift.cli.common import build_hift_tracker
+
+        tracker = build_hift_tracker(args.weights, args.device, args.backend)
+        return lambda: tracker  # one model; init() restarts it on each sequence
+    if args.weights:
+        raise InputError(f"--weights is for --tracker hift, not {args.tracker}")
+    from hift.tracking.peers import create_peer
+
+    create_peer(args.tracker, args.nano_backbone, args.nano_neckhead)  # fail early on a missing peer
+    return lambda: create_peer(args.tracker, args.nano_backbone, args.nano_neckhead)
+
+
+def run(args) -> int:
+    from hift.cli.common import set_threads
+    from hift.evaluation.benchmarks import load_benchmark
+    from hift.evaluation.experiment import run_benchmark
+    from hift.evaluation.results import warnings_to_stderr
+
+    with warnings_to_stderr():
+        set_threads(args.threads)
+        benchmark = load_benchmark(args.dataset, args.root, args.sequences, frames=True)
+        make_tracker = _tracker_factory(args)
+        summary = run_benchmark(make_tracker, benchmark, args.results, args.name or args.tracker,
+                                resume=args.resume, progress=not args.quiet)
+    print(f"hift test: {summary.line()}", file=sys.stdout)
+    return 0

@@ -1,0 +1,152 @@
+"""Run a tracker over a benchmark (one-pass evaluation) and write pysot-format result files.
+
+Per sequence ``RESULTS/<dataset>/<tracker>/<seq>.txt`` (one ``x,y,w,h`` line per frame) and
+``<seq>_time.txt`` (seconds per frame), each written atomically: the time file first, the result
+last, so an existing result file means a finished sequence and ``resume`` can skip it.
+
+The first frame follows HiFT's test script (``tools/test.py``): the ground truth of frame 1 goes
+through pysot's ``get_axis_aligned_bbox`` (centre ``x + w / 2`` for an ``x, y, w, h`` box; the
+area-preserving box for an 8-value polygon) and back with ``cx - (w - 1) / 2``; the tracker is
+initialised with that box and the first result line *is* that box. For a 4-value box this is the
+ground truth moved by half a pixel, exactly as in the published results. Timing also follows that
+script: the clock covers ``init``/``update`` only, not reading the frame.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, List, Optional, Sequence as Seq, Tuple, Union
+
+import numpy as np
+
+from hift.errors import FrameError, HiftError, InputError
+from hift.evaluation.benchmarks import Benchmark, Sequence
+from hift.evaluation.results import parse_boxes, result_path, time_path, write_boxes, write_times
+from hift.io.frames import read_image
+from hift.tracking.base import Box, Tracker
+
+
+def axis_aligned_init_box(region: Seq[float]) -> Box:
+    """HiFT's first-frame box from a ground-truth region (4 values x,y,w,h or an 8-value polygon).
+
+    pysot's ``get_axis_aligned_bbox`` gives (cx, cy, w, h) with cx = x + w / 2 for a box; HiFT's
+    test script turns it into ``(cx - (w - 1) / 2, cy - (h - 1) / 2, w, h)``.
+    """
+    region = np.asarray(region, dtype=np.float64).ravel()
+    if region.size == 8:
+        xs, ys = region[0::2], region[1::2]
+        cx, cy = float(np.mean(xs)), float(np.mean(ys))
+        x1, x2, y1, y2 = xs.min(), xs.max(), ys.min(), ys.max()
+        a1 = np.linalg.norm(region[0:2] - region[2:4]) * np.linalg.norm(region[2:4] - region[4:6])
+        a2 = (x2 - x1) * (y2 - y1)
+        s = np.sqrt(a1 / a2)
+        w, h = float(s * (x2 - x1) + 1), float(s * (y2 - y1) + 1)
+    elif region.size == 4:
+        x, y, w, h = (float(v) for v in region)
+        cx, cy = x + w / 2, y + h / 2
+    else:
+        raise InputError(f"a ground-truth region has 4 or 8 values, got {region.size}")
+    return (cx - (w - 1) / 2, cy - (h - 1) / 2, w, h)
+
+
+def first_box(sequence: Sequence) -> Box:
+    """The init box of ``sequence``; a missing or empty first ground truth is an InputError."""
+    gt = sequence.ground_truth[0]
+    where = f"{sequence.annotation_path}:1" if sequence.annotation_path else f"{sequence.name} frame 1"
+    if np.any(np.isnan(gt)):
+        raise InputError(f"{where}: the ground truth of frame 1 is NaN, so the tracker cannot be initialised")
+    if not (gt[2] > 0 and gt[3] > 0):
+        raise InputError(f"{where}: the ground truth of frame 1 has size {gt[2]:g}x{gt[3]:g}, so the tracker cannot be initialised")
+    return axis_aligned_init_box(gt)
+
+
+def is_finished(result_file: Path, n_frames: int) -> bool:
+    """A result with one box per frame and its time file: nothing left to do for ``--resume``."""
+    if not (result_file.is_file() and time_path(result_file).is_file()):
+        return False
+    try:
+        return len(parse_boxes(result_file.read_text(), str(result_file), warn_nan=False)) == n_frames
+    except (HiftError, OSError):
+        return False
+
+
+def track_sequence(tracker: Tracker, sequence: Sequence,
+                   on_frame: Optional[Callable[[], None]] = None) -> Tuple[List[Box], List[float]]:
+    """Run ``tracker`` over ``sequence``: its boxes (first = init box) and seconds per frame."""
+    if len(sequence.frame_paths) != len(sequence):
+        raise InputError(f"{sequence.name}: {len(sequence.frame_paths)} frames for {len(sequence)} ground-truth boxes")
+    init_box = first_box(sequence)
+    boxes: List[Box] = []
+    seconds: List[float] = []
+    for index, path in enumerate(sequence.frame_paths):
+        frame = read_image(path)
+        tic = time.perf_counter()
+        if index == 0:
+            tracker.init(frame, init_box)
+            box = init_box
+        else:
+            box, _score = tracker.update(frame)
+        seconds.append(time.perf_counter() - tic)
+        boxes.append(tuple(float(v) for v in box))  # type: ignore[arg-type]
+        if on_frame is not None:
+            on_frame()
+    return boxes, seconds
+
+
+@dataclass
+class RunSummary:
+    """What one ``hift test`` run did."""
+
+    dataset: str
+    tracker: str
+    results_dir: Path
+    run: List[str] = field(default_factory=list)
+    skipped: List[str] = field(default_factory=list)
+    frames: int = 0
+    seconds: float = 0.0
+
+    @property
+    def fps(self) -> Optional[float]:
+        """Frames per second over the sequences run now (tracking time only)."""
+        return self.frames / self.seconds if self.seconds > 0 else None
+
+    def line(self) -> str:
+        fps = "-" if self.fps is None else f"{self.fps:.1f}"
+        return (f"{self.tracker} on {self.dataset}: {len(self.run)} sequences run, {len(self.skipped)} skipped "
+                f"(finished), {self.frames} frames, mean FPS {fps}; results in {self.results_dir}")
+
+
+def run_benchmark(make_tracker: Callable[[], Tracker], benchmark: Benchmark, results_dir: Union[str, Path],
+                  tracker_name: str, resume: bool = False, progress: bool = True) -> RunSummary:
+    """Track every sequence of ``benchmark`` and write its result and time files.
+
+    ``make_tracker`` is called once per sequence (it may return the same object each time).
+    With ``resume``, sequences whose result is complete are skipped.
+    """
+    from tqdm import tqdm
+
+    out_dir = Path(results_dir) / benchmark.name / tracker_name
+    summary = RunSummary(benchmark.name, tracker_name, out_dir)
+    total = tqdm(benchmark.sequences, desc=f"{tracker_name} on {benchmark.name}", unit="seq",
+                 disable=not progress, position=0, dynamic_ncols=True)
+    for sequence in total:
+        target = result_path(results_dir, benchmark.name, tracker_name, sequence.name)
+        if resume and is_finished(target, len(sequence)):
+            summary.skipped.append(sequence.name)
+            continue
+        total.set_postfix_str(sequence.name)
+        with tqdm(total=len(sequence), desc=sequence.name, unit="frame", leave=False,
+                  disable=not progress, position=1, dynamic_ncols=True) as bar:
+            try:
+                boxes, seconds = track_sequence(make_tracker(), sequence, lambda: bar.update(1))
+            except FrameError as error:
+                raise FrameError(f"{sequence.name}: {error}", error.index) from None
+        write_times(time_path(target), seconds)
+        write_boxes(target, boxes)
+        summary.run.append(sequence.name)
+        summary.frames += len(boxes)
+        summary.seconds += float(sum(seconds))
+    total.close()
+    return summary
