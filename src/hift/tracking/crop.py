@@ -29,6 +29,22 @@ def crop_window(center: Sequence[float], crop_size: int) -> Tuple[int, int]:
     return int(math.floor(center[0] - half + 0.5)), int(math.floor(center[1] - half + 0.5))
 
 
+# A target box far larger than the frame would need a huge padded buffer (a 100k-pixel box: tens
+# of GB). Above this side, the patch is resampled straight from the image instead; the published
+# path, exact to the pixel, is kept for every ordinary size.
+MAX_EXACT_CROP = 4096
+
+
+def _crop_patch_scaled(image, x0, y0, output_size, crop_size, pad_values):
+    scale = output_size / crop_size
+    # output pixel u samples crop pixel (u + 0.5) / scale - 0.5, as cv2.resize's bilinear mapping
+    matrix = np.array([[scale, 0.0, -x0 * scale + 0.5 * scale - 0.5],
+                       [0.0, scale, -y0 * scale + 0.5 * scale - 0.5]])
+    fill = tuple(float(v) for v in np.asarray(pad_values, dtype=np.float64).astype(np.uint8))
+    return cv2.warpAffine(image, matrix, (output_size, output_size), flags=cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=fill)
+
+
 def crop_patch(image: np.ndarray, center: Sequence[float], output_size: int, crop_size: int,
                pad_values: np.ndarray) -> np.ndarray:
     """Cut the ``crop_size`` square around ``center`` from ``image`` (H, W, C uint8), padding with
@@ -38,6 +54,8 @@ def crop_patch(image: np.ndarray, center: Sequence[float], output_size: int, cro
         raise ValueError(f"crop size must be at least 1 pixel, got {crop_size}")
     height, width = image.shape[:2]
     x0, y0 = crop_window(center, crop_size)
+    if crop_size > MAX_EXACT_CROP and crop_size > 2 * max(height, width):
+        return _crop_patch_scaled(image, x0, y0, output_size, crop_size, pad_values)
     x1, y1 = x0 + crop_size, y0 + crop_size
     if x0 >= 0 and y0 >= 0 and x1 <= width and y1 <= height:
         patch = image[y0:y1, x0:x1]

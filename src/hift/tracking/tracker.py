@@ -133,8 +133,14 @@ class HiFTTracker:
         score = combined_score(cls1, cls2, p.cls1_weight, p.cls2_weight)
         if self.window is None or self.window.size != score.size:
             self.window = cosine_window(int(math.isqrt(score.size)))
-        penalty = scale_ratio_penalty(boxes[2], boxes[3], self.size[0] * scale, self.size[1] * scale, p.penalty_k)
-        best = int(np.argmax(windowed_score(score, penalty, self.window, p.window_influence)))
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            penalty = scale_ratio_penalty(boxes[2], boxes[3], self.size[0] * scale, self.size[1] * scale,
+                                          p.penalty_k)
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            ranked = windowed_score(score, penalty, self.window, p.window_influence)
+        # A cell whose predicted box has negative extent gets a NaN penalty (sqrt of a negative);
+        # the published argmax would pick it. Rank such cells last; finite cases are unchanged.
+        best = int(np.argmax(np.where(np.isnan(ranked), -np.inf, ranked)))
 
         box = boxes[:, best] / scale
         lr = penalty[best] * score[best] * p.lr
