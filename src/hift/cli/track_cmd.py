@@ -44,7 +44,8 @@ def run(args) -> int:
     from tqdm import tqdm
 
     from hift.cli.common import build_hift_tracker, set_threads
-    from hift.io.atomic import atomic_path, write_text_atomic
+    from hift.io.atomic import write_text_atomic
+    from hift.io.video import AnnotatedVideoWriter
     from hift.io.frames import FrameSource
     from hift.tracking.boxes import parse_box
     from hift.tracking.run import format_boxes, run_tracker
@@ -63,27 +64,13 @@ def run(args) -> int:
         init_box = _select_box(args.source, first[1])
     tracker = build_hift_tracker(args.weights, args.device, args.backend)
 
-    writer = None
-    video_context = None
+    writer = AnnotatedVideoWriter(args.save_video, source.fps) if args.save_video else None
     progress = tqdm(total=len(source) or None, unit="frame", desc="hift track", dynamic_ncols=True, file=sys.stderr)
 
     def on_frame(index, frame, box):
-        nonlocal writer, video_context
         progress.update(1)
-        if args.save_video:
-            import cv2
-
-            if writer is None:
-                video_context = atomic_path(args.save_video)
-                tmp = video_context.__enter__()
-                writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), source.fps,
-                                         (frame.shape[1], frame.shape[0]))
-                if not writer.isOpened():
-                    raise InputError(f"{args.save_video}: cannot write a video there")
-            canvas = frame.copy()
-            x, y, w, h = (int(round(v)) for v in box)
-            cv2.rectangle(canvas, (x, y), (x + w, y + h), (0, 255, 0), 2)
-            writer.write(canvas)
+        if writer is not None:
+            writer.write(frame, box)
 
     def all_frames():
         yield first
@@ -96,8 +83,7 @@ def run(args) -> int:
         progress.close()
         source.close()
         if writer is not None:
-            writer.release()
-            video_context.__exit__(None, None, None)
+            writer.close()
     if args.out and result.boxes:
         write_text_atomic(args.out, format_boxes(result.boxes))
     summary = (f"hift track: {result.frames} frames, {result.tracker_seconds:.2f} s, {result.fps:.1f} FPS "
