@@ -87,6 +87,7 @@ class OnnxRuntimeBackend:
             self.search_session = ort.InferenceSession(str(search_path), options, providers=providers)
         except Exception as error:  # onnxruntime raises its own exception types
             raise HiftError(f"{search_path}: onnxruntime cannot load the graph ({str(error).splitlines()[0][:160]})") from None
+        self.template_path, self.search_path = Path(template_path), Path(search_path)
         self.feature_names = [o.name for o in self.template_session.get_outputs()]
         self.output_names = [o.name for o in self.search_session.get_outputs()]
         self.search_input = self.search_session.get_inputs()[0].name

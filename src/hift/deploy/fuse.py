@@ -393,8 +393,11 @@ class FusedHiFT:
                 image = image.contiguous(memory_format=torch.channels_last)
             return list(self.generic_backbone(image))
         c1, c2, c3, c4, c5 = self.backbone_convs
-        x = torch.relu_(F.max_pool2d(c1(image), 3, 2))  # ReLU after the pool: same values, fewer
-        x = torch.relu_(F.max_pool2d(c2(x.contiguous()), 3, 2))
+        # Max-pooling is ~10x faster in channels_last than in NCHW here; the ReLU after the pool
+        # gives the same values on fewer elements.
+        x = torch.relu_(F.max_pool2d(c1(image).contiguous(memory_format=torch.channels_last), 3, 2))
+        x = c2(x.contiguous())
+        x = torch.relu_(F.max_pool2d(x.contiguous(memory_format=torch.channels_last), 3, 2))
         high = torch.relu_(c3(x))
         middle = torch.relu_(c4(high))
         low = c5(middle)

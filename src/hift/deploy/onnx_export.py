@@ -1,0 +1,119 @@
+"""ONNX export of HiFT as two graphs.
+
+- ``template.onnx``: the template branch, ``template`` (1, 3, 127, 127) float32 BGR 0..255 ->
+  ``template_high``, ``template_middle``, ``template_low`` (the three backbone levels). It runs
+  once per target.
+- ``search.onnx``: the search branch and the head, ``search`` (1, 3, 287, 287) plus the three
+  template features as inputs -> ``cls1`` (1, 2, 11, 11), ``cls2`` (1, 1, 11, 11), ``loc`` (1, 4, 11, 11).
+  It runs once per frame.
+
+The graphs are traced from the eval-mode PyTorch model (the published layout quirk of the
+modulation layer included), with constant folding; onnxruntime folds BatchNorm into the
+convolutions when it loads them. Needs the ``onnx`` extra (onnx, onnxruntime).
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+from typing import Dict, Union
+
+import torch
+from torch import nn
+
+from hift.errors import HiftError, InputError
+
+OPSET = 17
+FEATURE_NAMES = ("template_high", "template_middle", "template_low")
+OUTPUT_NAMES = ("cls1", "cls2", "loc")
+
+
+class TemplateBranch(nn.Module):
+    """template (1, 3, 127, 127) -> the three backbone levels."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, template: torch.Tensor):
+        high, middle, low = self.model.extract(template)
+        return high, middle, low
+
+
+class SearchBranch(nn.Module):
+    """search (1, 3, 287, 287) + template levels -> cls1, cls2, loc."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, search, template_high, template_middle, template_low):
+        outputs = self.model.head_forward(self.model.extract(search), [template_high, template_middle, template_low])
+        return outputs["cls1"], outputs["cls2"], outputs["loc"]
+
+
+def _export(module: nn.Module, inputs, path: Path, input_names, output_names) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # tracer warnings about python ints from shapes (sizes are fixed)
+        torch.onnx.export(module, inputs, str(path), input_names=list(input_names), output_names=list(output_names),
+                          opset_version=OPSET, do_constant_folding=True, dynamo=False)
+
+
+def export_onnx(model: nn.Module, out_dir: Union[str, Path], exemplar_size: int = 127,
+                instance_size: int = 287) -> Dict[str, Path]:
+    """Write ``template.onnx`` and ``search.onnx`` (and ``hift_onnx.json`` describing them) into
+    ``out_dir``; returns {"template": path, "search": path}."""
+    try:
+        import onnx
+    except ImportError:
+        raise InputError("ONNX export needs the 'onnx' extra: pip install 'hift-tracker[onnx]'") from None
+    from hift.io.atomic import atomic_path, write_text_atomic
+
+    out_dir = Path(out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise InputError(f"{out_dir}: cannot create the output folder ({error.strerror})") from None
+    # The wrappers are put in eval mode too: the exporter restores the wrapper's mode afterwards,
+    # recursively, which would leave a fresh (training-mode) wrapper's model in training mode.
+    was_training = model.training
+    model = model.eval()
+    device = next(model.parameters()).device
+    template = torch.zeros(1, 3, exemplar_size, exemplar_size, device=device)
+    search = torch.zeros(1, 3, instance_size, instance_size, device=device)
+    with torch.no_grad():
+        features = tuple(model.extract(template))
+    paths = {"template": out_dir / "template.onnx", "search": out_dir / "search.onnx"}
+    try:
+        with atomic_path(paths["template"]) as tmp:
+            _export(TemplateBranch(model).eval(), (template,), tmp, ["template"], FEATURE_NAMES)
+            onnx.checker.check_model(str(tmp))
+        with atomic_path(paths["search"]) as tmp:
+            _export(SearchBranch(model).eval(), (search, *features), tmp, ["search", *FEATURE_NAMES], OUTPUT_NAMES)
+            onnx.checker.check_model(str(tmp))
+    except (RuntimeError, onnx.checker.ValidationError) as error:
+        raise HiftError(f"{out_dir}: ONNX export failed ({str(error).strip().splitlines()[0][:160]})") from None
+    finally:
+        model.train(was_training)
+    description = {
+        "format": "hift-onnx",
+        "opset": OPSET,
+        "template": {"file": "template.onnx", "input": {"template": [1, 3, exemplar_size, exemplar_size]},
+                     "outputs": {name: list(f.shape) for name, f in zip(FEATURE_NAMES, features)}},
+        "search": {"file": "search.onnx",
+                   "inputs": {"search": [1, 3, instance_size, instance_size],
+                              **{name: list(f.shape) for name, f in zip(FEATURE_NAMES, features)}},
+                   "outputs": list(OUTPUT_NAMES)},
+        "pixels": "BGR float32 0..255, no normalisation",
+        "model_config": _config_dict(model),
+    }
+    write_text_atomic(out_dir / "hift_onnx.json", json.dumps(description, indent=2) + "\n")
+    return paths
+
+
+def _config_dict(model) -> dict:
+    from hift.config import to_dict
+
+    config = getattr(model, "config", None)
+    return to_dict(config) if config is not None else {}

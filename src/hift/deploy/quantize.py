@@ -1,0 +1,168 @@
+"""int8 post-training static quantization of the search graph with onnxruntime.quantization.
+
+Opt-in only (``--backend int8``): it changes the arithmetic, so it never reproduces the reference
+vectors; its accuracy is measured on DTB70 instead (see the issue notes).
+
+- What is quantized: every convolution with constant weights and every matrix product with a
+  constant operand of ``search.onnx`` (backbone, down-sampling, transformer projections and FFN,
+  head towers). The depth-wise correlations (whose "weights" are the template features, an input)
+  and everything else (LayerNorm, softmax, GroupNorm) stay float32. The template graph stays
+  float32: it runs once per target.
+- Format: QDQ, weights int8 per output channel, activations uint8 (asymmetric). Weights use a
+  reduced 7-bit range: without VNNI (this AVX2 CPU) onnxruntime's u8s8 kernels use VPMADDUBSW,
+  whose 16-bit intermediate sums can saturate with full-range weights.
+- Calibration: MinMax over real crops, made like the tracker makes them: for each sequence in
+  ``../shared/data/train/sequences`` a template from its first frame's ground truth, and search
+  crops of later frames around the ground truth, with the ground-truth size (so the crops look like
+  the ones tracking produces). Deterministic (frames taken at a fixed stride).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Dict, Iterator, List, Optional, Tuple, Union
+
+import numpy as np
+
+from hift.errors import HiftError, InputError
+
+DEFAULT_CALIBRATION_FRAMES = 48
+
+
+def default_data_root() -> Path:
+    """``<repo>/../shared/data`` of the checkout this package runs from."""
+    return Path(__file__).resolve().parents[3].parent / "shared" / "data"
+
+
+def _read_groundtruth(path: Path) -> np.ndarray:
+    rows = []
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if line:
+            rows.append([float(v) for v in line.replace("\t", ",").replace(" ", ",").split(",") if v != ""][:4])
+    return np.array(rows, dtype=np.float64)
+
+
+def calibration_crops(root: Optional[Union[str, Path]] = None, frames: int = DEFAULT_CALIBRATION_FRAMES,
+                      exemplar_size: int = 127, instance_size: int = 287
+                      ) -> List[Tuple[np.ndarray, np.ndarray]]:
+    """(template patch, search patch) uint8 pairs from real sequences, ``frames`` in all."""
+    import cv2
+
+    from hift.tracking.crop import context_size, crop_patch
+
+    root = Path(root) if root else default_data_root()
+    sequence_root = root / "train" / "sequences"
+    if not sequence_root.is_dir():
+        raise InputError(f"{sequence_root}: calibration frames not found (int8 needs real frames; "
+                         "pass --calibration-data DIR holding train/sequences/<name>/img + groundtruth.txt)")
+    sequences = sorted(p for p in sequence_root.iterdir() if (p / "groundtruth.txt").is_file() and (p / "img").is_dir())
+    if not sequences:
+        raise InputError(f"{sequence_root}: no sequences (<name>/img + groundtruth.txt)")
+    per_sequence = max(1, -(-frames // len(sequences)))
+    pairs = []
+    for folder in sequences:
+        images = sorted((folder / "img").iterdir())
+        boxes = _read_groundtruth(folder / "groundtruth.txt")
+        count = min(len(images), len(boxes))
+        if count < 2:
+            continue
+        first = cv2.imread(str(images[0]), cv2.IMREAD_COLOR)
+        x, y, w, h = boxes[0]
+        center = (x + (w - 1) / 2, y + (h - 1) / 2)
+        mean = np.mean(first, axis=(0, 1))
+        template = crop_patch(first, center, exemplar_size, round(context_size(w, h)), mean)
+        stride = max(1, (count - 1) // per_sequence)
+        for index in range(1, count, stride)[:per_sequence]:
+            frame = cv2.imread(str(images[index]), cv2.IMREAD_COLOR)
+            x, y, w, h = boxes[index]
+            if not np.all(np.isfinite(boxes[index])) or w <= 0 or h <= 0 or frame is None:
+                continue
+            side = context_size(w, h)
+            search = crop_patch(frame, (x + (w - 1) / 2, y + (h - 1) / 2), instance_size,
+                                round(side * instance_size / exemplar_size), mean)
+            pairs.append((template, search))
+    return pairs[:frames]
+
+
+def _patch_input(patch: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(patch.transpose(2, 0, 1)[None], dtype=np.float32)
+
+
+class _CalibrationReader:
+    """onnxruntime CalibrationDataReader: search crops + template features from the fp32 graph."""
+
+    def __init__(self, template_path: Path, pairs):
+        import onnxruntime as ort
+
+        session = ort.InferenceSession(str(template_path), providers=["CPUExecutionProvider"])
+        names = [o.name for o in session.get_outputs()]
+        input_name = session.get_inputs()[0].name
+        self.samples: List[Dict[str, np.ndarray]] = []
+        cache = {}
+        for template, search in pairs:
+            key = id(template)
+            if key not in cache:
+                cache[key] = dict(zip(names, session.run(names, {input_name: _patch_input(template)})))
+            self.samples.append({"search": _patch_input(search), **cache[key]})
+        self._iterator: Iterator = iter(self.samples)
+
+    def get_next(self):
+        return next(self._iterator, None)
+
+    def rewind(self):
+        self._iterator = iter(self.samples)
+
+
+def _nodes_with_dynamic_weights(model_path: Path) -> List[str]:
+    """Conv nodes whose weight is not a constant: the depth-wise correlations with the template."""
+    import onnx
+
+    graph = onnx.load(str(model_path)).graph
+    constants = {i.name for i in graph.initializer}
+    constants |= {o for n in graph.node if n.op_type == "Constant" for o in n.output}
+    return [n.name for n in graph.node if n.op_type == "Conv" and len(n.input) > 1 and n.input[1] not in constants]
+
+
+def quantize_search_graph(model, search_path: Union[str, Path], out_path: Union[str, Path],
+                          template_path: Union[str, Path], frames: Optional[int] = None,
+                          data_root: Optional[Union[str, Path]] = None) -> Path:
+    """Write the int8 search graph to ``out_path`` (calibrated on real frames) and return its path."""
+    try:
+        from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+        from onnxruntime.quantization.shape_inference import quant_pre_process
+    except ImportError:
+        raise InputError("int8 needs the 'onnx' extra: pip install 'hift-tracker[onnx]'") from None
+    from hift.io.atomic import atomic_path
+
+    search_path, out_path, template_path = Path(search_path), Path(out_path), Path(template_path)
+    pairs = calibration_crops(data_root, frames or DEFAULT_CALIBRATION_FRAMES)
+    if not pairs:
+        raise InputError("no calibration crops could be made from the calibration data")
+    prepared = out_path.with_name(out_path.stem + "_prepared.onnx")
+    try:
+        quant_pre_process(str(search_path), str(prepared), skip_symbolic_shape=True)
+        source = prepared
+    except Exception:  # pre-processing only improves the graph; quantize the original without it
+        source = search_path
+    reader = _CalibrationReader(template_path, pairs)
+    try:
+        with atomic_path(out_path) as tmp:
+            quantize_static(
+                str(source), str(tmp), reader,
+                quant_format=QuantFormat.QDQ,
+                op_types_to_quantize=["Conv", "MatMul", "Gemm"],
+                per_channel=True,
+                reduce_range=True,
+                activation_type=QuantType.QUInt8,
+                weight_type=QuantType.QInt8,
+                calibrate_method=CalibrationMethod.MinMax,
+                nodes_to_exclude=_nodes_with_dynamic_weights(source),
+                extra_options={"ActivationSymmetric": False, "WeightSymmetric": True},
+            )
+    except (RuntimeError, ValueError) as error:
+        raise HiftError(f"{search_path}: int8 quantization failed ({str(error).strip().splitlines()[0][:160]})") from None
+    finally:
+        if prepared.exists():
+            prepared.unlink()
+    return out_path
