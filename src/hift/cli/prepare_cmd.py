@@ -1,0 +1,35 @@
+"""``hift prepare``: build a pysot-style crop511 cache (crops + train.json) from a raw dataset."""
+
+from __future__ import annotations
+
+from hift.data.prepare import DATASETS, prepare
+from hift.errors import InputError
+
+
+def add_parser(subparsers):
+    parser = subparsers.add_parser(
+        "prepare", help="build crop511 training caches from raw VID/COCO/GOT-10k/YouTube-BB/LaSOT",
+        description="Crop every annotated target to 511x511 with context (pysot's par_crop) and write "
+                    "OUT/crop511/<video>/<frame>.<track>.x.jpg plus OUT/train.json. Re-running keeps finished crops.")
+    parser.add_argument("dataset", choices=DATASETS, help="raw dataset layout")
+    parser.add_argument("--root", required=True, help="raw dataset folder (ILSVRC2015, COCO, GOT-10k train, YouTube-BB, LaSOT)")
+    parser.add_argument("--out", required=True, help="output folder (gets crop511/ and train.json)")
+    parser.add_argument("--workers", type=int, default=0, help="processes (default: all CPUs; 1 = no multiprocessing)")
+    parser.add_argument("--instance-size", type=int, default=511, help="side of the cached crops (default 511)")
+    parser.add_argument("--quality", type=int, default=95, help="JPEG quality (default 95)")
+    parser.add_argument("--splits", nargs="+", help="splits to include (vid: train; coco: train2017; "
+                        "ytbb: yt_bb_detection_train)")
+    parser.add_argument("--limit", type=int, default=0, help="only the first N videos (for a quick check)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def run(args) -> int:
+    if args.instance_size < 127:
+        raise InputError(f"--instance-size {args.instance_size}: must be at least 127")
+    if not 1 <= args.quality <= 100:
+        raise InputError(f"--quality {args.quality}: must be 1..100")
+    summary = prepare(args.dataset, args.root, args.out, workers=args.workers, instance_size=args.instance_size,
+                      quality=args.quality, splits=args.splits, limit=args.limit, progress=not args.no_progress)
+    print(summary.line(args.dataset))
+    return 0
