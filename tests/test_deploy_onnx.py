@@ -1,0 +1,93 @@
+"""ONNX export (two graphs) against PyTorch, the onnxruntime backend against the reference run,
+and the opt-in int8 backend (runs, finite boxes). Skipped with a reason without onnx/onnxruntime."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import shared_path
+
+onnx = pytest.importorskip("onnx", reason="the 'onnx' extra (onnx, onnxruntime) is not installed")
+ort = pytest.importorskip("onnxruntime", reason="the 'onnx' extra (onnx, onnxruntime) is not installed")
+
+from hift.deploy.backends import OnnxRuntimeBackend, make_onnx_backend  # noqa: E402
+from hift.deploy.onnx_export import FEATURE_NAMES, export_onnx  # noqa: E402
+from hift.io.checkpoint import load_model  # noqa: E402
+from hift.tracking.tracker import HiFTTracker  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_model(shared_path("reference", "official_layout_weights.pth"))
+
+
+@pytest.fixture(scope="module")
+def exported(model, tmp_path_factory):
+    out = tmp_path_factory.mktemp("onnx")
+    paths = export_onnx(model, out)
+    return out, paths
+
+
+def _close(got, reference, tolerance=1e-4):
+    return np.all(np.abs(got - reference) <= tolerance * (1 + np.abs(reference)))
+
+
+def test_export_writes_two_valid_graphs_and_leaves_the_model_in_eval_mode(model, exported):
+    out, paths = exported
+    assert not model.training
+    template = onnx.load(str(paths["template"]))
+    search = onnx.load(str(paths["search"]))
+    assert [i.name for i in template.graph.input] == ["template"]
+    assert [o.name for o in template.graph.output] == list(FEATURE_NAMES)
+    assert [i.name for i in search.graph.input] == ["search", *FEATURE_NAMES]
+    assert [o.name for o in search.graph.output] == ["cls1", "cls2", "loc"]
+    description = json.loads((out / "hift_onnx.json").read_text())
+    assert description["model_config"]["modulation_layout"] == "published"
+
+
+@pytest.mark.parametrize("tag", ["noise", "texture"])
+def test_both_graphs_agree_with_pytorch(model, exported, tag):
+    _, paths = exported
+    vectors = np.load(shared_path("reference", "model_io.npz"))
+    z, x = vectors[f"{tag}_z"], vectors[f"{tag}_x"]
+    with torch.inference_mode():
+        features = [f.numpy() for f in model.extract(torch.from_numpy(z))]
+        expected = model.head_forward(model.extract(torch.from_numpy(x)), [torch.from_numpy(f) for f in features])
+    template = ort.InferenceSession(str(paths["template"]), providers=["CPUExecutionProvider"])
+    for name, got, reference in zip(FEATURE_NAMES, template.run(list(FEATURE_NAMES), {"template": z}), features):
+        assert got.shape == reference.shape and _close(got, reference), (name, np.abs(got - reference).max())
+    search = ort.InferenceSession(str(paths["search"]), providers=["CPUExecutionProvider"])
+    # the search graph on the PyTorch template features, so that each graph is checked on its own
+    outputs = search.run(["cls1", "cls2", "loc"], {"search": x, **dict(zip(FEATURE_NAMES, features))})
+    for key, got in zip(("cls1", "cls2", "loc"), outputs):
+        reference = expected[key].numpy()
+        assert got.shape == reference.shape and _close(got, reference), (key, np.abs(got - reference).max())
+
+
+def test_onnxruntime_backend_tracks_like_the_reference(exported):
+    _, paths = exported
+    frames = np.load(shared_path("reference", "sequence.npz"))["frames"]
+    outputs = json.loads(shared_path("reference", "tracker_outputs.json").read_text())
+    tracker = HiFTTracker(backend=OnnxRuntimeBackend(paths["template"], paths["search"], threads=2))
+    tracker.init(frames[0], outputs["init_box_xywh"])
+    results = [tracker.update(frame) for frame in frames[1:]]
+    boxes = [tuple(outputs["init_box_xywh"])] + [box for box, _ in results]
+    np.testing.assert_allclose(np.array(boxes), np.array(outputs["boxes_xywh"]), atol=1e-3, rtol=0)
+    for (_, got), expected in zip(results, outputs["best_scores"][1:]):
+        assert abs(got - expected) <= 1e-4
+
+
+def test_int8_backend_runs_and_gives_finite_boxes(model, tmp_path):
+    shared_path("data", "train", "sequences")
+    frames = np.load(shared_path("reference", "sequence.npz"))["frames"]
+    outputs = json.loads(shared_path("reference", "tracker_outputs.json").read_text())
+    backend = make_onnx_backend(model, int8=True, directory=tmp_path, threads=2, calibration_frames=4)
+    assert (tmp_path / "search_int8.onnx").is_file()
+    graph = onnx.load(str(tmp_path / "search_int8.onnx")).graph
+    assert any(node.op_type == "QuantizeLinear" for node in graph.node)
+    tracker = HiFTTracker(backend=backend)
+    tracker.init(frames[0], outputs["init_box_xywh"])
+    boxes = np.array([tracker.update(frame)[0] for frame in frames[1:8]])
+    assert np.all(np.isfinite(boxes)) and np.all(boxes[:, 2:] >= 10)
