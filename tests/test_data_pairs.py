@@ -233,3 +233,22 @@ def test_data_config_from_yaml_mapping_is_strict(tmp_path):
     names = [s.name for s in published_sources("/data")]
     assert names == ["vid", "coco", "got10k", "ytbb"]
     assert [s.frame_range for s in published_sources()] == [100, 1, 50, 3]
+
+
+def test_config_guards_and_yaml_file(tmp_path):
+    from hift.config import load_yaml
+
+    with pytest.raises(InputError, match="num_use 0"):
+        build_pair_dataset(synthetic_config(sources=[SourceConfig(kind="synthetic", num_sequences=2, num_use=0)]))
+    with pytest.raises(InputError, match="127/287"):
+        build_pair_dataset(synthetic_config(instance_size=255))
+    # a YAML data section with paths relative to the YAML file
+    (tmp_path / "seqs" / "a" / "img").mkdir(parents=True)
+    for k in range(1, 4):
+        cv2.imwrite(str(tmp_path / "seqs" / "a" / "img" / f"{k:06d}.jpg"), np.full((60, 80, 3), 50 * k, np.uint8))
+    (tmp_path / "seqs" / "a" / "groundtruth.txt").write_text("10,10,20,20\n11,10,20,20\nnan,nan,nan,nan\n")
+    (tmp_path / "data.yaml").write_text(
+        "samples_per_epoch: 8\nnegative: 0.0\nsources:\n  - {kind: sequences, root: seqs, frame_range: 2}\n")
+    cfg = load_yaml(DataConfig, tmp_path / "data.yaml")
+    dataset = build_pair_dataset(cfg, base_dir=tmp_path)
+    assert len(dataset) == 8 and dataset[0]["search"].shape == (3, 287, 287)

@@ -38,7 +38,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,6 +51,7 @@ from hift.data.augmentation import Augmentation
 from hift.data.labels import make_targets
 from hift.data.sources import Source, SourceConfig, Track, build_source
 from hift.errors import HiftError, InputError
+from hift.models.grid import SEARCH_SIZE
 from hift.tracking.crop import context_size
 
 logger = logging.getLogger(__name__)
@@ -160,9 +160,13 @@ class PairSampler:
         self.search_aug = Augmentation(**dataclasses.asdict(cfg.search))
         self._uses = [len(s) if s.num_use is None or s.num_use < 0 else int(s.num_use) for s in self.sources]
         total = sum(self._uses)
+        if total <= 0:
+            raise InputError("data: every source has num_use 0, so an epoch would hold no pairs")
         self.num_samples = cfg.samples_per_epoch if cfg.samples_per_epoch > 0 else total
-        if self.num_samples <= 0:
-            raise InputError("data: an epoch would hold no pairs (samples_per_epoch and num_use are 0)")
+        if (cfg.exemplar_size, cfg.instance_size) != (127, SEARCH_SIZE):
+            # the label grid (11 x 11 cells at 16 j + 63) is that of a 287 search crop
+            raise InputError(f"data: exemplar/instance sizes {cfg.exemplar_size}/{cfg.instance_size} are not "
+                             f"127/{SEARCH_SIZE}, the sizes the 11 x 11 label grid is defined for")
         self._plan_epoch: Optional[int] = None
         self._plan: Optional[Tuple[np.ndarray, np.ndarray]] = None
         self.unusable_tracks = 0

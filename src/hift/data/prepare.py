@@ -155,8 +155,6 @@ def _jobs_from_tracks(source) -> List[Job]:
 
 
 def jobs_got10k(root: Path) -> List[Job]:
-    if not (root / "list.txt").is_file() and (root / "train" / "list.txt").is_file():
-        root = root / "train"
     return _jobs_from_tracks(GOT10kSource(root))
 
 

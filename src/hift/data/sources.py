@@ -33,7 +33,7 @@ from __future__ import annotations
 import json
 import logging
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Literal, Optional, Sequence
 
@@ -208,7 +208,12 @@ def _image_files(folder: Path) -> List[Path]:
 
 
 class Crop511Source(Source):
-    """pysot crop cache: ``<root>/<video>/<frame>.<track>.x.jpg`` + json of original boxes."""
+    """pysot crop cache: ``<root>/<video>/<frame>.<track>.x.jpg`` + json of original boxes.
+
+    Only the box's width and height matter (the crop is centred on the target). pysot's own
+    YouTube-BB json stores boxes normalised by the frame size; their aspect ratio is then off by the
+    frame's, exactly as in pysot's training (``hift prepare ytbb`` writes pixel boxes).
+    """
 
     def __init__(self, root: Path, annotation: Path, name: str = "crop511", frame_range: int = 100,
                  num_use: int = -1, crop_size: int = 511, exemplar_size: int = 127, context_amount: float = 0.5):
@@ -299,6 +304,8 @@ class GOT10kSource(_SequenceListSource):
     def __init__(self, root: Path, split: str = "", name: str = "got10k", frame_range: int = 50, num_use: int = -1):
         super().__init__(name, frame_range, num_use)
         self.root = Path(root)
+        if not (self.root / "list.txt").is_file() and (self.root / "train" / "list.txt").is_file():
+            self.root = self.root / "train"  # the GOT-10k folder itself was given
         listing = Path(split) if split else self.root / "list.txt"
         if listing.is_file():
             names = _read_split(listing)
