@@ -34,8 +34,19 @@ def _ground_truth_beside(folder: Path):
     for candidate in (folder / "groundtruth.txt", folder / "groundtruth_rect.txt",
                       folder.parent / "groundtruth.txt", folder.parent / "groundtruth_rect.txt"):
         if candidate.is_file():
-            return read_boxes(candidate)
-    return None
+            return read_boxes(candidate, warn_nan=False), candidate  # NaN: target absent, usual in benchmarks
+    return None, None
+
+
+def _init_from_ground_truth(ground_truth, where):
+    """The first ground-truth box, or an InputError naming ``where``:1 when it cannot start a tracker."""
+    import numpy as np
+
+    first = ground_truth[0]
+    if np.any(np.isnan(first)) or not (first[2] > 0 and first[3] > 0):
+        raise InputError(f"{where}:1: the first ground-truth box {tuple(float(v) for v in first)} cannot "
+                         "start the tracker (NaN or empty); pass --init X,Y,W,H")
+    return tuple(float(v) for v in first)
 
 
 def run(args) -> int:
@@ -51,9 +62,12 @@ def run(args) -> int:
     from hift.tracking.boxes import parse_box
     from hift.tracking.run import format_boxes, run_tracker
 
+    from hift.evaluation.results import warnings_to_stderr
+    from hift.io.atomic import ensure_folder
+
     set_threads(args.threads)
     out = Path(args.out)
-    ground_truth = None
+    ground_truth, ground_truth_path = None, None
     if args.source is None:
         from hift.data.synthetic import make_sequence
 
@@ -63,12 +77,13 @@ def run(args) -> int:
     else:
         source = FrameSource(args.source)
         if source.kind == "folder":
-            ground_truth = _ground_truth_beside(Path(args.source))
+            with warnings_to_stderr():
+                ground_truth, ground_truth_path = _ground_truth_beside(Path(args.source))
         stream, total, fps, name_of, label = source, len(source), source.fps, source.name, str(args.source)
     if args.init:
         init_box = parse_box(args.init)
     elif ground_truth is not None:
-        init_box = tuple(float(v) for v in ground_truth[0])
+        init_box = _init_from_ground_truth(ground_truth, ground_truth_path or "the sample clip")
     else:
         raise InputError("--init X,Y,W,H is required for a source without ground truth")
     if ground_truth is not None and total and len(ground_truth) != total:
@@ -77,7 +92,7 @@ def run(args) -> int:
         ground_truth = None
 
     tracker = build_hift_tracker(args.weights, args.device, args.backend)
-    out.mkdir(parents=True, exist_ok=True)
+    ensure_folder(out)
     progress = tqdm(total=total or None, unit="frame", desc="hift demo", dynamic_ncols=True, file=sys.stderr)
     with AnnotatedVideoWriter(out / "tracked.mp4", fps) as writer:
         def on_frame(index, frame, box):
@@ -86,9 +101,11 @@ def run(args) -> int:
 
         result = run_tracker(tracker, stream, init_box, frame_name=name_of, on_frame=on_frame)
     progress.close()
+    if result.boxes:  # kept also when a bad frame stopped the run
+        write_text_atomic(out / "boxes.txt", format_boxes(result.boxes))
     if result.error is not None:
-        raise result.error
-    write_text_atomic(out / "boxes.txt", format_boxes(result.boxes))
+        kept = f"; the {result.frames} frames before it are in {out / 'boxes.txt'}" if result.boxes else ""
+        raise type(result.error)(f"{result.error}{kept}")
     lines = [f"hift demo: {label}: {result.frames} frames at {result.fps:.1f} FPS (tracker only)",
              f"  video: {out / 'tracked.mp4'}", f"  boxes: {out / 'boxes.txt'}"]
     if ground_truth is not None:

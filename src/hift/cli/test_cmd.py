@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import signal
 import sys
+import threading
+from pathlib import Path
 
 from hift.errors import InputError
 
@@ -51,6 +55,27 @@ def _tracker_factory(args):
     return lambda: create_peer(args.tracker, args.nano_backbone, args.nano_neckhead)
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where Ctrl-C would be, so that the run unwinds the same way."""
+
+
+@contextlib.contextmanager
+def _terminate_as_interrupt():
+    """A plain ``kill`` (SIGTERM) ends the run like Ctrl-C: temporary files are removed on the way out."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise _Terminated()
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def run(args) -> int:
     from hift.cli.common import set_threads
     from hift.evaluation.benchmarks import load_benchmark
@@ -61,7 +86,17 @@ def run(args) -> int:
         set_threads(args.threads)
         benchmark = load_benchmark(args.dataset, args.root, args.sequences, frames=True)
         make_tracker = _tracker_factory(args)
-        summary = run_benchmark(make_tracker, benchmark, args.results, args.name or args.tracker,
-                                resume=args.resume, progress=not args.quiet)
+        name = args.name or args.tracker
+        try:
+            with _terminate_as_interrupt():
+                summary = run_benchmark(make_tracker, benchmark, args.results, name,
+                                        resume=args.resume, progress=not args.quiet)
+        except KeyboardInterrupt as interrupt:
+            if getattr(args, "debug", False):
+                raise
+            # every result file is written atomically: what exists is complete, the rest is absent
+            print(f"hift: interrupted: finished sequences are kept in {Path(args.results) / benchmark.name / name}; "
+                  "run the same command with --resume to finish", file=sys.stderr)
+            return 143 if isinstance(interrupt, _Terminated) else 130
     print(f"hift test: {summary.line()}", file=sys.stdout)
     return 0

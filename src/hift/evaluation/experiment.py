@@ -14,6 +14,7 @@ script: the clock covers ``init``/``update`` only, not reading the frame.
 
 from __future__ import annotations
 
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -72,6 +73,25 @@ def is_finished(result_file: Path, n_frames: int) -> bool:
         return False
 
 
+def remove_stale_temporaries(result_file: Path) -> List[Path]:
+    """Delete the temporary files that a killed run left for this result and its time file.
+
+    :mod:`hift.io.atomic` writes ``.<name>.<8 random characters>.tmp.txt`` beside the target; a
+    SIGKILL during that write leaves one behind. It is never read as a result, but is clutter.
+    """
+    removed = []
+    folder = result_file.parent
+    if not folder.is_dir():
+        return removed
+    for stem in (result_file.stem, time_path(result_file).stem):
+        pattern = re.compile(rf"^\.{re.escape(stem)}\.[A-Za-z0-9_]{{8}}\.tmp\.txt$")
+        for path in folder.iterdir():
+            if pattern.match(path.name) and path.is_file():
+                path.unlink(missing_ok=True)
+                removed.append(path)
+    return removed
+
+
 def track_sequence(tracker: Tracker, sequence: Sequence,
                    on_frame: Optional[Callable[[], None]] = None) -> Tuple[List[Box], List[float]]:
     """Run ``tracker`` over ``sequence``: its boxes (first = init box) and seconds per frame."""
@@ -80,14 +100,23 @@ def track_sequence(tracker: Tracker, sequence: Sequence,
     init_box = first_box(sequence)
     boxes: List[Box] = []
     seconds: List[float] = []
+    first_shape = None
     for index, path in enumerate(sequence.frame_paths):
         frame = read_image(path)
+        if first_shape is None:
+            first_shape = frame.shape[:2]
+        elif frame.shape[:2] != first_shape:  # some peers would fail deep inside OpenCV, others go on blindly
+            raise FrameError(f"{path}: frame is {frame.shape[1]}x{frame.shape[0]}, the first frame "
+                             f"{first_shape[1]}x{first_shape[0]}", index)
         tic = time.perf_counter()
-        if index == 0:
-            tracker.init(frame, init_box)
-            box = init_box
-        else:
-            box, _score = tracker.update(frame)
+        try:
+            if index == 0:
+                tracker.init(frame, init_box)
+                box = init_box
+            else:
+                box, _score = tracker.update(frame)
+        except HiftError as error:  # name the frame the tracker failed on
+            raise type(error)(f"{path}: {error}") from None
         seconds.append(time.perf_counter() - tic)
         boxes.append(tuple(float(v) for v in box))  # type: ignore[arg-type]
         if on_frame is not None:
@@ -129,6 +158,8 @@ def run_benchmark(make_tracker: Callable[[], Tracker], benchmark: Benchmark, res
 
     out_dir = Path(results_dir) / benchmark.name / tracker_name
     summary = RunSummary(benchmark.name, tracker_name, out_dir)
+    for sequence in benchmark.sequences:  # a NaN or empty first box fails now, not hours into the run
+        first_box(sequence)
     total = tqdm(benchmark.sequences, desc=f"{tracker_name} on {benchmark.name}", unit="seq",
                  disable=not progress, position=0, dynamic_ncols=True)
     for sequence in total:
@@ -137,12 +168,15 @@ def run_benchmark(make_tracker: Callable[[], Tracker], benchmark: Benchmark, res
             summary.skipped.append(sequence.name)
             continue
         total.set_postfix_str(sequence.name)
+        remove_stale_temporaries(target)
         with tqdm(total=len(sequence), desc=sequence.name, unit="frame", leave=False,
                   disable=not progress, position=1, dynamic_ncols=True) as bar:
             try:
                 boxes, seconds = track_sequence(make_tracker(), sequence, lambda: bar.update(1))
             except FrameError as error:
                 raise FrameError(f"{sequence.name}: {error}", error.index) from None
+            except HiftError as error:
+                raise type(error)(f"{sequence.name}: {error}") from None
         write_times(time_path(target), seconds)
         write_boxes(target, boxes)
         summary.run.append(sequence.name)

@@ -16,6 +16,7 @@ import numpy as np
 from hift.errors import InputError
 from hift.evaluation import conventions as conv
 from hift.evaluation.report import Report
+from hift.io.atomic import ensure_folder
 
 COLOURS = [(1, 0, 0), (0, 1, 0), (1, 0, 1), (1, 1, 0), (0, 162 / 255, 232 / 255), (0.5, 0.5, 0.5),
            (0, 0, 1), (0, 1, 1), (136 / 255, 0, 21 / 255), (1, 127 / 255, 39 / 255), (0, 0, 0)]
@@ -54,7 +55,7 @@ def _draw(plt, curves, scores, names, x, title, subtitle, xlabel, ylabel, xlim, 
     ax.legend(loc=legend_loc, labelspacing=0.2, fontsize=9)
     fig.tight_layout()
     paths = []
-    out_base.parent.mkdir(parents=True, exist_ok=True)
+    ensure_folder(out_base.parent)
     for suffix in (".png", ".pdf"):
         path = out_base.with_name(out_base.name + suffix)
         fig.savefig(path, dpi=150 if suffix == ".png" else None)

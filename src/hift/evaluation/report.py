@@ -19,7 +19,7 @@ import numpy as np
 from hift.errors import InputError
 from hift.evaluation import conventions as conv
 from hift.evaluation.benchmarks import Benchmark
-from hift.evaluation.results import find_time_file, read_boxes, read_times
+from hift.evaluation.results import find_time_file, fit_to_frames, read_boxes, read_times
 
 CONVENTION_NOTES = {
     "hift": "hift (HiFT's bundled toolkit: success needs GT w,h > 0; GT centre not > 0 counts as a hit; all frames in the denominator)",
@@ -107,7 +107,7 @@ def evaluate(benchmark: Benchmark, results_dir: Union[str, Path], trackers: Opti
             path = tracker_dir / f"{sequence.name}.txt"
             if not path.is_file():
                 raise InputError(f"{name}: no result for sequence {sequence.name} ({path})")
-            boxes = read_boxes(path, expected_frames=len(sequence))
+            boxes = fit_to_frames(read_boxes(path), len(sequence), str(path))
             per_sequence[sequence.name] = conv.score_sequence(
                 boxes, sequence.ground_truth, convention, benchmark.name, sequence.absent)
             time_file = find_time_file(path)

@@ -2,7 +2,8 @@
 
 Reading is tolerant of what other toolkits write: commas, tabs or spaces (mixed too) between
 values, ``nan``/``NaN`` values (kept as NaN, with a warning, and scored as a failed frame) and
-trailing blank lines. Anything else (a word, a line with other than 4 values, a blank line
+trailing blank lines; for scoring, :func:`fit_to_frames` accepts a file of another length than
+the ground truth, with a warning. Anything else (a word, a line with other than 4 values, a blank line
 between boxes) is an InputError naming ``file:line``, because a silently skipped line would shift
 every later frame against its ground truth.
 """
@@ -107,6 +108,25 @@ def read_boxes(path: Union[str, Path], expected_frames: Optional[int] = None,
     if expected_frames is not None and len(boxes) != expected_frames:
         raise InputError(f"{path}: {len(boxes)} boxes but the ground truth has {expected_frames} frames")
     return boxes
+
+
+def fit_to_frames(boxes: np.ndarray, n_frames: int, source: str = "<result>") -> np.ndarray:
+    """``boxes`` made one per frame, with a warning: extra lines are dropped, missing ones are NaN.
+
+    pytracking's rule for a length mismatch (warn, keep going); the missing frames at the end are
+    scored as failed, so an unfinished run scores low instead of stopping the whole evaluation.
+    """
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    if len(boxes) == n_frames:
+        return boxes
+    if len(boxes) > n_frames:
+        warnings.warn(ResultWarning(
+            f"{source}: {len(boxes)} boxes for {n_frames} ground-truth frames; lines after {n_frames} ignored"))
+        return boxes[:n_frames]
+    warnings.warn(ResultWarning(
+        f"{source}: {len(boxes)} boxes for {n_frames} ground-truth frames; the missing "
+        f"{n_frames - len(boxes)} scored as failed frames"))
+    return np.vstack([boxes, np.full((n_frames - len(boxes), 4), np.nan)])
 
 
 def format_boxes(boxes: Iterable[Sequence[float]]) -> str:

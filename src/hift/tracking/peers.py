@@ -21,7 +21,7 @@ from typing import Callable, Dict, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from hift.errors import InputError
+from hift.errors import HiftError, InputError
 from hift.tracking.base import Box
 
 #: peer name -> (module attribute path, uses the current integer-box API)
@@ -99,6 +99,12 @@ def _quietly(call: Callable):
         logging.setLogLevel(previous)
 
 
+def _cv_reason(error) -> str:
+    """The last line of an OpenCV error (``... error: (-215:Assertion failed) ... in function 'x'``)."""
+    lines = str(error).strip().splitlines()
+    return lines[-1].strip()[:200] if lines else type(error).__name__
+
+
 class OpenCVTracker:
     """One OpenCV tracker behind ``init(frame, box)`` / ``update(frame) -> (box, score)``."""
 
@@ -130,6 +136,8 @@ class OpenCVTracker:
 
     def init(self, frame: np.ndarray, box: Sequence[float]) -> None:
         """Start on ``box`` (x, y, w, h); a fresh OpenCV tracker each time (they do not re-init cleanly)."""
+        import cv2
+
         x, y, w, h = (float(v) for v in box)
         if not (w > 0 and h > 0):
             raise InputError(f"{self.name}: cannot start on a box of size {w}x{h}")
@@ -138,17 +146,25 @@ class OpenCVTracker:
             start = (int(round(x)), int(round(y)), max(1, int(round(w))), max(1, int(round(h))))
         else:
             start = (x, y, w, h)
-        if self._nano is not None:
-            _quietly(lambda: self._tracker.init(frame, start))
-        else:
-            self._tracker.init(frame, start)
+        try:
+            if self._nano is not None:
+                _quietly(lambda: self._tracker.init(frame, start))
+            else:
+                self._tracker.init(frame, start)
+        except cv2.error as error:
+            raise HiftError(f"{self.name}: OpenCV failed in init ({_cv_reason(error)})") from None
         self._box = (x, y, w, h)
 
     def update(self, frame: np.ndarray) -> Tuple[Box, float]:
         """Next box and a score: OpenCV's tracking score where it computes one, else 1 (found) / 0 (lost)."""
+        import cv2
+
         if self._tracker is None:
             raise InputError(f"{self.name}: update() before init()")
-        ok, box = self._tracker.update(frame)
+        try:
+            ok, box = self._tracker.update(frame)
+        except cv2.error as error:
+            raise HiftError(f"{self.name}: OpenCV failed in update ({_cv_reason(error)})") from None
         if not ok:
             return self._box, 0.0
         self._box = tuple(float(v) for v in box)  # type: ignore[assignment]
