@@ -1,0 +1,281 @@
+"""Typed training configuration (strict YAML: an unknown key is an error).
+
+A run is described by one YAML file (presets in ``hift/configs``: ``hift_alexnet_paper``,
+``hift_effnet_lite0_shared``, ``cpu_smoke``) whose sections map to the dataclasses below; the
+defaults are the published HiFT schedule. ``hift train --set section.key=value`` overrides single
+values (:func:`apply_overrides`).
+
+Batch semantics: ``batch_size`` is the GLOBAL batch of one optimisation step, summed over all
+processes and accumulation micro-batches. The published run used 220 pairs over 2 GPUs, i.e. 110
+per GPU: ``batch_size: 220`` launched with ``torchrun --nproc_per_node 2``. Each process takes
+``batch_size / world_size`` pairs, split into ``accumulation_steps`` micro-batches of
+``batch_size / (world_size * accumulation_steps)`` (so a single CPU or GPU can run the published
+global batch by accumulating); the loss of the step is the mean of the micro-batch losses.
+BatchNorm statistics are those of one micro-batch (see :mod:`hift.training.distributed`).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Literal, Optional, Sequence
+
+import yaml
+
+from hift.config import from_dict, load_yaml, preset_path, to_dict
+from hift.data.pairs import DataConfig
+from hift.errors import ConfigError
+from hift.models.config import ModelConfig
+
+
+@dataclass
+class OptimizerConfig:
+    """SGD as published: momentum 0.9, weight decay 1e-4, gradient norm clipped to 10."""
+
+    momentum: float = 0.9
+    weight_decay: float = 1e-4
+    grad_clip: float = 10.0  # 0 = no clipping
+
+
+@dataclass
+class ScheduleConfig:
+    """Learning rate per epoch and the backbone freezing schedule (published values).
+
+    Warm-up (pysot "step" warm-up): epochs 0..warmup_epochs-1 use
+    ``warmup_start_lr * (warmup_end_lr / warmup_start_lr) ** (epoch / warmup_epochs)``
+    (0.005 rising towards 0.01); then ``epochs - warmup_epochs`` log-spaced values from ``start_lr``
+    to ``end_lr`` (0.01 down to 0.0001), both ends included.
+
+    Backbone: ``backbone_train_layers`` (published 3, 4, 5) are frozen before
+    ``backbone_train_epoch`` (published 10) and trained from then on at
+    ``backbone_lr_multiplier`` (0.1) x the learning rate; the other layers (1, 2) stay frozen for
+    the whole run. Frozen layers keep their BatchNorm in eval mode (running statistics fixed).
+    ``reset_momentum_on_unfreeze``: the released code builds a new optimizer when the backbone
+    layers start training, which drops the momentum of the head; true reproduces that.
+    """
+
+    warmup_epochs: int = 5
+    warmup_start_lr: float = 0.005
+    warmup_end_lr: float = 0.01
+    start_lr: float = 0.01
+    end_lr: float = 0.0001
+    backbone_train_layers: List[int] = field(default_factory=lambda: [3, 4, 5])
+    backbone_train_epoch: int = 10
+    backbone_lr_multiplier: float = 0.1
+    reset_momentum_on_unfreeze: bool = True
+
+
+@dataclass
+class CheckpointConfig:
+    """``latest.pt`` every ``every_steps`` steps (0: only at epoch ends) and at every epoch end;
+    ``epoch_NNN.pt`` per epoch when ``keep_epochs``; ``best.pt`` by validation AUC."""
+
+    every_steps: int = 1000
+    keep_epochs: bool = True
+
+
+@dataclass
+class ValidationConfig:
+    """OPE validation after every ``every_epochs`` epochs; the best model by success AUC is kept.
+
+    ``root`` empty: a fixed synthetic set (``sequences`` sequences of ``frames`` frames, scene seeds
+    ``seed``, ``seed + 1``, ... from :mod:`hift.data.synthetic`); else a sequence folder
+    (``<seq>/img/*.jpg`` + ``groundtruth.txt``), of which the first ``sequences`` (0 = all) are used,
+    each cut to ``frames`` frames (0 = all).
+    """
+
+    enabled: bool = True
+    every_epochs: int = 1
+    root: str = ""
+    sequences: int = 4
+    frames: int = 60
+    frame_height: int = 240
+    frame_width: int = 320
+    seed: int = 1000
+
+
+@dataclass
+class LogConfig:
+    """CSV log (``train_log.csv``) every ``every_steps`` steps; TensorBoard when importable and
+    ``tensorboard`` is true; a tqdm bar with loss, lr and pairs/s when ``progress``."""
+
+    every_steps: int = 10
+    tensorboard: bool = True
+    progress: bool = True
+
+
+@dataclass
+class LossConfig:
+    """Weights of the total loss (published: IoU 2.4, classification 1.0) and the box term:
+    ``iou`` (1 - IoU, the reference) or ``giou`` (1 - GIoU with sorted corners, which also trains
+    boxes that are inverted or miss the target; see :mod:`hift.training.loss`)."""
+
+    loc_weight: float = 2.4
+    cls_weight: float = 1.0
+    box_loss: Literal["iou", "giou"] = "iou"
+
+
+@dataclass
+class TrainConfig:
+    """A whole training run. ``batch_size`` is the GLOBAL batch (published 220 = 2 GPUs x 110).
+
+    ``amp``: mixed precision (float16 autocast and a gradient scaler) on CUDA; ignored on the CPU.
+    ``device``: auto (this process's GPU when CUDA is present), cpu or cuda. ``num_workers``:
+    DataLoader worker processes per training process. ``seed``: torch/numpy/python seed (plus the
+    rank) for dropout and the like; the data pairs use ``data.seed``. ``max_steps`` (0 = no limit)
+    stops a run early, e.g. for smoke tests and benchmarks. ``sync_batchnorm`` (CUDA + DDP only)
+    computes BatchNorm statistics over all processes instead of per process.
+
+    ``init_weights``: a model checkpoint (a released HiFT file or one hift wrote, same
+    architecture as ``model``) loaded strictly before training, to fine-tune instead of training
+    from scratch. ``init_backbone``: backbone weights only, e.g. pysot's ImageNet ``alexnet-bn.pth``
+    (keys ``layer1.0.weight`` ...; ``backbone.`` and ``module.`` prefixes are accepted), loaded
+    strictly into the backbone; the published run starts from those. Relative paths are taken from
+    the config file's folder (the current directory for presets).
+
+    ``box_init_distance`` (pixels; 0 = keep the network's own initialisation): when the model is
+    not initialised from ``init_weights``, the last regression convolution starts with tiny
+    weights (std 1e-3) and a bias of tanh(d / 143), so every cell first predicts a d-pixel margin
+    on each side. With PyTorch's default initialisation each of the four output channels carries a
+    random offset of about +-0.3 shared by all cells, and in most draws left + right or top +
+    bottom is negative at every cell: every predicted box is inverted, 1 - IoU is 1 with zero
+    gradient and the regression branch never trains (measured: the IoU term stayed at 1.0 for 30
+    overfitting steps, AlexNet and pretrained EfficientNet-Lite0 alike). The released code has the
+    same default initialisation; this is a deliberate change of the starting point, not of the loss.
+    """
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    validation: ValidationConfig = field(default_factory=ValidationConfig)
+    log: LogConfig = field(default_factory=LogConfig)
+    epochs: int = 70
+    batch_size: int = 220
+    accumulation_steps: int = 1
+    num_workers: int = 4
+    amp: bool = True
+    device: str = "auto"
+    seed: int = 0
+    max_steps: int = 0
+    sync_batchnorm: bool = False
+    init_weights: str = ""
+    init_backbone: str = ""
+    box_init_distance: float = 32.0
+    out_dir: str = "runs/hift"
+
+    def __post_init__(self):
+        if self.epochs < 1:
+            raise ValueError(f"epochs must be at least 1, got {self.epochs}")
+        if self.batch_size < 1 or self.accumulation_steps < 1:
+            raise ValueError("batch_size and accumulation_steps must be positive")
+        if self.batch_size % self.accumulation_steps:
+            raise ValueError(f"batch_size {self.batch_size} is not a multiple of accumulation_steps "
+                             f"{self.accumulation_steps}")
+        bad = [layer for layer in self.schedule.backbone_train_layers if not 1 <= layer <= 5]
+        if bad:
+            raise ValueError(f"schedule.backbone_train_layers: layer {bad[0]} is not in 1..5")
+
+    def local_batch_size(self, world_size: int) -> int:
+        """Pairs per process per step (global batch / world size)."""
+        if self.batch_size % (world_size * self.accumulation_steps):
+            raise ConfigError(f"batch_size {self.batch_size} is not divisible by world size {world_size} x "
+                              f"accumulation_steps {self.accumulation_steps}")
+        return self.batch_size // world_size
+
+
+def parse_override(text: str) -> tuple:
+    """``section.key=value`` -> (["section", "key"], value), the value parsed as YAML (so numbers,
+    booleans and lists work: ``schedule.backbone_train_layers=[3,4]``)."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected KEY=VALUE (e.g. batch_size=32)")
+    key, raw = text.split("=", 1)
+    parts = [p for p in key.strip().split(".") if p]
+    if not parts:
+        raise ConfigError(f"--set {text!r}: empty key")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() != "" else ""
+    except yaml.YAMLError:
+        value = raw
+    return parts, value
+
+
+def apply_overrides(data: Dict[str, Any], overrides: Sequence[str]) -> Dict[str, Any]:
+    """A copy of the YAML mapping ``data`` with each ``section.key=value`` applied.
+
+    Unknown keys are caught afterwards by the strict dataclass loader; list items are addressed by
+    index (``data.sources.0.root=/data/vid/crop511``).
+    """
+    data = copy.deepcopy(data)
+    for text in overrides:
+        parts, value = parse_override(text)
+        node: Any = data
+        for depth, part in enumerate(parts[:-1]):
+            if isinstance(node, list):
+                try:
+                    node = node[int(part)]
+                except (ValueError, IndexError):
+                    raise ConfigError(f"--set {text!r}: {'.'.join(parts[:depth + 1])} is not an index of the list") from None
+                continue
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {text!r}: {'.'.join(parts[:depth])} is not a section")
+            node = node.setdefault(part, {})
+        last = parts[-1]
+        if isinstance(node, list):
+            try:
+                node[int(last)] = value
+            except (ValueError, IndexError):
+                raise ConfigError(f"--set {text!r}: {last!r} is not an index of the list") from None
+        elif isinstance(node, dict):
+            node[last] = value
+        else:
+            raise ConfigError(f"--set {text!r}: {'.'.join(parts[:-1])} is not a section")
+    return data
+
+
+def resolve_config_path(name: str) -> Path:
+    """A YAML file path, or the name of a preset in ``hift/configs`` (``cpu_smoke``)."""
+    path = Path(name)
+    if path.is_file():
+        return path
+    if len(path.parts) > 1:
+        raise ConfigError(f"{name}: no such config file")
+    return preset_path(name)
+
+
+def read_config_mapping(name: str) -> Dict[str, Any]:
+    path = resolve_config_path(name)
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except OSError as error:
+        raise ConfigError(f"{path}: cannot read config ({error.strerror or error})") from None
+    except yaml.YAMLError as error:
+        raise ConfigError(f"{path}: not valid YAML ({str(error).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    return data
+
+
+def load_train_config(name: str, overrides: Sequence[str] = ()) -> TrainConfig:
+    """The TrainConfig of a preset or YAML file, with ``--set`` overrides applied, strictly."""
+    path = resolve_config_path(name)
+    data = apply_overrides(read_config_mapping(name), overrides)
+    return from_dict(TrainConfig, data, where=str(path))
+
+
+def train_config_from_dict(data: Dict[str, Any], where: str = "config") -> TrainConfig:
+    return from_dict(TrainConfig, data, where=where)
+
+
+def config_to_yaml(config: TrainConfig) -> str:
+    return yaml.safe_dump(to_dict(config), sort_keys=False)
+
+
+__all__ = [
+    "OptimizerConfig", "ScheduleConfig", "CheckpointConfig", "ValidationConfig", "LogConfig", "LossConfig",
+    "TrainConfig", "apply_overrides", "load_train_config", "train_config_from_dict", "config_to_yaml",
+    "resolve_config_path", "load_yaml",
+]
