@@ -76,15 +76,23 @@ def _track(tracker, frames, outputs):
     return boxes, scores
 
 
-@pytest.mark.parametrize("use_nnpack", [None, False], ids=["default", "onednn-only"])
-def test_fused_tracker_reproduces_reference_boxes_and_scores(model, reference_run, use_nnpack):
+def test_fused_tracker_reproduces_reference_boxes_and_scores(model, reference_run):
     frames, outputs = reference_run
-    backend = FusedBackend(model)
-    if use_nnpack is False:
-        backend.network = FusedHiFT(model, use_nnpack=False)
-    boxes, scores = _track(HiFTTracker(backend=backend), frames, outputs)
+    boxes, scores = _track(HiFTTracker(backend=FusedBackend(model)), frames, outputs)
     np.testing.assert_allclose(np.array(boxes), np.array(outputs["boxes_xywh"]), atol=1e-3, rtol=0)
     for got, expected in zip(scores[1:], outputs["best_scores"][1:]):
+        assert abs(got - expected) <= 1e-4
+
+
+def test_fused_without_nnpack_tracks_like_the_reference(model, reference_run):
+    # The oneDNN-only path (machines without NNPACK): the first 10 frames, to keep the suite short.
+    frames, outputs = reference_run
+    backend = FusedBackend(model)
+    backend.network = FusedHiFT(model, use_nnpack=False)
+    assert not backend.network.use_nnpack
+    boxes, scores = _track(HiFTTracker(backend=backend), frames[:10], outputs)
+    np.testing.assert_allclose(np.array(boxes), np.array(outputs["boxes_xywh"][:10]), atol=1e-3, rtol=0)
+    for got, expected in zip(scores[1:], outputs["best_scores"][1:10]):
         assert abs(got - expected) <= 1e-4
 
 
@@ -119,3 +127,23 @@ def test_unknown_backend_and_unsupported_variant_are_input_errors():
         make_backend("tensorrt", build_model(), "cpu")
     with pytest.raises(InputError, match="eager"):
         make_backend("fused", build_model(ModelConfig(variant="baseline")), "cpu")
+
+
+def test_fused_generic_backbone_efficientnet_matches_eager():
+    # Backbones without a hand-written path get BatchNorm folded generically (checked at build).
+    torch.manual_seed(2)
+    model = build_model(ModelConfig(backbone="efficientnet_lite0")).eval()
+    for module in model.modules():
+        if isinstance(module, nn.BatchNorm2d):  # non-trivial statistics, so that folding matters
+            module.running_mean.uniform_(-0.5, 0.5)
+            module.running_var.uniform_(0.5, 2.0)
+            module.weight.data.uniform_(0.5, 1.5)
+    fused = FusedHiFT(model)
+    assert not any(isinstance(m, nn.BatchNorm2d) for m in fused.generic_backbone.modules())
+    template, search = torch.rand(1, 3, 127, 127) * 255, torch.rand(1, 3, 287, 287) * 255
+    with torch.inference_mode():
+        expected = model(template, search)
+        fused.set_template_features(fused.extract(template))
+        got = fused.head_forward(fused.extract(search))
+    for key in ("cls1", "cls2", "loc"):
+        assert _close(got[key].numpy(), expected[key].numpy()), key

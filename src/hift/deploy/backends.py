@@ -128,23 +128,51 @@ def _onnx_cache_dir() -> Path:
     return Path(root) / "onnx"
 
 
+def model_fingerprint(model: torch.nn.Module) -> str:
+    """Hex digest of the model's config and weights (names the cached ONNX/int8 graphs)."""
+    import hashlib
+
+    digest = hashlib.sha1()
+    digest.update(repr(getattr(model, "config", None)).encode())
+    for name, tensor in sorted(model.state_dict().items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()[:16]
+
+
 def make_onnx_backend(model: torch.nn.Module, int8: bool = False, directory: Optional[Union[str, Path]] = None,
                       threads: Optional[int] = None, calibration_frames: Optional[int] = None):
-    """Export ``model`` to ONNX (and quantize it when ``int8``) in ``directory`` (default: a
-    temporary folder), then load it into an :class:`OnnxRuntimeBackend`."""
+    """Export ``model`` to ONNX (and quantize it when ``int8``) in ``directory`` and load it into an
+    :class:`OnnxRuntimeBackend`. Without ``directory`` the graphs are cached under
+    ``$HIFT_CACHE/onnx/<model fingerprint>`` (default ``~/.cache/hift``), so that quantization
+    (about half a minute) runs once per model."""
     from hift.deploy.onnx_export import export_onnx
 
     _require_onnxruntime()
-    own_directory = directory is None
-    directory = Path(tempfile.mkdtemp(prefix="hift_onnx_")) if own_directory else Path(directory)
-    paths = export_onnx(model, directory)
-    template_path, search_path = paths["template"], paths["search"]
+    cached = directory is None
+    if cached:
+        directory = _onnx_cache_dir() / model_fingerprint(model)
+    directory = Path(directory)
+    template_path, search_path = directory / "template.onnx", directory / "search.onnx"
+    int8_path = directory / "search_int8.onnx"
+    if not (cached and template_path.is_file() and search_path.is_file()):
+        try:
+            paths = export_onnx(model, directory)
+        except InputError:
+            if not cached:
+                raise
+            directory = Path(tempfile.mkdtemp(prefix="hift_onnx_"))  # cache folder not writable
+            template_path, search_path, int8_path = (directory / "template.onnx", directory / "search.onnx",
+                                                     directory / "search_int8.onnx")
+            paths = export_onnx(model, directory)
+        template_path, search_path = paths["template"], paths["search"]
     if int8:
-        from hift.deploy.quantize import quantize_search_graph
+        if not (cached and int8_path.is_file()):
+            from hift.deploy.quantize import quantize_search_graph
 
-        search_path = quantize_search_graph(model, search_path, directory / "search_int8.onnx",
-                                            template_path=template_path, frames=calibration_frames)
-        template_path = paths["template"]
+            quantize_search_graph(model, search_path, int8_path, template_path=template_path,
+                                  frames=calibration_frames)
+        search_path = int8_path
     backend = OnnxRuntimeBackend(template_path, search_path, threads)
     backend.name = "int8" if int8 else "onnxruntime"
     backend.directory = directory

@@ -85,7 +85,7 @@ def count_gflop_per_frame(model: torch.nn.Module, instance_size: int = 287, exem
     return counter.get_total_flops() / 1e9
 
 
-def gemm_peak_gflops(size: int = 2048, repeats: int = 8) -> float:
+def gemm_peak_gflops(size: int = 2048, repeats: int = 5) -> float:
     """Best fp32 GFLOP/s of a ``size``^3 matrix product with the current torch thread count."""
     generator = torch.Generator().manual_seed(0)
     a = torch.randn(size, size, generator=generator)
@@ -408,7 +408,7 @@ def run_bench(weights: Optional[str] = None, backend: str = "fused", device: str
     def staged_tracker():
         return HiFTTracker(backend=staged_backend)
 
-    warm = min(len(sequence), 8)
+    warm = min(len(sequence), 4)
     time_tracker(plain_tracker, sequence[:warm], init_box, split_stages=False)
     clean, staged = [], []
     for _ in range(repeats):

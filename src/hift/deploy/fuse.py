@@ -54,22 +54,24 @@ def fold_conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> Tuple[torch.Tensor, tor
 
 
 def fold_batchnorm(module: nn.Module) -> nn.Module:
-    """Fold every ``Conv2d`` directly followed by ``BatchNorm2d`` inside an ``nn.Sequential``
-    (recursively, in place) into the convolution; the BatchNorm becomes ``nn.Identity``.
+    """Fold every ``Conv2d`` directly followed by a ``BatchNorm2d`` into the convolution (in place,
+    recursively); the BatchNorm becomes ``nn.Identity``.
 
-    Used for backbones that have no hand-written fast path (e.g. EfficientNet-Lite0)."""
+    "Followed" means adjacent in registration order: in an ``nn.Sequential`` that is the data
+    flow; in other modules (EfficientNet's ``_expand_conv``/``_bn0`` ...) it is the usual way of
+    writing ``bn(conv(x))`` but not a proof of it, so callers check the folded module's output
+    against the original (:meth:`FusedHiFT` does)."""
     for child in module.children():
         fold_batchnorm(child)
-    if isinstance(module, nn.Sequential):
-        names = list(module._modules)
-        for first, second in zip(names, names[1:]):
-            conv, bn = module._modules[first], module._modules[second]
-            if (isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d) and bn.track_running_stats
-                    and bn.running_mean is not None and not isinstance(conv, nn.ConvTranspose2d)):
-                weight, bias = fold_conv_bn(conv, bn)
-                conv.weight = nn.Parameter(weight, requires_grad=False)
-                conv.bias = nn.Parameter(bias, requires_grad=False)
-                module._modules[second] = nn.Identity()
+    names = list(module._modules)
+    for first, second in zip(names, names[1:]):
+        conv, bn = module._modules[first], module._modules[second]
+        if (type(conv) is not nn.ConvTranspose2d and isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d)
+                and bn.track_running_stats and bn.running_mean is not None and conv.out_channels == bn.num_features):
+            weight, bias = fold_conv_bn(conv, bn)
+            conv.weight = nn.Parameter(weight, requires_grad=False)
+            conv.bias = nn.Parameter(bias, requires_grad=False)
+            module._modules[second] = nn.Identity()
     return module
 
 
@@ -257,6 +259,16 @@ class FusedHiFT:
             generic = fold_batchnorm(copy.deepcopy(backbone)).eval().to(self.device)
             if self.device.type == "cpu":
                 generic = generic.to(memory_format=torch.channels_last)
+            # Folding by registration order is checked here, on a template-sized input: a model
+            # whose BatchNorm does not directly follow its neighbour convolution keeps the original.
+            probe = torch.Generator().manual_seed(0)
+            image = (torch.rand(1, 3, self.exemplar_size, self.exemplar_size, generator=probe) * 255).to(self.device)
+            with torch.inference_mode():
+                expected = backbone.eval()(image)
+                got = generic(image.contiguous(memory_format=torch.channels_last) if self.device.type == "cpu" else image)
+            if not all(torch.allclose(a, b, rtol=1e-4, atol=1e-4 * float(b.abs().max()) + 1e-6)
+                       for a, b in zip(got, expected)):
+                generic = copy.deepcopy(backbone).eval().to(self.device)
             self.generic_backbone = generic
 
     def _build_head(self, model) -> None:
