@@ -129,3 +129,18 @@ def test_hift_train_command_end_to_end(tmp_path, capsys):
 
     assert main(args + ["--set", "schedule.warmupepochs=1"]) == 2  # unknown key: one-line error, exit 2
     assert "unknown key 'warmupepochs'" in capsys.readouterr().err
+
+
+def test_validation_on_a_sequence_folder(tmp_path):
+    from hift.data.synthetic import write_synthetic_set
+    from hift.models.config import ModelConfig
+    from hift.models.hift import build_model
+    from hift.training.config import ValidationConfig
+    from hift.training.loop import SequenceValidator
+
+    write_synthetic_set(tmp_path / "val", count=2, num_frames=4, size=(120, 160))
+    validator = SequenceValidator(ValidationConfig(root="val", sequences=1, frames=3), base_dir=tmp_path)
+    (name, frames, gt), = validator.sequences()
+    assert name == "synthetic_000" and gt.shape == (3, 4)
+    auc = validator(build_model(ModelConfig(modulation_layout="fixed")), torch.device("cpu"))
+    assert 0.0 <= auc <= 20 / 21

@@ -186,8 +186,8 @@ def wrap_model(model: torch.nn.Module, context: DistributedContext) -> torch.nn.
     from torch.nn.parallel import DistributedDataParallel
 
     device_ids = [context.device.index] if context.device.type == "cuda" else None
-    return DistributedDataParallel(model, device_ids=device_ids, broadcast_buffers=True,
-                                   find_unused_parameters=True)
+    # buffers are broadcast by default (the keyword is deprecated in recent torch, so not passed)
+    return DistributedDataParallel(model, device_ids=device_ids, find_unused_parameters=True)
 
 
 def cleanup(context: DistributedContext) -> None:

@@ -80,8 +80,9 @@ def iou_xywh(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
 
 def success_auc(predicted: np.ndarray, ground_truth: np.ndarray, thresholds: np.ndarray = SUCCESS_THRESHOLDS) -> float:
     """Area under the success plot of one sequence: mean over thresholds t in {0, 0.05, ..., 1} of
-    the fraction of frames whose IoU exceeds t (OTB/pysot OPE). Frames without a valid ground-truth
-    box (NaN or zero size) are left out; the first frame (the init box) counts, as in pysot.
+    the fraction of frames whose IoU exceeds t (OTB/pysot OPE; a perfect run scores 20/21, since no
+    IoU exceeds 1). Frames without a valid ground-truth box (NaN or zero size) are left out; the
+    first frame (the init box) counts, as in pysot.
 
     TODO: use hift.evaluation's metrics (the benchmark conventions) once they are settled; the
     training layer cannot import hift.evaluation (it sits above training), so the CLI would pass
@@ -591,6 +592,8 @@ class Trainer:
                     rate = step_rate if not math.isfinite(rate) else 0.9 * rate + 0.1 * step_rate
                     last = {**losses, "lr": lr, "pairs_per_s": rate}
                     self.history.append({"step": self.step, **last})
+                    if len(self.history) > 20000:  # recent steps only (a long run has ~10^5)
+                        del self.history[:10000]
                     self._log_step(epoch, last, progress)
                     if self.on_step is not None:
                         self.on_step(self, losses)
@@ -629,7 +632,8 @@ class Trainer:
         every = max(1, self.config.log.every_steps)
         if self.step % every == 0 or self.step == 1:
             row = {"step": self.step, "epoch": epoch, "batch": self.batch_in_epoch, **values,
-                   "skipped_images": self.skipped_images, "skipped_steps": self.skipped_steps, "time": time.time()}
+                   "skipped_images": self.skipped_images, "skipped_steps": self.skipped_steps,
+                   "time": f"{time.time():.1f}"}
             self._csv.write(row)
             if self._tensorboard is not None:
                 for key in (*LOSS_KEYS, "lr", "pairs_per_s", "grad_norm"):
