@@ -21,7 +21,7 @@ from torch import nn
 
 from hift.models.backbones import build_backbone
 from hift.models.config import ModelConfig
-from hift.models.correlation import depthwise_xcorr
+from hift.models.correlation import correlate
 from hift.models.heads import HiFTHead
 from hift.models.transformer import HierarchicalFeatureTransformer, ObjectQueryTransformer, map_to_sequence
 
@@ -87,9 +87,11 @@ class HiFT(nn.Module):
 
     def head_forward(self, search_features: List[torch.Tensor], template_features: List[torch.Tensor]) -> Dict[str, torch.Tensor]:
         """Correlation, transformer and heads: dict of ``cls1`` (B,2,11,11), ``cls2`` (B,1,11,11), ``loc`` (B,4,11,11)."""
-        high = self.downsample_high(depthwise_xcorr(search_features[0], template_features[0]))
-        middle = self.downsample_middle(depthwise_xcorr(search_features[1], template_features[1]))
-        low = self.downsample_low(depthwise_xcorr(search_features[2], template_features[2]))
+        high, middle, low = (
+            downsample(correlate(search, template, self.training))
+            for downsample, search, template in zip(
+                (self.downsample_high, self.downsample_middle, self.downsample_low), search_features, template_features)
+        )
         batch, channels, height, width = low.shape
         variant = self.config.variant
         if variant == "baseline":
