@@ -94,13 +94,15 @@ def run(args) -> int:
     tracker = build_hift_tracker(args.weights, args.device, args.backend)
     ensure_folder(out)
     progress = tqdm(total=total or None, unit="frame", desc="hift demo", dynamic_ncols=True, file=sys.stderr)
-    with AnnotatedVideoWriter(out / "tracked.mp4", fps) as writer:
-        def on_frame(index, frame, box):
-            progress.update(1)
-            writer.write(frame, box, None if ground_truth is None else ground_truth[index])
+    try:
+        with AnnotatedVideoWriter(out / "tracked.mp4", fps) as writer:
+            def on_frame(index, frame, box):
+                progress.update(1)
+                writer.write(frame, box, None if ground_truth is None else ground_truth[index])
 
-        result = run_tracker(tracker, stream, init_box, frame_name=name_of, on_frame=on_frame)
-    progress.close()
+            result = run_tracker(tracker, stream, init_box, frame_name=name_of, on_frame=on_frame)
+    finally:
+        progress.close()  # before any error line, which would otherwise share the bar's line
     if result.boxes:  # kept also when a bad frame stopped the run
         write_text_atomic(out / "boxes.txt", format_boxes(result.boxes))
     if result.error is not None:
