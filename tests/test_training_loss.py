@@ -174,7 +174,9 @@ def test_backbone_freezing_and_layer_learning_rate():
     assert trainable_backbone_layers(schedule, 9) == [] and trainable_backbone_layers(schedule, 10) == [3, 4, 5]
     set_learning_rate(optimizer, 0.01)
     lrs = {group["name"]: group["lr"] for group in optimizer.param_groups}
-    assert lrs == {"head": 0.01, "backbone": pytest.approx(0.001)}
+    assert lrs == {"head": 0.01, "backbone": pytest.approx(0.001), "box_output": 0.01}
+    grouped = [p for group in optimizer.param_groups for p in group["params"]]
+    assert len(grouped) == len({id(p) for p in grouped})  # each parameter in one group
 
     for epoch in (0, 10):
         trainable = trainable_backbone_layers(schedule, epoch)

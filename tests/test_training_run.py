@@ -41,13 +41,13 @@ class SamePairs(torch.utils.data.Dataset):
 
 
 def test_tiny_run_loss_falls_clearly(tmp_path):
-    # One fixed pair, 15 steps. The learning rate is 0.002: at the published 0.005-0.01 the first
-    # step of such a tiny run throws the regression codes past the +-0.99 clip, where the IoU term
-    # has no gradient (see the report of hift.training); the classification terms fall either way.
+    # One fixed pair, 15 steps at the published peak learning rate 0.01, the last regression
+    # convolution at 0.1 x (cpu_smoke; at 1 x its codes go past the +-0.99 clip in one step and
+    # the IoU term stays at 1, see ScheduleConfig.box_output_lr_multiplier).
     from hift.data.pairs import build_pair_dataset
 
     config = make_config(tmp_path, "data.samples_per_epoch=1", "epochs=40", "schedule.warmup_epochs=0",
-                         "schedule.backbone_train_epoch=100", "schedule.start_lr=0.002", "schedule.end_lr=0.002")
+                         "schedule.backbone_train_epoch=100", "schedule.start_lr=0.01", "schedule.end_lr=0.01")
     trainer = Trainer(config, dataset=SamePairs(build_pair_dataset(config.data)))
     trainer.train(max_steps=15)
     history = trainer.history

@@ -23,13 +23,10 @@ device: cpu
 seed: 0
 schedule:
   warmup_epochs: 1
-  # Lower than the published 0.005 -> 0.01: with a random backbone and batch 4, one step at the
-  # published rate pushes the regression codes past the +-0.99 clip (no gradient there).
-  warmup_start_lr: 0.001
-  warmup_end_lr: 0.002
-  start_lr: 0.002
-  end_lr: 0.001
   backbone_train_epoch: 1    # layers 3-5 start training in the second (last) epoch
+  # 0.1 x the learning rate for the last regression convolution: at the full published rate one
+  # step pushes its codes past the +-0.99 clip, where the IoU term has no gradient (TrainConfig docs).
+  box_output_lr_multiplier: 0.1
 optimizer:
   grad_clip: 10.0
 checkpoint:

@@ -15,8 +15,7 @@
 # independent; "published" stays available for the released checkpoints.
 model:
   backbone: alexnet
-  backbone_pretrained: false   # the published run starts from ImageNet AlexNet-BN weights (pysot's
-                               # alexnet-bn.pth); load them with --set or start from a released model
+  backbone_pretrained: false   # AlexNet weights come from init_backbone below
   modulation_layout: fixed
   variant: hift
 data:
@@ -57,6 +56,9 @@ schedule:
   backbone_train_epoch: 10
   backbone_lr_multiplier: 0.1
   reset_momentum_on_unfreeze: true
+  # 1 = published. If train_log.csv shows the iou column stuck at 1.0 after the first steps, the
+  # regression codes went past the +-0.99 clip (no gradient there): restart with 0.1.
+  box_output_lr_multiplier: 1.0
 loss:
   loc_weight: 2.4
   cls_weight: 1.0
@@ -72,4 +74,10 @@ validation:
 log:
   every_steps: 20
   tensorboard: true
+# The published run starts from pysot's ImageNet AlexNet-BN (pretrained_models/alexnet-bn.pth; keys
+# layer1.0.weight ...): --set init_backbone=/path/alexnet-bn.pth. To fine-tune a released HiFT
+# model instead: --set init_weights=/path/first.pth
+init_backbone: ""
+init_weights: ""
+box_init_distance: 32.0  # start the box regression at valid boxes (see TrainConfig); 0 = PyTorch default init
 out_dir: runs/hift_alexnet_paper

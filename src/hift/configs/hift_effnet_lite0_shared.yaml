@@ -53,6 +53,9 @@ schedule:
   backbone_train_epoch: 5
   backbone_lr_multiplier: 0.1
   reset_momentum_on_unfreeze: true
+  # 0.1 x the learning rate for the last regression convolution: at the full rate the first steps
+  # push its tanh codes past the +-0.99 clip, where 1 - IoU has no gradient (see ScheduleConfig).
+  box_output_lr_multiplier: 0.1
 loss:
   loc_weight: 2.4
   cls_weight: 1.0

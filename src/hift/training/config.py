@@ -53,6 +53,13 @@ class ScheduleConfig:
     the whole run. Frozen layers keep their BatchNorm in eval mode (running statistics fixed).
     ``reset_momentum_on_unfreeze``: the released code builds a new optimizer when the backbone
     layers start training, which drops the momentum of the head; true reproduces that.
+
+    ``box_output_lr_multiplier`` scales the learning rate of the last regression convolution
+    (1 = published). Its outputs are tanh codes that the loss decodes with atanh x 143 after a clip
+    at +-0.99, so the IoU term is very steep in them and flat beyond the clip: one SGD step at the
+    published 0.005-0.01 moves the codes by about 1 and puts them past the clip, after which the
+    IoU term is 1 with no gradient for good (seen in small CPU runs with AlexNet and EfficientNet).
+    0.1 keeps that step small.
     """
 
     warmup_epochs: int = 5
@@ -64,6 +71,7 @@ class ScheduleConfig:
     backbone_train_epoch: int = 10
     backbone_lr_multiplier: float = 0.1
     reset_momentum_on_unfreeze: bool = True
+    box_output_lr_multiplier: float = 1.0
 
 
 @dataclass

@@ -62,8 +62,9 @@ def backbone_stage_parameters(backbone: nn.Module) -> List[List[nn.Parameter]]:
 
 
 def parameter_groups(model: nn.Module, schedule: ScheduleConfig) -> List[Dict]:
-    """Two SGD groups: the head (everything outside the backbone's layers 1..5, learning-rate
-    multiplier 1) and the backbone layers that ever train (multiplier ``backbone_lr_multiplier``).
+    """Three SGD groups: the head (everything outside the backbone's layers 1..5, learning-rate
+    multiplier 1), the backbone layers that ever train (multiplier ``backbone_lr_multiplier``) and
+    the last regression convolution (multiplier ``box_output_lr_multiplier``, 1 = published).
 
     Layers that never train are not in the optimizer. Frozen parameters of the backbone group get
     no gradient, and SGD leaves a parameter without gradient untouched (no weight decay, no
@@ -71,11 +72,14 @@ def parameter_groups(model: nn.Module, schedule: ScheduleConfig) -> List[Dict]:
     """
     stages = backbone_stage_parameters(model.backbone)
     in_stage = {id(p) for stage in stages for p in stage}
-    head = [p for p in model.parameters() if id(p) not in in_stage]
+    box_output = list(model.head.box_output.parameters())
+    separate = in_stage | {id(p) for p in box_output}
+    head = [p for p in model.parameters() if id(p) not in separate]
     backbone = [p for layer in sorted(set(schedule.backbone_train_layers)) for p in stages[layer - 1]]
     return [
         {"params": head, "lr_multiplier": 1.0, "name": "head"},
         {"params": backbone, "lr_multiplier": schedule.backbone_lr_multiplier, "name": "backbone"},
+        {"params": box_output, "lr_multiplier": schedule.box_output_lr_multiplier, "name": "box_output"},
     ]
 
 
