@@ -522,3 +522,15 @@ def test_atomic_writes_of_outputs_fail_in_one_line(tmp_path):
     with pytest.raises(InputError, match=r"cannot write there \(Is a directory\)"):
         write_text_atomic(folder, "x")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["blocker", "folder"]  # no temporary file left behind
+
+
+def test_gray_and_16_bit_benchmark_frames_are_accepted(bench, tmp_path, capsys):
+    root, gts = bench
+    for index, path in enumerate(sorted((root / "seq0" / "img").iterdir())):
+        gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        cv2.imwrite(str(path.with_suffix(".png")), gray.astype(np.uint16) * 257 if index % 2 else gray)
+        path.unlink()
+    code, out, lines = cli(capsys, "test", "--dataset", "folder", "--root", root, "--tracker", "kcf",
+                           "--results", tmp_path / "res", "--quiet")
+    assert code == 0, lines
+    assert len((tmp_path / "res" / "folder" / "kcf" / "seq0.txt").read_text().splitlines()) == len(gts["seq0"])
