@@ -29,7 +29,7 @@ data:
     - {kind: sequences, name: sequences, root: ../shared/data/train/sequences,
        split: src/hift/configs/splits/default_model_train_sequences.txt, frame_range: 30, num_use: 350}
     - {kind: synthetic, name: synthetic, seed: 0, num_sequences: 256, num_frames: 100, frame_range: 60, num_use: 250}
-epochs: 12
+epochs: 8
 batch_size: 16
 num_workers: 2
 amp: true
@@ -45,8 +45,9 @@ schedule:
   backbone_train_layers: []    # pretrained features stay frozen on a CPU budget
   backbone_train_epoch: 0
   backbone_lr_multiplier: 0.1
+  box_output_lr_multiplier: 0.1  # keeps the regression codes inside the +-0.99 clip (see TrainConfig docs)
 loss: {loc_weight: 2.4, cls_weight: 1.0, box_loss: iou}
 checkpoint: {every_steps: 50, keep_epochs: false}
-validation: {enabled: true, every_epochs: 1, root: ../shared/data/train/sequences, sequences: 2, frames: 0}
+validation: {enabled: true, every_epochs: 2, root: ../shared/data/train/sequences, sequences: 2, frames: 0}
 log: {every_steps: 10, tensorboard: false}
 out_dir: runs/hift_default_cpu
