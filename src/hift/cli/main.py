@@ -76,6 +76,13 @@ def main(argv=None) -> int:
             raise
         print("hift: interrupted", file=sys.stderr)
         return 130
+    except Exception as error:  # a bug or an environment failure: still one line, traceback on --debug
+        if debug:
+            raise
+        text = str(error).strip().splitlines()[0] if str(error).strip() else ""
+        print(f"hift: error: unexpected {type(error).__name__}{': ' + text if text else ''} "
+              f"(rerun with --debug for the traceback)", file=sys.stderr)
+        return 1
     return int(code or 0)
 
 
