@@ -19,11 +19,11 @@ from __future__ import annotations
 import copy
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Literal, Optional, Sequence
+from typing import Any, Dict, List, Literal, Sequence
 
 import yaml
 
-from hift.config import from_dict, load_yaml, preset_path, to_dict
+from hift.config import from_dict, preset_path, to_dict
 from hift.data.pairs import DataConfig
 from hift.errors import ConfigError
 from hift.models.config import ModelConfig
@@ -285,5 +285,5 @@ def config_to_yaml(config: TrainConfig) -> str:
 __all__ = [
     "OptimizerConfig", "ScheduleConfig", "CheckpointConfig", "ValidationConfig", "LogConfig", "LossConfig",
     "TrainConfig", "apply_overrides", "load_train_config", "train_config_from_dict", "config_to_yaml",
-    "resolve_config_path", "load_yaml",
+    "resolve_config_path",
 ]

@@ -40,8 +40,8 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from hift.config import from_dict, to_dict
-from hift.errors import CheckpointError, ConfigError, HiftError
+from hift.config import to_dict
+from hift.errors import CheckpointError, ConfigError
 from hift.io.atomic import write_text_atomic
 from hift.io.checkpoint import read_checkpoint, save_checkpoint, split_checkpoint, load_state_strict
 from hift.models.hift import build_model

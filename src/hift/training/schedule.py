@@ -10,7 +10,7 @@ Frozen layers keep their BatchNorm layers in eval mode.
 from __future__ import annotations
 
 import math
-from typing import Dict, Iterable, List, Sequence
+from typing import Dict, Iterable, List
 
 import numpy as np
 import torch

@@ -36,9 +36,8 @@ builds the whole ImageNet network from the same modules (used to check the weigh
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
-from typing import Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Dict, List, Mapping, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
