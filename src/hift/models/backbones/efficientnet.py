@@ -24,8 +24,14 @@ Template 127 -> 16 x 16, search 287 -> 36 x 36 at every level; 36 - 16 + 1 = 21.
 search go through the same translation-equivariant map (a stride-8 cell u sees input pixel 8 u + 6
 at level 1, 8 u + 10 after the upsampling), so correlation offset m corresponds to a target at
 8 m + 63 on the search crop at every level, the AlexNet geometry. (Keeping stages 4-5 at stride 8
-by dilation instead, as pysot does for ResNet-50, was measured 7x slower to train on the CPU:
+by dilation instead, as pysot does for ResNet-50, trained far slower on the CPU: 102.7 s per
+batch-8 step with stages 3-5 training, against 29.5 s for this layout on a more loaded machine;
 PyTorch has no fast CPU kernel for the backward pass of dilated depth-wise convolutions.)
+
+Speed (``hift bench --backbone efficientnet_lite0 --backend eager --threads 2``, 2 shared cores):
+2.5 GFLOP per tracked frame against AlexNet's 13.2, but eager PyTorch runs the depth-wise layers
+and the 16 x 16 correlations so inefficiently on this CPU that a frame took about as long as with
+AlexNet (backbone 616 vs 611 ms, head 468 vs 320 ms, under a load average of 8).
 Each level passes through a 1 x 1 convolution + BatchNorm (the "adjust" neck, new weights,
 trained from the start) to :data:`ADJUST_CHANNELS` channels before the upsampling, because 40-112
 channels would make the depth-wise correlation much thinner than AlexNet's 256-384.
