@@ -243,10 +243,18 @@ class FusedHiFT:
         self.alexnet = isinstance(backbone, AlexNetBN)
         if self.alexnet:
             nnpack = "nnpack" if self.use_nnpack else "onednn"
-            # layer1 (11x11 stride 2, 3 input channels) is fastest as a direct oneDNN convolution in
-            # channels_last; NNPACK's strided path is slower there.
+            # layer1 (11x11 stride 2 on 3 channels): with NNPACK, as the equivalent stride-1 6x6
+            # convolution on the space-to-depth image (12 channels; the kernel zero-padded to 12x12),
+            # which NNPACK runs by FFT, 2.2x less CPU time than oneDNN's direct kernel (14 vs 31 ms,
+            # 1 thread); otherwise a direct oneDNN convolution in channels_last.
+            first = _conv_from(backbone.layer1[0], backbone.layer1[1], "onednn", channels_last=True)
+            self.space_to_depth = self.use_nnpack and first.stride == 2 and first.padding == 0
+            if self.space_to_depth:
+                kernel = first.weight.shape[-1]
+                padded = F.pad(first.weight.contiguous(), (0, kernel % 2, 0, kernel % 2))
+                first = _Conv(F.pixel_unshuffle(padded, 2), first.bias, 1, 0, "nnpack")
             self.backbone_convs = [
-                _conv_from(backbone.layer1[0], backbone.layer1[1], "onednn", channels_last=True),
+                first,
                 _conv_from(backbone.layer2[0], backbone.layer2[1], nnpack),
                 _conv_from(backbone.layer3[0], backbone.layer3[1], nnpack),
                 _conv_from(backbone.layer4[0], backbone.layer4[1], nnpack),
@@ -405,6 +413,9 @@ class FusedHiFT:
                 image = image.contiguous(memory_format=torch.channels_last)
             return list(self.generic_backbone(image))
         c1, c2, c3, c4, c5 = self.backbone_convs
+        if self.space_to_depth:
+            # pad to an even size (the padded row/column meets the kernel's zero row/column)
+            image = F.pixel_unshuffle(F.pad(image, (0, image.shape[-1] % 2, 0, image.shape[-2] % 2)), 2)
         # Max-pooling is ~10x faster in channels_last than in NCHW here; the ReLU after the pool
         # gives the same values on fewer elements.
         x = torch.relu_(F.max_pool2d(c1(image).contiguous(memory_format=torch.channels_last), 3, 2))
