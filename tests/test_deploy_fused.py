@@ -57,7 +57,7 @@ def test_fused_network_outputs_match_reference(model, tag):
     vectors = np.load(shared_path("reference", "model_io.npz"))
     fused = FusedHiFT(model)
     with torch.inference_mode():
-        fused.set_template_features(fused.extract(torch.from_numpy(vectors[f"{tag}_z"])))
+        fused.set_template_features(fused.extract(torch.from_numpy(vectors[f"{tag}_z"]), template=True))
         outputs = fused.head_forward(fused.extract(torch.from_numpy(vectors[f"{tag}_x"])))
     for key in ("cls1", "cls2", "loc"):
         reference = vectors[f"{tag}_{key}"]
@@ -116,7 +116,7 @@ def test_fused_fixed_layout_matches_eager_model():
     fused = FusedHiFT(model)
     with torch.inference_mode():
         expected = model(template, search)
-        fused.set_template_features(fused.extract(template))
+        fused.set_template_features(fused.extract(template, template=True))
         got = fused.head_forward(fused.extract(search))
     for key in ("cls1", "cls2", "loc"):
         assert _close(got[key].numpy(), expected[key].numpy()), key
@@ -143,7 +143,7 @@ def test_fused_generic_backbone_efficientnet_matches_eager():
     template, search = torch.rand(1, 3, 127, 127) * 255, torch.rand(1, 3, 287, 287) * 255
     with torch.inference_mode():
         expected = model(template, search)
-        fused.set_template_features(fused.extract(template))
+        fused.set_template_features(fused.extract(template, template=True))
         got = fused.head_forward(fused.extract(search))
     for key in ("cls1", "cls2", "loc"):
         assert _close(got[key].numpy(), expected[key].numpy()), key

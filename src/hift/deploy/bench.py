@@ -230,6 +230,7 @@ class RunTiming:
     fps: float
     stages_ms: Dict[str, float]
     boxes: List[Tuple[float, float, float, float]] = field(default_factory=list)
+    cpu_ms_per_frame: float = float("nan")  # process CPU time (all threads) per update
 
 
 def time_tracker(make_tracker, frames: np.ndarray, init_box, split_stages: bool = True) -> RunTiming:
@@ -247,17 +248,19 @@ def time_tracker(make_tracker, frames: np.ndarray, init_box, split_stages: bool 
         tracker.init(frames[0], init_box)
         clock.reset()
         total = 0.0
+        cpu_start = time.process_time()
         for frame in frames[1:]:
             start = time.perf_counter()
             box, _ = tracker.update(frame)
             total += time.perf_counter() - start
             boxes.append(box)
+        cpu = time.process_time() - cpu_start
     updates = len(frames) - 1
     stages = {}
     if split_stages:
         stages = {name: 1e3 * clock.seconds[name] / updates for name in ("crop", "backbone", "head")}
         stages["post"] = max(0.0, 1e3 * total / updates - sum(stages.values()))
-    return RunTiming(updates / total, stages, boxes)
+    return RunTiming(updates / total, stages, boxes, 1e3 * cpu / updates)
 
 
 def time_nano(frames: np.ndarray, init_box, backbone_path: Path, head_path: Path) -> float:
@@ -427,6 +430,9 @@ def run_bench(weights: Optional[str] = None, backend: str = "fused", device: str
         "peak_gflops": peak,
         "fps_median": statistics.median(fps_runs),
         "fps_runs": fps_runs,
+        # CPU time of this process per update (all threads; with one thread, close to the latency
+        # on an idle core even when other work shares the machine)
+        "cpu_ms_per_frame": min(run.cpu_ms_per_frame for run in clean),
         "stages_ms_runs": [run.stages_ms for run in staged],
         "frames": frames,
         "repeats": repeats,
@@ -453,6 +459,7 @@ def format_report(result: dict) -> str:
         + f"  (sum {sum(stages.values()):.1f})",
         f"  GFLOP per frame {result['gflop_per_frame']:.2f}; achieved {result['achieved_gflops']:.1f} GFLOP/s "
         f"of a {result['peak_gflops']:.1f} GFLOP/s fp32 GEMM peak measured now",
+        f"  CPU time {result['cpu_ms_per_frame']:.1f} ms per frame (all threads of this process)",
     ]
     if "peer" in result:
         peer = result["peer"]

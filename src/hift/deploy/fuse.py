@@ -151,9 +151,6 @@ class _Attention:
         self.w_out = attention.out_proj.weight.detach().float().contiguous()
         self.b_out = attention.out_proj.bias.detach().float().contiguous()
 
-    def tensors(self) -> List[str]:
-        return ["w_q", "w_k", "w_v", "b_q", "b_k", "b_v", "w_qk", "b_qk", "w_qkv", "b_qkv", "w_kv", "b_kv", "w_out", "b_out"]
-
     def attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """Projected q (Lq, d), k, v (Lk, d) -> attention output (Lq, d) after out_proj."""
         h, dh = self.heads, self.d // self.heads
@@ -233,8 +230,6 @@ class FusedHiFT:
             variant = getattr(config, "variant", None)
             raise ValueError(f"the fused backend covers the HiFT transformer variants "
                              f"({', '.join(_TRANSFORMER_VARIANTS)}), not {variant!r}; use the eager backend")
-        if config.num_encoder_layers != 1 and config.variant != "ft":
-            pass  # several encoder layers are handled like one, in a loop
 
     def _build_backbone(self, model) -> None:
         backbone = model.backbone
@@ -260,7 +255,12 @@ class FusedHiFT:
                 _conv_from(backbone.layer4[0], backbone.layer4[1], nnpack),
                 _conv_from(backbone.layer5[0], backbone.layer5[1], nnpack),
             ]
-            for conv in self.backbone_convs:
+            # The template branch runs once per target, so it takes the direct convolutions, whose
+            # rounding is closest to the reference: an error there would be a bias shared by every
+            # frame (it accumulates in the tracker's state), unlike the per-frame search noise.
+            self.template_convs = [_conv_from(getattr(backbone, f"layer{k}")[0], getattr(backbone, f"layer{k}")[1],
+                                              "onednn", channels_last=k == 1) for k in range(1, 6)]
+            for conv in self.backbone_convs + self.template_convs:
                 conv.to(self.device)
             self.generic_backbone = None
         else:
@@ -341,7 +341,8 @@ class FusedHiFT:
         self.tower_first_norm = (reg[1].num_groups + cls[1].num_groups,
                                  torch.cat([reg[1].weight, cls[1].weight]).detach().float().contiguous(),
                                  torch.cat([reg[1].bias, cls[1].bias]).detach().float().contiguous(), reg[1].eps)
-        assert reg[1].eps == cls[1].eps and reg[1].num_channels // reg[1].num_groups == cls[1].num_channels // cls[1].num_groups
+        if reg[1].eps != cls[1].eps or reg[1].num_channels // reg[1].num_groups != cls[1].num_channels // cls[1].num_groups:
+            raise ValueError("the two head towers' first GroupNorms differ; use the eager backend")
         self.channels = reg[0].out_channels
         self.towers = []
         for tower in (reg, cls):
@@ -406,14 +407,15 @@ class FusedHiFT:
 
     # -- network stages ------------------------------------------------------------------------
 
-    def extract(self, image: torch.Tensor) -> List[torch.Tensor]:
-        """Backbone features (high, middle, low) of a (1, 3, H, W) float tensor."""
+    def extract(self, image: torch.Tensor, template: bool = False) -> List[torch.Tensor]:
+        """Backbone features (high, middle, low) of a (1, 3, H, W) float tensor; ``template=True``
+        uses the direct convolutions (see ``_build_backbone``)."""
         if not self.alexnet:
             if self.device.type == "cpu":
                 image = image.contiguous(memory_format=torch.channels_last)
             return list(self.generic_backbone(image))
-        c1, c2, c3, c4, c5 = self.backbone_convs
-        if self.space_to_depth:
+        c1, c2, c3, c4, c5 = self.template_convs if template else self.backbone_convs
+        if self.space_to_depth and not template:
             # pad to an even size (the padded row/column meets the kernel's zero row/column)
             image = F.pixel_unshuffle(F.pad(image, (0, image.shape[-1] % 2, 0, image.shape[-2] % 2)), 2)
         # Max-pooling is ~10x faster in channels_last than in NCHW here; the ReLU after the pool
@@ -438,7 +440,7 @@ class FusedHiFT:
 
     def set_template(self, patch: np.ndarray) -> None:
         with torch.inference_mode():
-            self.set_template_features(self.extract(self.patch_tensor(patch)))
+            self.set_template_features(self.extract(self.patch_tensor(patch), template=True))
 
     def correlate(self, search_features: Sequence[torch.Tensor]) -> List[torch.Tensor]:
         """Depth-wise correlation with the stored template kernels, then down-sampling to the grid."""
