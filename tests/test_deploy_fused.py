@@ -122,11 +122,14 @@ def test_fused_fixed_layout_matches_eager_model():
         assert _close(got[key].numpy(), expected[key].numpy()), key
 
 
-def test_unknown_backend_and_unsupported_variant_are_input_errors():
+def test_unknown_backend_is_an_input_error_and_unsupported_variants_run_eagerly():
+    from hift.tracking.tracker import TorchBackend
+
     with pytest.raises(InputError, match="unknown backend"):
         make_backend("tensorrt", build_model(), "cpu")
-    with pytest.raises(InputError, match="eager"):
-        make_backend("fused", build_model(ModelConfig(variant="baseline")), "cpu")
+    with pytest.warns(UserWarning, match="eager"):
+        backend = make_backend("fused", build_model(ModelConfig(variant="baseline")), "cpu")
+    assert isinstance(backend, TorchBackend)
 
 
 def test_fused_generic_backbone_efficientnet_matches_eager():

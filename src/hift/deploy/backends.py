@@ -187,10 +187,19 @@ def make_backend(name: str, model: torch.nn.Module, device: Union[str, torch.dev
 
         return TorchBackend(model, str(device))
     if name == "fused":
+        from hift.deploy.fuse import FusedHiFT
+
         try:
-            return FusedBackend(model, device)
+            FusedHiFT.check_supported(model)
         except ValueError as error:
-            raise InputError(str(error)) from None
+            # fused is the default: a model it does not cover runs eagerly (same arithmetic)
+            import warnings
+
+            warnings.warn(f"{error}; running it in eager PyTorch", stacklevel=2)
+            from hift.tracking.tracker import TorchBackend
+
+            return TorchBackend(model, str(device))
+        return FusedBackend(model, device)
     if name in ("onnxruntime", "int8"):
         if device.type != "cpu":
             raise InputError(f"the {name} backend runs on the CPU only here (use --device cpu)")
