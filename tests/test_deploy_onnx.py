@@ -91,3 +91,12 @@ def test_int8_backend_runs_and_gives_finite_boxes(model, tmp_path):
     tracker.init(frames[0], outputs["init_box_xywh"])
     boxes = np.array([tracker.update(frame)[0] for frame in frames[1:8]])
     assert np.all(np.isfinite(boxes)) and np.all(boxes[:, 2:] >= 10)
+
+
+def test_hift_export_cli_writes_both_graphs(tmp_path, capsys):
+    from hift.cli.main import main
+
+    weights = shared_path("reference", "official_layout_weights.pth")
+    assert main(["export", "--format", "onnx", str(tmp_path / "out"), "--weights", str(weights)]) == 0
+    assert (tmp_path / "out" / "template.onnx").is_file() and (tmp_path / "out" / "search.onnx").is_file()
+    assert "wrote" in capsys.readouterr().out
