@@ -88,8 +88,10 @@ class SameConv2d(nn.Conv2d):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         kernel, stride, dilation = self.kernel_size[0], self.stride[0], self.dilation[0]
-        top, bottom = same_padding(x.shape[-2], kernel, stride, dilation)
-        left, right = same_padding(x.shape[-1], kernel, stride, dilation)
+        # int(): under ONNX tracing the sizes become constants (the graphs have fixed sizes);
+        # traced size arithmetic would round the ceil() of SAME padding differently
+        top, bottom = same_padding(int(x.shape[-2]), kernel, stride, dilation)
+        left, right = same_padding(int(x.shape[-1]), kernel, stride, dilation)
         if top or bottom or left or right:
             x = F.pad(x, (left, right, top, bottom))
         return super().forward(x)
