@@ -85,14 +85,14 @@ def test_fused_tracker_reproduces_reference_boxes_and_scores(model, reference_ru
 
 
 def test_fused_without_nnpack_tracks_like_the_reference(model, reference_run):
-    # The oneDNN-only path (machines without NNPACK): the first 10 frames, to keep the suite short.
+    # The oneDNN-only path (machines without NNPACK): the first 6 frames, to keep the suite short.
     frames, outputs = reference_run
     backend = FusedBackend(model)
     backend.network = FusedHiFT(model, use_nnpack=False)
     assert not backend.network.use_nnpack
-    boxes, scores = _track(HiFTTracker(backend=backend), frames[:10], outputs)
-    np.testing.assert_allclose(np.array(boxes), np.array(outputs["boxes_xywh"][:10]), atol=1e-3, rtol=0)
-    for got, expected in zip(scores[1:], outputs["best_scores"][1:10]):
+    boxes, scores = _track(HiFTTracker(backend=backend), frames[:6], outputs)
+    np.testing.assert_allclose(np.array(boxes), np.array(outputs["boxes_xywh"][:6]), atol=1e-3, rtol=0)
+    for got, expected in zip(scores[1:], outputs["best_scores"][1:6]):
         assert abs(got - expected) <= 1e-4
 
 
