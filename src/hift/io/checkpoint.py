@@ -106,7 +106,7 @@ def load_model(path: Union[str, Path], device: Union[str, torch.device] = "cpu")
     """Build the network a checkpoint describes and load its weights strictly (eval mode)."""
     data = read_checkpoint(path)
     state, config, released = split_checkpoint(data, path)
-    config.backbone_pretrained = False  # weights come from the file
+    config.backbone_pretrained = False  # weights come from the file: no need for the ImageNet extra
     model = build_model(config)
     load_state_strict(model, state, path, released)
     return model.to(device).eval()
@@ -123,4 +123,20 @@ def save_checkpoint(path: Union[str, Path], model: HiFT, **extra: Any) -> Path:
     path = Path(path)
     with atomic_path(path) as tmp:
         torch.save(checkpoint_dict(model, **extra), str(tmp))
+    return path
+
+
+def save_inference_copy(source: Union[str, Path], destination: Union[str, Path], half: bool = True) -> Path:
+    """Copy of a checkpoint with only what tracking needs (format, architecture, model config,
+    weights), floating-point weights stored as float16 when ``half`` (cast back to float32 on
+    load); optimizer, scheduler and RNG state are dropped. Written atomically."""
+    data = read_checkpoint(source)
+    state, config, _ = split_checkpoint(data, source)
+    model = build_model(ModelConfig(**{**to_dict(config), "backbone_pretrained": False}))
+    load_state_strict(model, state, source)
+    stored = {k: (v.half() if half and v.is_floating_point() else v) for k, v in model.state_dict().items()}
+    extra = {key: data[key] for key in ("epoch", "step", "validation_auc") if key in data}
+    path = Path(destination)
+    with atomic_path(path) as tmp:
+        torch.save({**checkpoint_dict(model, **extra), "state_dict": stored}, str(tmp))
     return path
