@@ -57,6 +57,11 @@ def _join_negative_values(argv):
 
 
 def main(argv=None) -> int:
+    from hift.deploy import prefer_passive_threads
+
+    # before torch is imported: OpenMP threads that spin between parallel regions make every
+    # PyTorch path several times slower when the cores are shared (see hift.deploy)
+    prefer_passive_threads()
     parser = build_parser()
     argv = _join_negative_values(list(sys.argv[1:] if argv is None else argv))
     args = parser.parse_args(argv)
