@@ -19,3 +19,15 @@ def shared_path(*parts: str) -> Path:
 @pytest.fixture
 def reference_dir() -> Path:
     return shared_path("reference")
+
+
+def track_reference_sequence(tracker, frames, outputs):
+    """Run ``tracker`` over the reference frames from the reference init box: (boxes, scores),
+    the first entries being the init box and None, as in tracker_outputs.json."""
+    tracker.init(frames[0], outputs["init_box_xywh"])
+    boxes, scores = [tuple(outputs["init_box_xywh"])], [None]
+    for frame in frames[1:]:
+        box, score = tracker.update(frame)
+        boxes.append(box)
+        scores.append(score)
+    return boxes, scores

@@ -9,7 +9,7 @@ import pytest
 import torch
 from torch import nn
 
-from conftest import shared_path
+from conftest import shared_path, track_reference_sequence
 from hift.deploy.backends import FusedBackend, make_backend
 from hift.deploy.fuse import FusedHiFT, fold_batchnorm, fold_conv_bn
 from hift.errors import InputError
@@ -66,19 +66,11 @@ def test_fused_network_outputs_match_reference(model, tag):
         assert _close(got, reference), (key, np.abs(got - reference).max())
 
 
-def _track(tracker, frames, outputs):
-    tracker.init(frames[0], outputs["init_box_xywh"])
-    boxes, scores = [tuple(outputs["init_box_xywh"])], [None]
-    for frame in frames[1:]:
-        box, score = tracker.update(frame)
-        boxes.append(box)
-        scores.append(score)
-    return boxes, scores
 
 
 def test_fused_tracker_reproduces_reference_boxes_and_scores(model, reference_run):
     frames, outputs = reference_run
-    boxes, scores = _track(HiFTTracker(backend=FusedBackend(model)), frames, outputs)
+    boxes, scores = track_reference_sequence(HiFTTracker(backend=FusedBackend(model)), frames, outputs)
     np.testing.assert_allclose(np.array(boxes), np.array(outputs["boxes_xywh"]), atol=1e-3, rtol=0)
     for got, expected in zip(scores[1:], outputs["best_scores"][1:]):
         assert abs(got - expected) <= 1e-4
@@ -90,7 +82,7 @@ def test_fused_without_nnpack_tracks_like_the_reference(model, reference_run):
     backend = FusedBackend(model)
     backend.network = FusedHiFT(model, use_nnpack=False)
     assert not backend.network.use_nnpack
-    boxes, scores = _track(HiFTTracker(backend=backend), frames[:6], outputs)
+    boxes, scores = track_reference_sequence(HiFTTracker(backend=backend), frames[:6], outputs)
     np.testing.assert_allclose(np.array(boxes), np.array(outputs["boxes_xywh"][:6]), atol=1e-3, rtol=0)
     for got, expected in zip(scores[1:], outputs["best_scores"][1:6]):
         assert abs(got - expected) <= 1e-4

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import shared_path
+from conftest import shared_path, track_reference_sequence
 from hift.errors import CheckpointError
 from hift.io.checkpoint import load_model, read_checkpoint, save_checkpoint, split_checkpoint
 from hift.models.layout import ours_to_released
@@ -101,13 +101,7 @@ def test_tracker_reproduces_reference_boxes_and_scores(model, reference_run):
     assert (tracker.params.penalty_k, tracker.params.window_influence, tracker.params.lr) == (
         params["penalty_k"], params["window_influence"], params["lr"])
     assert (tracker.params.cls1_weight, tracker.params.cls2_weight) == (params["w2"], params["w3"])
-    tracker.init(frames[0], outputs["init_box_xywh"])
-    boxes, scores = [tuple(outputs["init_box_xywh"])], [None]
-    for frame in frames[1:]:
-        box, score = tracker.update(frame)
-        boxes.append(box)
-        scores.append(score)
-    _check_run(boxes, scores, outputs)
+    _check_run(*track_reference_sequence(tracker, frames, outputs), outputs)
 
 
 def test_hift_track_cli_on_png_folder(weights_path, reference_run, tmp_path):

@@ -145,6 +145,23 @@ class StandardEncoderLayer(nn.Module):
         return self.norm_output(source + self.dropout_output(self.feed_forward(source)))
 
 
+def _decoder_stack(d_model, num_heads, feedforward_dim, dropout, count) -> nn.ModuleList:
+    return nn.ModuleList(DecoderLayer(d_model, num_heads, feedforward_dim, dropout) for _ in range(count))
+
+
+def _decode(layers: nn.ModuleList, norm: nn.LayerNorm, target: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+    for layer in layers:
+        target = layer(target, memory)
+    return norm(target)
+
+
+def _xavier_init(module: nn.Module) -> None:
+    # as the published Transformer._reset_parameters: every matrix-shaped parameter
+    for parameter in module.parameters():
+        if parameter.dim() > 1:
+            nn.init.xavier_uniform_(parameter)
+
+
 class HierarchicalFeatureTransformer(nn.Module):
     """Encoder on the two high-resolution maps, decoder on the low-resolution map."""
 
@@ -157,23 +174,15 @@ class HierarchicalFeatureTransformer(nn.Module):
             for _ in range(num_encoder_layers)
         )
         self.encoder_norm = nn.LayerNorm(d_model)
-        self.decoder_layers = nn.ModuleList(
-            DecoderLayer(d_model, num_heads, feedforward_dim, dropout) for _ in range(num_decoder_layers)
-        )
+        self.decoder_layers = _decoder_stack(d_model, num_heads, feedforward_dim, dropout, num_decoder_layers)
         self.decoder_norm = nn.LayerNorm(d_model)
-        for parameter in self.parameters():
-            if parameter.dim() > 1:
-                nn.init.xavier_uniform_(parameter)
+        _xavier_init(self)
 
     def forward(self, high: torch.Tensor, middle: torch.Tensor, low: torch.Tensor) -> torch.Tensor:
         memory = high
         for layer in self.encoder_layers:
             memory = layer(memory, middle)
-        memory = self.encoder_norm(memory)
-        output = low
-        for layer in self.decoder_layers:
-            output = layer(output, memory)
-        return self.decoder_norm(output)
+        return _decode(self.decoder_layers, self.decoder_norm, low, self.encoder_norm(memory))
 
 
 class ObjectQueryTransformer(nn.Module):
@@ -191,20 +200,13 @@ class ObjectQueryTransformer(nn.Module):
         )
         self.encoder_norm = nn.LayerNorm(d_model)
         self.queries = nn.Embedding(num_queries, d_model)
-        self.decoder_layers = nn.ModuleList(
-            DecoderLayer(d_model, num_heads, feedforward_dim, dropout) for _ in range(num_decoder_layers)
-        )
+        self.decoder_layers = _decoder_stack(d_model, num_heads, feedforward_dim, dropout, num_decoder_layers)
         self.decoder_norm = nn.LayerNorm(d_model)
-        for parameter in self.parameters():
-            if parameter.dim() > 1:
-                nn.init.xavier_uniform_(parameter)
+        _xavier_init(self)
 
     def forward(self, source: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
         memory = source
         for layer in self.encoder_layers:
             memory = layer(memory, position)
-        memory = self.encoder_norm(memory)
-        output = self.queries.weight[:, None, :].expand(-1, source.shape[1], -1)
-        for layer in self.decoder_layers:
-            output = layer(output, memory)
-        return self.decoder_norm(output)
+        queries = self.queries.weight[:, None, :].expand(-1, source.shape[1], -1)
+        return _decode(self.decoder_layers, self.decoder_norm, queries, self.encoder_norm(memory))
