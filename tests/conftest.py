@@ -17,6 +17,17 @@ def shared_path(*parts: str) -> Path:
 
 
 @pytest.fixture
+def one_torch_thread():
+    """Run a test with one PyTorch thread, restoring the count after."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture
 def reference_dir() -> Path:
     return shared_path("reference")
 

@@ -16,11 +16,8 @@ from conftest import shared_path
 
 
 @pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+def _one_thread(one_torch_thread):
+    """Heavy tests run on one thread: the suite shares two cores."""
 
 
 def test_missing_extra_is_a_clear_error(monkeypatch):

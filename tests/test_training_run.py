@@ -16,11 +16,8 @@ BASE = ["batch_size=1", "num_workers=0", "validation.enabled=false", "checkpoint
 
 
 @pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+def _one_thread(one_torch_thread):
+    """Heavy tests run on one thread: the suite shares two cores."""
 
 
 def make_config(tmp_path, *sets):
