@@ -43,8 +43,8 @@ def test_demo_runs_offline_with_the_default_model(tmp_path):
     for name in ("sample_clip_success.png", "sample_clip_precision.png"):
         assert (out / name).stat().st_size > 5000
     auc = float(proc.stdout.split("success AUC")[1].split(",")[0])
-    # a tracker that stays on the sample clip's target; an untrained network scores about 0.01
+    # the shipped model follows the sample target; an untrained network scores about 0.01
     assert auc > AUC_FLOOR, auc
 
 
-AUC_FLOOR = 0.2
+AUC_FLOOR = 0.3  # measured 0.454 with the shipped model (hift demo, this CPU)
