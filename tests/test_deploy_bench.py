@@ -14,7 +14,7 @@ SCHEMA = {"backend", "threads", "fps", "stages_ms", "gflop_per_frame", "achieved
 
 def test_bench_json_has_the_schema(tmp_path):
     out = tmp_path / "bench.json"
-    proc = subprocess.run([sys.executable, "-m", "hift", "bench", "--frames", "5", "--repeats", "1", "--threads", "2",
+    proc = subprocess.run([sys.executable, "-m", "hift", "bench", "--backbone", "alexnet", "--frames", "5", "--repeats", "1", "--threads", "2",
                            "--json", str(out)], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert "FPS end to end" in proc.stdout.strip().splitlines()[-1]

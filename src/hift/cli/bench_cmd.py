@@ -22,8 +22,9 @@ def add_parser(subparsers):
                     "and achieved GFLOP/s against an fp32 GEMM peak measured in the same run.")
     parser.add_argument("--weights", help="checkpoint; default: the shipped model, else random weights "
                         "of the published architecture (said in the output)")
-    parser.add_argument("--backbone", default="alexnet", choices=("alexnet", "efficientnet_lite0"),
-                        help="architecture for random weights when no checkpoint is given (default alexnet)")
+    parser.add_argument("--backbone", choices=("alexnet", "efficientnet_lite0"),
+                        help="time random weights of this architecture instead of the shipped model "
+                             "(without --weights; random AlexNet HiFT when no model is shipped)")
     parser.add_argument("--backend", default="fused", choices=BACKENDS, help="default: fused")
     parser.add_argument("--device", default="cpu", help="cpu (default) or cuda (eager and fused backends)")
     parser.add_argument("--threads", type=int, help="CPU threads for PyTorch, OpenCV and onnxruntime")

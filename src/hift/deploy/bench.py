@@ -359,24 +359,26 @@ class _OnnxStages:
 # The whole benchmark
 
 
-def load_bench_model(weights: Optional[str], backbone: str = "alexnet"):
-    """(model, description): --weights, else the shipped default, else random published weights."""
+def load_bench_model(weights: Optional[str], backbone: Optional[str] = None):
+    """(model, description): --weights; else random weights of ``backbone`` when one is named;
+    else the shipped default model; else random weights of the published AlexNet HiFT."""
     from hift.io.checkpoint import default_weights_path, load_model
     from hift.models.config import ModelConfig
     from hift.models.hift import build_model
 
     if weights:
         return load_model(weights), str(weights)
-    default = default_weights_path() if backbone == "alexnet" else None
+    default = default_weights_path() if backbone is None else None
     if default is not None:
         return load_model(default), f"shipped default model ({default.name})"
+    backbone = backbone or "alexnet"
     torch.manual_seed(0)
     model = build_model(ModelConfig(backbone=backbone)).eval()
     return model, f"random weights of the published architecture ({backbone} backbone; no checkpoint given or shipped)"
 
 
 def run_bench(weights: Optional[str] = None, backend: str = "fused", device: str = "cpu", frames: int = 100,
-              repeats: int = 3, backbone: str = "alexnet", nano: Optional[Tuple[Path, Path]] = None,
+              repeats: int = 3, backbone: Optional[str] = None, nano: Optional[Tuple[Path, Path]] = None,
               threads: Optional[int] = None) -> dict:
     """Run the benchmark; returns the result dict (the JSON schema plus details)."""
     from hift.deploy.backends import make_backend
