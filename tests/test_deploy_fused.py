@@ -104,8 +104,11 @@ def test_fused_fixed_layout_matches_eager_model():
     model = build_model(ModelConfig(modulation_layout="fixed")).eval()
     for layer in model.transformer.encoder_layers:
         layer.modulation.gamma.data.fill_(0.7)  # make the modulation layer matter
+    _assert_fused_matches_eager(model, FusedHiFT(model))
+
+
+def _assert_fused_matches_eager(model, fused):
     template, search = torch.rand(1, 3, 127, 127) * 255, torch.rand(1, 3, 287, 287) * 255
-    fused = FusedHiFT(model)
     with torch.inference_mode():
         expected = model(template, search)
         fused.set_template_features(fused.extract(template, template=True))
@@ -135,10 +138,4 @@ def test_fused_generic_backbone_efficientnet_matches_eager():
             module.weight.data.uniform_(0.5, 1.5)
     fused = FusedHiFT(model)
     assert not any(isinstance(m, nn.BatchNorm2d) for m in fused.generic_backbone.modules())
-    template, search = torch.rand(1, 3, 127, 127) * 255, torch.rand(1, 3, 287, 287) * 255
-    with torch.inference_mode():
-        expected = model(template, search)
-        fused.set_template_features(fused.extract(template, template=True))
-        got = fused.head_forward(fused.extract(search))
-    for key in ("cls1", "cls2", "loc"):
-        assert _close(got[key].numpy(), expected[key].numpy()), key
+    _assert_fused_matches_eager(model, fused)

@@ -131,7 +131,9 @@ def fit_to_frames(boxes: np.ndarray, n_frames: int, source: str = "<result>") ->
 
 def format_boxes(boxes: Iterable[Sequence[float]]) -> str:
     """pysot text: ``x,y,w,h`` per line, 4 decimals (rounding changes no score by 1e-5)."""
-    return "".join(",".join(f"{float(v):.4f}" for v in box) + "\n" for box in boxes)
+    from hift.tracking.run import format_boxes as format_pysot
+
+    return format_pysot(boxes, decimals=4)
 
 
 def write_boxes(path: Union[str, Path], boxes: Iterable[Sequence[float]]) -> None:

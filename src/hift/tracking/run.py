@@ -80,6 +80,8 @@ def run_tracker(tracker, frames: Iterable[Tuple[int, Union[np.ndarray, FrameErro
     return run
 
 
-def format_boxes(boxes: Iterable[Sequence[float]]) -> str:
-    """pysot result format: one ``x,y,w,h`` line per frame, full float precision."""
-    return "".join(",".join(repr(float(v)) for v in box) + "\n" for box in boxes)
+def format_boxes(boxes: Iterable[Sequence[float]], decimals: Optional[int] = None) -> str:
+    """pysot result format: one ``x,y,w,h`` line per frame; full float precision unless
+    ``decimals`` is given."""
+    number = repr if decimals is None else (lambda v: f"{v:.{decimals}f}")
+    return "".join(",".join(number(float(v)) for v in box) + "\n" for box in boxes)
