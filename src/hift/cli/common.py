@@ -32,15 +32,38 @@ def resolve_weights(weights: Optional[str]) -> str:
     return str(path)
 
 
-def build_hift_tracker(weights: Optional[str], device: str = "auto", backend: str = "eager"):
-    """A HiFTTracker for a checkpoint path (or the shipped default) on ``device``."""
-    from hift.io.checkpoint import load_model
-    from hift.tracking.tracker import HiFTTracker, resolve_device
+def add_tracker_param_argument(parser) -> None:
+    """``--param NAME=VALUE`` (repeatable): override a tracker parameter of the checkpoint."""
+    parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                        help="hift only: set a tracker parameter (window_influence, penalty_k, lr, cls1_weight, "
+                             "cls2_weight, context_amount, min_size, ...), over the checkpoint's own "
+                             "(the published values when it has none); may repeat")
+
+
+def parse_params(items) -> dict:
+    """``["window_influence=0.5", ...]`` -> {"window_influence": "0.5"} (values checked later)."""
+    overrides = {}
+    for item in items or ():
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip() or not value.strip():
+            raise InputError(f"--param: expected NAME=VALUE, got {item!r}")
+        overrides[name.strip()] = value.strip()
+    return overrides
+
+
+def build_hift_tracker(weights: Optional[str], device: str = "auto", backend: str = "eager", params=None):
+    """A HiFTTracker for a checkpoint path (or the shipped default) on ``device``, with the
+    checkpoint's tracker parameters and the ``--param`` overrides ``params``."""
+    from hift.io.checkpoint import model_from_checkpoint, read_checkpoint
+    from hift.tracking.tracker import HiFTTracker, resolve_device, tracker_params_from_checkpoint
 
     torch_device = resolve_device(device)
-    model = load_model(resolve_weights(weights), device=torch_device)
+    path = resolve_weights(weights)
+    data = read_checkpoint(path)
+    model = model_from_checkpoint(data, path, device=torch_device)
+    tracker_params = tracker_params_from_checkpoint(data, path).with_overrides(parse_params(params), "--param")
     if backend == "eager":
-        return HiFTTracker(model, device=str(torch_device))
+        return HiFTTracker(model, tracker_params, device=str(torch_device))
     from hift.deploy.backends import make_backend  # optional fast paths (fused, onnxruntime, int8)
 
-    return HiFTTracker(backend=make_backend(backend, model, torch_device))
+    return HiFTTracker(params=tracker_params, backend=make_backend(backend, model, torch_device))

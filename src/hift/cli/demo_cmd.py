@@ -13,6 +13,8 @@ SAMPLE_SIZE = (240, 320)
 
 
 def add_parser(subparsers):
+    from hift.cli.common import add_tracker_param_argument
+
     parser = subparsers.add_parser(
         "demo", help="run the shipped model offline on a sample clip or your video",
         description="Track with the default model. Without --source, a sample clip with known ground truth is "
@@ -24,7 +26,8 @@ def add_parser(subparsers):
     parser.add_argument("--weights", help="checkpoint instead of the shipped model")
     parser.add_argument("--device", default="auto", help="auto, cpu or cuda")
     parser.add_argument("--threads", type=int, help="CPU threads")
-    parser.add_argument("--backend", default="eager", help="eager, fused, onnxruntime or int8")
+    parser.add_argument("--backend", default="fused", help="fused (default; the exact fast path), eager, onnxruntime or int8")
+    add_tracker_param_argument(parser)
     return parser
 
 
@@ -91,7 +94,7 @@ def run(args) -> int:
               file=sys.stderr)
         ground_truth = None
 
-    tracker = build_hift_tracker(args.weights, args.device, args.backend)
+    tracker = build_hift_tracker(args.weights, args.device, args.backend, args.param)
     ensure_folder(out)
     progress = tqdm(total=total or None, unit="frame", desc="hift demo", dynamic_ncols=True, file=sys.stderr)
     try:

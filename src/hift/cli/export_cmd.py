@@ -1,4 +1,5 @@
-"""``hift export --format onnx OUT_DIR``: the model as two ONNX graphs (template; search + head)."""
+"""``hift export --format onnx OUT_DIR``: the model as two ONNX graphs (template; search + head);
+``hift export --format checkpoint OUT.pt``: an inference-only checkpoint with tracker parameters."""
 
 from __future__ import annotations
 
@@ -6,14 +7,20 @@ from hift.errors import InputError
 
 
 def add_parser(subparsers):
+    from hift.cli.common import add_tracker_param_argument
+
     parser = subparsers.add_parser(
-        "export", help="export the network for deployment (ONNX)",
+        "export", help="export the network for deployment (ONNX, or an inference-only checkpoint)",
         description="Export HiFT as two ONNX graphs: template.onnx (template branch, run once per target) and "
                     "search.onnx (search branch + head, taking the template features as inputs). "
-                    "--int8 also writes search_int8.onnx, statically quantized on real frames.")
-    parser.add_argument("out_dir", metavar="OUT_DIR", help="folder to write the graphs into")
-    parser.add_argument("--format", default="onnx", choices=("onnx",), help="export format (onnx)")
+                    "--int8 also writes search_int8.onnx, statically quantized on real frames. "
+                    "--format checkpoint writes OUT as a checkpoint with only the weights, the model config and "
+                    "the tracker parameters (--param), e.g. a training run's best.pt made shippable.")
+    parser.add_argument("out_dir", metavar="OUT", help="folder for the ONNX graphs, or the checkpoint file")
+    parser.add_argument("--format", default="onnx", choices=("onnx", "checkpoint"), help="export format (onnx)")
     parser.add_argument("--weights", help="checkpoint; default: the shipped model")
+    parser.add_argument("--half", action="store_true", help="checkpoint: store float16 weights")
+    add_tracker_param_argument(parser)
     parser.add_argument("--int8", action="store_true", help="also write the int8 search graph (search_int8.onnx)")
     parser.add_argument("--calibration-data", metavar="DIR",
                         help="data root with train/sequences for int8 calibration (default <repo>/../shared/data)")
@@ -28,6 +35,10 @@ def run(args) -> int:
     from hift.deploy.onnx_export import export_onnx
     from hift.io.checkpoint import load_model
 
+    if args.format == "checkpoint":
+        return _export_checkpoint(args)
+    if args.param or args.half:
+        raise InputError(f"--{'param' if args.param else 'half'} is for --format checkpoint")
     if args.calibration_frames < 1:
         raise InputError(f"--calibration-frames must be at least 1, got {args.calibration_frames}")
     model = load_model(resolve_weights(args.weights))
@@ -40,4 +51,20 @@ def run(args) -> int:
                                              template_path=paths["template"], frames=args.calibration_frames,
                                              data_root=args.calibration_data))
     print(f"hift export: wrote {', '.join(str(p) for p in written)}")
+    return 0
+
+
+def _export_checkpoint(args) -> int:
+    from hift.cli.common import parse_params, resolve_weights
+    from hift.io.checkpoint import read_checkpoint, save_inference_copy
+    from hift.tracking.tracker import tracker_params_from_checkpoint
+
+    if args.int8:
+        raise InputError("--int8 is for --format onnx")
+    source = resolve_weights(args.weights)
+    params = tracker_params_from_checkpoint(read_checkpoint(source), source).with_overrides(
+        parse_params(args.param), "--param")
+    path = save_inference_copy(source, args.out_dir, half=args.half, tracker_params=params.to_dict())
+    print(f"hift export: wrote {path} (tracker parameters: "
+          f"{', '.join(f'{k}={v}' for k, v in params.to_dict().items())})")
     return 0

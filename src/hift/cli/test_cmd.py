@@ -14,6 +14,8 @@ TRACKERS = ("hift", "csrt", "kcf", "mil", "mosse", "medianflow", "tld", "boostin
 
 
 def add_parser(subparsers):
+    from hift.cli.common import add_tracker_param_argument
+
     from hift.evaluation.benchmarks import DATASETS
 
     parser = subparsers.add_parser(
@@ -29,7 +31,9 @@ def add_parser(subparsers):
     parser.add_argument("--name", help="folder name of this run under RESULTS/<dataset>/ (default: the tracker name)")
     parser.add_argument("--weights", help="HiFT checkpoint (hift only; default: the shipped model, if any)")
     parser.add_argument("--device", default="auto", help="hift only: auto (CUDA when present), cpu or cuda")
-    parser.add_argument("--backend", default="eager", help="hift only: eager (default), fused, onnxruntime or int8")
+    parser.add_argument("--backend", default="fused", help="hift only: fused (default; the exact fast path), eager "
+                        "(plain PyTorch), onnxruntime or int8")
+    add_tracker_param_argument(parser)
     parser.add_argument("--sequences", action="append", metavar="A,B",
                         help="only these sequences (comma-separated, may repeat)")
     parser.add_argument("--resume", action="store_true", help="skip sequences whose result is already complete")
@@ -45,10 +49,10 @@ def _tracker_factory(args):
     if args.tracker == "hift":
         from hift.cli.common import build_hift_tracker
 
-        tracker = build_hift_tracker(args.weights, args.device, args.backend)
+        tracker = build_hift_tracker(args.weights, args.device, args.backend, args.param)
         return lambda: tracker  # one model; init() restarts it on each sequence
-    if args.weights:
-        raise InputError(f"--weights is for --tracker hift, not {args.tracker}")
+    if args.weights or args.param:
+        raise InputError(f"--{'weights' if args.weights else 'param'} is for --tracker hift, not {args.tracker}")
     from hift.tracking.peers import create_peer
 
     create_peer(args.tracker, args.nano_backbone, args.nano_neckhead)  # fail early on a missing peer

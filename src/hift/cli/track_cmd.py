@@ -9,6 +9,8 @@ from hift.errors import InputError
 
 
 def add_parser(subparsers):
+    from hift.cli.common import add_tracker_param_argument
+
     parser = subparsers.add_parser("track", help="track an object in a video, frame folder or camera",
                                    description="Track one object. Writes one x,y,w,h line per frame (pysot format).")
     parser.add_argument("source", help="video file, folder of frames (sorted by name) or camera index")
@@ -19,7 +21,9 @@ def add_parser(subparsers):
     parser.add_argument("--save-video", metavar="FILE", help="write the frames with the box drawn (e.g. out.mp4)")
     parser.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
     parser.add_argument("--threads", type=int, help="CPU threads for PyTorch and OpenCV")
-    parser.add_argument("--backend", default="eager", help="eager (default), fused, onnxruntime or int8")
+    parser.add_argument("--backend", default="fused", help="fused (default; the exact fast path), eager (plain "
+                        "PyTorch), onnxruntime or int8")
+    add_tracker_param_argument(parser)
     parser.add_argument("--skip-bad-frames", action="store_true",
                         help="repeat the last box for frames that do not decode (counted) instead of stopping")
     return parser
@@ -62,7 +66,7 @@ def run(args) -> int:
         raise InputError(str(first[1]))
     if init_box is None:
         init_box = _select_box(args.source, first[1])
-    tracker = build_hift_tracker(args.weights, args.device, args.backend)
+    tracker = build_hift_tracker(args.weights, args.device, args.backend, args.param)
 
     writer = AnnotatedVideoWriter(args.save_video, source.fps) if args.save_video else None
     progress = tqdm(total=len(source) or None, unit="frame", desc="hift track", dynamic_ncols=True, file=sys.stderr)

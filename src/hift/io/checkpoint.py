@@ -104,7 +104,12 @@ def load_state_strict(model: torch.nn.Module, state: Mapping[str, torch.Tensor],
 
 def load_model(path: Union[str, Path], device: Union[str, torch.device] = "cpu") -> HiFT:
     """Build the network a checkpoint describes and load its weights strictly (eval mode)."""
-    data = read_checkpoint(path)
+    return model_from_checkpoint(read_checkpoint(path), path, device)
+
+
+def model_from_checkpoint(data: Mapping[str, Any], path: Union[str, Path] = "<checkpoint>",
+                          device: Union[str, torch.device] = "cpu") -> HiFT:
+    """:func:`load_model` for a checkpoint already read with :func:`read_checkpoint`."""
     state, config, released = split_checkpoint(data, path)
     config.backbone_pretrained = False  # weights come from the file: no need for the ImageNet extra
     model = build_model(config)
@@ -126,16 +131,20 @@ def save_checkpoint(path: Union[str, Path], model: HiFT, **extra: Any) -> Path:
     return path
 
 
-def save_inference_copy(source: Union[str, Path], destination: Union[str, Path], half: bool = True) -> Path:
+def save_inference_copy(source: Union[str, Path], destination: Union[str, Path], half: bool = True,
+                        tracker_params: Optional[Mapping[str, Any]] = None) -> Path:
     """Copy of a checkpoint with only what tracking needs (format, architecture, model config,
-    weights), floating-point weights stored as float16 when ``half`` (cast back to float32 on
-    load); optimizer, scheduler and RNG state are dropped. Written atomically."""
+    weights, and the tracker parameters: ``tracker_params`` if given, else the source's, if any),
+    floating-point weights stored as float16 when ``half`` (cast back to float32 on load);
+    optimizer, scheduler and RNG state are dropped. Written atomically."""
     data = read_checkpoint(source)
     state, config, _ = split_checkpoint(data, source)
     model = build_model(ModelConfig(**{**to_dict(config), "backbone_pretrained": False}))
     load_state_strict(model, state, source)
     stored = {k: (v.half() if half and v.is_floating_point() else v) for k, v in model.state_dict().items()}
-    extra = {key: data[key] for key in ("epoch", "step", "validation_auc") if key in data}
+    extra = {key: data[key] for key in ("epoch", "step", "validation_auc", "tracker_params") if key in data}
+    if tracker_params is not None:
+        extra["tracker_params"] = dict(tracker_params)
     path = Path(destination)
     with atomic_path(path) as tmp:
         torch.save({**checkpoint_dict(model, **extra), "state_dict": stored}, str(tmp))

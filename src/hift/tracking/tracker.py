@@ -7,8 +7,8 @@ release), as pinned down by ``shared/reference``; see ``TrackerParams`` for the 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Optional, Sequence, Tuple
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -35,6 +35,57 @@ class TrackerParams:
     cls1_weight: float = 1.0
     cls2_weight: float = 1.0
     min_size: float = 10.0
+
+    def with_overrides(self, overrides: Mapping[str, Any], where: str = "tracker parameters") -> "TrackerParams":
+        """A copy with ``overrides`` applied; unknown names and out-of-range values are one-line
+        :class:`~hift.errors.InputError`s naming ``where`` (a file, or ``--param``)."""
+        from hift.errors import InputError
+
+        known = {f.name: f.type for f in fields(self)}
+        values = {}
+        for name, value in overrides.items():
+            if name not in known:
+                raise InputError(f"{where}: unknown tracker parameter {name!r} (known: {', '.join(known)})")
+            try:
+                number = float(value)
+            except (TypeError, ValueError):
+                raise InputError(f"{where}: tracker parameter {name} must be a number, got {value!r}") from None
+            if known[name] in (int, "int"):
+                if number != int(number):
+                    raise InputError(f"{where}: tracker parameter {name} must be an integer, got {value!r}")
+                number = int(number)
+            values[name] = number
+        params = replace(self, **values)
+        params.check(where)
+        return params
+
+    def check(self, where: str = "tracker parameters") -> None:
+        """Ranges that keep the tracker meaningful (weights and rates in [0, 1], sizes positive)."""
+        from hift.errors import InputError
+
+        for name in ("window_influence", "lr"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise InputError(f"{where}: {name} must lie in [0, 1], got {getattr(self, name)}")
+        for name in ("penalty_k", "cls1_weight", "cls2_weight"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise InputError(f"{where}: {name} must be finite and >= 0, got {getattr(self, name)}")
+        for name in ("exemplar_size", "instance_size", "context_amount", "min_size"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise InputError(f"{where}: {name} must be positive, got {getattr(self, name)}")
+        if self.cls1_weight + self.cls2_weight == 0:
+            raise InputError(f"{where}: cls1_weight and cls2_weight cannot both be 0")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def tracker_params_from_checkpoint(data: Mapping[str, Any], where: str = "<checkpoint>") -> TrackerParams:
+    """The tracker parameters a checkpoint carries (``"tracker_params"``, written by hift for a
+    model whose parameters were tuned), else the published defaults."""
+    stored = data.get("tracker_params") if isinstance(data, Mapping) else None
+    if not stored:
+        return TrackerParams()
+    return TrackerParams().with_overrides(dict(stored), where)
 
 
 def resolve_device(device: str = "auto") -> torch.device:
@@ -93,6 +144,21 @@ class HiFTTracker:
         self.window = None
         self.center = None
         self.size = None
+
+    @classmethod
+    def from_checkpoint(cls, path=None, device: str = "auto", **param_overrides) -> "HiFTTracker":
+        """The tracker of a checkpoint file (default: the model shipped with hift) with the tracker
+        parameters stored in it, then ``param_overrides`` (e.g. ``window_influence=0.5``)."""
+        from hift.errors import InputError
+        from hift.io.checkpoint import default_weights_path, model_from_checkpoint, read_checkpoint
+
+        path = path or default_weights_path()
+        if path is None:
+            raise InputError("no checkpoint given and this installation ships no default model")
+        data = read_checkpoint(path)
+        params = tracker_params_from_checkpoint(data, str(path)).with_overrides(param_overrides)
+        torch_device = resolve_device(device)
+        return cls(model_from_checkpoint(data, path, torch_device), params, device=str(torch_device))
 
     @staticmethod
     def _as_bgr(frame: np.ndarray) -> np.ndarray:

@@ -1,0 +1,105 @@
+"""Tracker parameters: strict overrides (``--param``, ``HiFTTracker.from_checkpoint``), parameters
+stored in a checkpoint (``hift export --format checkpoint``) and used by ``hift track``."""
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from hift.cli.main import main
+from hift.errors import InputError
+from hift.io.checkpoint import read_checkpoint, save_checkpoint
+from hift.models.hift import build_model
+from hift.tracking.tracker import HiFTTracker, TrackerParams, tracker_params_from_checkpoint
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    torch.manual_seed(0)
+    return save_checkpoint(tmp_path_factory.mktemp("ckpt") / "random.pt", build_model().eval())
+
+
+@pytest.fixture(scope="module")
+def frames(tmp_path_factory):
+    from hift.data.synthetic import make_sequence
+
+    folder = tmp_path_factory.mktemp("clip")
+    images, boxes = make_sequence(seed=3, num_frames=6)
+    for index, frame in enumerate(images):
+        cv2.imwrite(str(folder / f"{index:04d}.png"), frame)
+    return folder, boxes[0]
+
+
+@pytest.mark.parametrize("overrides, needle", [
+    ({"windows_influence": 0.5}, "unknown tracker parameter 'windows_influence'"),
+    ({"lr": 1.5}, "lr must lie in [0, 1]"),
+    ({"window_influence": -0.1}, "window_influence must lie in [0, 1]"),
+    ({"penalty_k": "abc"}, "penalty_k must be a number"),
+    ({"instance_size": 287.5}, "instance_size must be an integer"),
+    ({"min_size": 0}, "min_size must be positive"),
+    ({"cls1_weight": 0, "cls2_weight": 0}, "cannot both be 0"),
+])
+def test_bad_overrides_are_one_line_input_errors(overrides, needle):
+    with pytest.raises(InputError) as error:
+        TrackerParams().with_overrides(overrides, "--param")
+    assert needle in str(error.value) and str(error.value).startswith("--param")
+
+
+def test_overrides_keep_the_other_values_and_types():
+    params = TrackerParams().with_overrides({"window_influence": "0.55", "instance_size": "255"})
+    assert params.window_influence == 0.55 and params.instance_size == 255 and isinstance(params.instance_size, int)
+    assert params.penalty_k == TrackerParams().penalty_k and params.lr == TrackerParams().lr
+
+
+def test_checkpoint_without_parameters_gives_the_published_ones(checkpoint):
+    assert tracker_params_from_checkpoint(read_checkpoint(checkpoint)) == TrackerParams()
+
+
+def test_exported_checkpoint_carries_parameters_to_the_tracker(checkpoint, tmp_path, capsys):
+    out = tmp_path / "tuned.pt"
+    assert main(["export", "--format", "checkpoint", str(out), "--weights", str(checkpoint),
+                 "--param", "window_influence=0.6", "--param", "lr=0.4"]) == 0
+    data = read_checkpoint(out)
+    assert "optimizer" not in data and data["tracker_params"]["window_influence"] == 0.6
+    tracker = HiFTTracker.from_checkpoint(out, device="cpu")
+    assert (tracker.params.window_influence, tracker.params.lr) == (0.6, 0.4)
+    assert HiFTTracker.from_checkpoint(out, device="cpu", lr=0.2).params.lr == 0.2
+    # a later export keeps the stored parameters unless overridden again
+    again = tmp_path / "again.pt"
+    assert main(["export", "--format", "checkpoint", str(again), "--weights", str(out), "--param", "lr=0.1"]) == 0
+    stored = read_checkpoint(again)["tracker_params"]
+    assert (stored["window_influence"], stored["lr"]) == (0.6, 0.1)
+
+
+def test_track_uses_the_parameters(checkpoint, frames, tmp_path, capsys):
+    folder, box = frames
+    init = ",".join(f"{v:.1f}" for v in box)
+    results = {}
+    for influence in ("0", "1"):
+        out = tmp_path / f"wi{influence}.txt"
+        assert main(["track", str(folder), "--init", init, "--weights", str(checkpoint), "--device", "cpu",
+                     "--param", f"window_influence={influence}", "--out", str(out)]) == 0
+        results[influence] = np.loadtxt(out, delimiter=",")
+    assert results["0"].shape == results["1"].shape == (6, 4)
+    # window influence 1 ranks the cells by the cosine window alone, 0 by the network alone
+    assert not np.allclose(results["0"][1:], results["1"][1:])
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--param", "window_influence"], "expected NAME=VALUE"),
+    (["--param", "bogus=1"], "unknown tracker parameter 'bogus'"),
+])
+def test_track_bad_param_exits_2(args, needle, checkpoint, frames, capsys):
+    folder, box = frames
+    code = main(["track", str(folder), "--init", "10,10,20,20", "--weights", str(checkpoint), "--device", "cpu", *args])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and needle in lines[0] and lines[0].startswith("hift: error:")
+
+
+def test_param_is_refused_for_peer_trackers(tmp_path, capsys):
+    from hift.data.synthetic import make_sequence, write_sequence
+
+    write_sequence(tmp_path / "bench" / "clip", *make_sequence(seed=1, num_frames=3))
+    code = main(["test", "--dataset", "folder", "--root", str(tmp_path / "bench"), "--tracker", "csrt",
+                 "--results", str(tmp_path / "r"), "--param", "lr=0.1"])
+    assert code == 2 and "--param is for --tracker hift" in capsys.readouterr().err
