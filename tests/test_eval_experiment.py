@@ -94,14 +94,14 @@ def test_hift_tracker_branch_uses_the_checkpoint_builder(tmp_path, monkeypatch, 
     make_folder_benchmark(tmp_path / "data", {"a": np.array([[4, 5, 10, 8]] * 4, float)})
     calls = []
 
-    def fake_builder(weights, device="auto", backend="eager"):
-        calls.append((weights, device, backend))
+    def fake_builder(weights, device="auto", backend="fused", params=None):
+        calls.append((weights, device, backend, params))
         return StubTracker()
 
     monkeypatch.setattr(common, "build_hift_tracker", fake_builder)
     assert main(["test", "--dataset", "folder", "--root", str(tmp_path / "data"), "--tracker", "hift",
                  "--weights", "model.pth", "--device", "cpu", "--results", str(tmp_path / "res"),
-                 "--name", "HiFT-mine", "--quiet"]) == 0
-    assert calls == [("model.pth", "cpu", "eager")]
+                 "--name", "HiFT-mine", "--quiet", "--param", "lr=0.2"]) == 0
+    assert calls == [("model.pth", "cpu", "fused", ["lr=0.2"])]
     assert len(read_boxes(tmp_path / "res" / "folder" / "HiFT-mine" / "a.txt")) == 4
     assert "HiFT-mine on folder: 1 sequences run" in capsys.readouterr().out
