@@ -22,6 +22,15 @@ def test_shipped_weights_are_small_self_describing_and_load():
     assert all(str(p.dtype) == "torch.float32" for p in model.parameters())
 
 
+def test_shipped_tracker_parameters_are_used_by_default():
+    from hift.tracking.tracker import HiFTTracker, TrackerParams
+
+    stored = read_checkpoint(default_weights_path())["tracker_params"]
+    tracker = HiFTTracker.from_checkpoint(device="cpu")  # no path: the shipped model
+    assert tracker.params == TrackerParams().with_overrides(stored)
+    assert tracker.params.window_influence == 0.55  # chosen on held-out data (MODEL.md)
+
+
 def test_loading_needs_neither_the_imagenet_weights_package_nor_shared(tmp_path):
     code = ("import sys; from hift.io.checkpoint import default_weights_path, load_model; "
             "load_model(default_weights_path()); "
@@ -47,4 +56,4 @@ def test_demo_runs_offline_with_the_default_model(tmp_path):
     assert auc > AUC_FLOOR, auc
 
 
-AUC_FLOOR = 0.3  # measured 0.454 with the shipped model (hift demo, this CPU)
+AUC_FLOOR = 0.3  # measured 0.384 with the shipped model (hift demo, fused, this CPU)
