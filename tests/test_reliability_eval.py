@@ -438,12 +438,12 @@ def test_export_and_bench_bad_input(tmp_path, capsys, checkpoint):
 
 # --- Ctrl-C, kill and kill -9 during hift test -----------------------------------------------------
 
-N_SEQUENCES, N_FRAMES = 6, 40
+N_SEQUENCES, N_FRAMES = 12, 60  # long enough that the signal lands mid-run on a busy 2-core machine
 
 
 @pytest.fixture(scope="module")
 def interrupt_bench(tmp_path_factory):
-    """Six 40-frame 240x320 sequences and the result files of an uninterrupted KCF run over them."""
+    """N_SEQUENCES sequences of N_FRAMES 240x320 frames and the result files of an uninterrupted KCF run over them."""
     base = tmp_path_factory.mktemp("interrupt")
     gts = make_benchmark(base / "bench", N_SEQUENCES, N_FRAMES, size=(240, 320), seed=7)
     assert main(["test", "--dataset", "folder", "--root", str(base / "bench"), "--tracker", "kcf",
@@ -480,7 +480,7 @@ def test_interrupted_hift_test_leaves_no_partial_file_and_resume_finishes(interr
     process = subprocess.Popen([sys.executable, "-m", "hift", *args], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True, env=env)
     deadline = time.monotonic() + 60
-    while not (folder / "seq0.txt").exists():  # mid-run: the first sequence is done, five are not
+    while not (folder / "seq0.txt").exists():  # mid-run: the first sequence is done, the others are not
         assert process.poll() is None, process.communicate()
         assert time.monotonic() < deadline, "hift test wrote no result in 60 s"
         time.sleep(0.002)
@@ -492,8 +492,9 @@ def test_interrupted_hift_test_leaves_no_partial_file_and_resume_finishes(interr
         assert process.returncode == -signal.SIGKILL
         # kill -9 can stop the atomic writer between creating its temporary file and renaming it;
         # plant such a leftover (half a result) for an unfinished sequence: --resume must not take it
-        stale = folder / ".seq5.abcd_123.tmp.txt"
-        stale.write_text(reference["seq5"][: len(reference["seq5"]) // 2])
+        last = f"seq{N_SEQUENCES - 1}"
+        stale = folder / f".{last}.abcd_123.tmp.txt"
+        stale.write_text(reference[last][: len(reference[last]) // 2])
     else:
         assert process.returncode == (130 if sig == signal.SIGINT else 143)
         assert leftovers == []  # Ctrl-C and kill unwind: the temporary file is removed
