@@ -477,8 +477,11 @@ def test_interrupted_hift_test_leaves_no_partial_file_and_resume_finishes(interr
     args = ["test", "--dataset", "folder", "--root", str(base / "bench"), "--tracker", "kcf",
             "--results", str(results), "--quiet"]
     env = {**os.environ, "PYTHONPATH": str(REPO / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    # A shell starts background jobs with SIGINT ignored, and Python keeps an ignored SIGINT ignored:
+    # give the child the default disposition so that Ctrl-C reaches it however pytest was started.
     process = subprocess.Popen([sys.executable, "-m", "hift", *args], stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True, env=env)
+                               stderr=subprocess.PIPE, text=True, env=env,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 60
     while not (folder / "seq0.txt").exists():  # mid-run: the first sequence is done, the others are not
         assert process.poll() is None, process.communicate()
