@@ -54,14 +54,10 @@ def parse_params(items) -> dict:
 def build_hift_tracker(weights: Optional[str], device: str = "auto", backend: str = "eager", params=None):
     """A HiFTTracker for a checkpoint path (or the shipped default) on ``device``, with the
     checkpoint's tracker parameters and the ``--param`` overrides ``params``."""
-    from hift.io.checkpoint import model_from_checkpoint, read_checkpoint
-    from hift.tracking.tracker import HiFTTracker, resolve_device, tracker_params_from_checkpoint
+    from hift.tracking.tracker import HiFTTracker, load_for_tracking
 
-    torch_device = resolve_device(device)
-    path = resolve_weights(weights)
-    data = read_checkpoint(path)
-    model = model_from_checkpoint(data, path, device=torch_device)
-    tracker_params = tracker_params_from_checkpoint(data, path).with_overrides(parse_params(params), "--param")
+    model, tracker_params, torch_device = load_for_tracking(resolve_weights(weights), device,
+                                                            parse_params(params), "--param")
     if backend == "eager":
         return HiFTTracker(model, tracker_params, device=str(torch_device))
     from hift.deploy.backends import make_backend  # optional fast paths (fused, onnxruntime, int8)

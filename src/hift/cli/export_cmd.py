@@ -62,9 +62,9 @@ def _export_checkpoint(args) -> int:
     if args.int8:
         raise InputError("--int8 is for --format onnx")
     source = resolve_weights(args.weights)
-    params = tracker_params_from_checkpoint(read_checkpoint(source), source).with_overrides(
-        parse_params(args.param), "--param")
-    path = save_inference_copy(source, args.out_dir, half=args.half, tracker_params=params.to_dict())
+    data = read_checkpoint(source)
+    params = tracker_params_from_checkpoint(data, source).with_overrides(parse_params(args.param), "--param")
+    path = save_inference_copy(source, args.out_dir, half=args.half, tracker_params=params.to_dict(), data=data)
     print(f"hift export: wrote {path} (tracker parameters: "
           f"{', '.join(f'{k}={v}' for k, v in params.to_dict().items())})")
     return 0

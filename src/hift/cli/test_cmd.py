@@ -15,7 +15,6 @@ TRACKERS = ("hift", "csrt", "kcf", "mil", "mosse", "medianflow", "tld", "boostin
 
 def add_parser(subparsers):
     from hift.cli.common import add_tracker_param_argument
-
     from hift.evaluation.benchmarks import DATASETS
 
     parser = subparsers.add_parser(

@@ -132,12 +132,14 @@ def save_checkpoint(path: Union[str, Path], model: HiFT, **extra: Any) -> Path:
 
 
 def save_inference_copy(source: Union[str, Path], destination: Union[str, Path], half: bool = True,
-                        tracker_params: Optional[Mapping[str, Any]] = None) -> Path:
+                        tracker_params: Optional[Mapping[str, Any]] = None,
+                        data: Optional[Mapping[str, Any]] = None) -> Path:
     """Copy of a checkpoint with only what tracking needs (format, architecture, model config,
     weights, and the tracker parameters: ``tracker_params`` if given, else the source's, if any),
     floating-point weights stored as float16 when ``half`` (cast back to float32 on load);
-    optimizer, scheduler and RNG state are dropped. Written atomically."""
-    data = read_checkpoint(source)
+    optimizer, scheduler and RNG state are dropped. Written atomically. ``data``: the source
+    already read with :func:`read_checkpoint` (not read again)."""
+    data = read_checkpoint(source) if data is None else data
     state, config, _ = split_checkpoint(data, source)
     model = build_model(ModelConfig(**{**to_dict(config), "backbone_pretrained": False}))
     load_state_strict(model, state, source)

@@ -88,6 +88,19 @@ def tracker_params_from_checkpoint(data: Mapping[str, Any], where: str = "<check
     return TrackerParams().with_overrides(dict(stored), where)
 
 
+def load_for_tracking(path, device: str = "auto", overrides: Optional[Mapping[str, Any]] = None,
+                      where: str = "tracker parameters") -> Tuple[torch.nn.Module, TrackerParams, torch.device]:
+    """(model in eval mode, tracker parameters, device) of a checkpoint file read once: the
+    parameters it stores (else the published ones) with ``overrides`` applied, checked before the
+    network is built; ``where`` names the overrides in errors."""
+    from hift.io.checkpoint import model_from_checkpoint, read_checkpoint
+
+    torch_device = resolve_device(device)
+    data = read_checkpoint(path)
+    params = tracker_params_from_checkpoint(data, str(path)).with_overrides(overrides or {}, where)
+    return model_from_checkpoint(data, path, torch_device), params, torch_device
+
+
 def resolve_device(device: str = "auto") -> torch.device:
     """``auto`` -> CUDA when present, else CPU; ``cpu``; ``cuda`` (an error when absent)."""
     from hift.errors import InputError
@@ -150,15 +163,13 @@ class HiFTTracker:
         """The tracker of a checkpoint file (default: the model shipped with hift) with the tracker
         parameters stored in it, then ``param_overrides`` (e.g. ``window_influence=0.5``)."""
         from hift.errors import InputError
-        from hift.io.checkpoint import default_weights_path, model_from_checkpoint, read_checkpoint
+        from hift.io.checkpoint import default_weights_path
 
         path = path or default_weights_path()
         if path is None:
             raise InputError("no checkpoint given and this installation ships no default model")
-        data = read_checkpoint(path)
-        params = tracker_params_from_checkpoint(data, str(path)).with_overrides(param_overrides)
-        torch_device = resolve_device(device)
-        return cls(model_from_checkpoint(data, path, torch_device), params, device=str(torch_device))
+        model, params, torch_device = load_for_tracking(path, device, param_overrides)
+        return cls(model, params, device=str(torch_device))
 
     @staticmethod
     def _as_bgr(frame: np.ndarray) -> np.ndarray:
