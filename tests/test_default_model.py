@@ -56,4 +56,4 @@ def test_demo_runs_offline_with_the_default_model(tmp_path):
     assert auc > AUC_FLOOR, auc
 
 
-AUC_FLOOR = 0.3  # measured 0.384 with the shipped model (hift demo, fused, this CPU)
+AUC_FLOOR = 0.3  # measured 0.374 with the shipped model (hift demo, fused, this CPU)
