@@ -186,3 +186,58 @@ class Augmentation:
             box = flip_box(box, output_size)
         np.clip(patch, 0.0, 255.0, out=patch)
         return patch, box
+
+
+def place_distractor(target_box: Sequence[float], size: Tuple[float, float], window: float, spread: float,
+                     rng: np.random.Generator, tries: int = 10) -> Optional[np.ndarray]:
+    """A box (x, y, w, h) of ``size`` (w, h) whose centre is the target's centre moved by up to
+    ``spread * window`` pixels per axis (uniformly), not touching the target box; None when
+    ``tries`` draws all overlap it. ``window`` is the side of the search window around the target,
+    so ``spread`` 0.35 puts distractors inside the region the 11 x 11 score grid covers."""
+    x, y, w, h = (float(v) for v in target_box)
+    cx, cy = x + (w - 1) / 2, y + (h - 1) / 2
+    dw, dh = float(size[0]), float(size[1])
+    for _ in range(tries):
+        ox, oy = (rng.random(2) * 2 - 1) * spread * window
+        left, top = cx + ox - (dw - 1) / 2, cy + oy - (dh - 1) / 2
+        apart_x = left + dw <= x or x + w <= left
+        apart_y = top + dh <= y or y + h <= top
+        if apart_x or apart_y:
+            return np.array([left, top, dw, dh], dtype=np.float64)
+    return None
+
+
+def paste_patch(image: np.ndarray, patch: np.ndarray, box_xywh: Sequence[float]) -> None:
+    """Resize ``patch`` to the box and blend it into ``image`` in place, parts outside the image
+    dropped. The blend mask falls off over the outer pixels (a Gaussian-blurred rectangle) so the
+    network cannot tell a pasted object by a hard rectangular edge."""
+    x, y, w, h = (int(round(float(v))) for v in box_xywh)
+    if w < 2 or h < 2:
+        return
+    patch = cv2.resize(patch, (w, h), interpolation=cv2.INTER_LINEAR).astype(np.float32)
+    if patch.ndim == 2:
+        patch = patch[:, :, None]
+    mask = np.zeros((h, w), dtype=np.float32)
+    border = max(1, min(w, h) // 10)
+    mask[border:h - border, border:w - border] = 1.0
+    kernel = 2 * border + 1
+    mask = cv2.GaussianBlur(mask, (kernel, kernel), 0)[:, :, None]
+    height, width = image.shape[:2]
+    x0, y0, x1, y1 = max(x, 0), max(y, 0), min(x + w, width), min(y + h, height)
+    if x0 >= x1 or y0 >= y1:
+        return
+    region = image[y0:y1, x0:x1].astype(np.float32)
+    part = patch[y0 - y:y1 - y, x0 - x:x1 - x]
+    alpha = mask[y0 - y:y1 - y, x0 - x:x1 - x]
+    image[y0:y1, x0:x1] = np.clip(region * (1 - alpha) + part * alpha + 0.5, 0, 255).astype(image.dtype)
+
+
+def cut_box(image: np.ndarray, box_xywh: Sequence[float]) -> Optional[np.ndarray]:
+    """The pixels of a box (clipped to the image), or None when fewer than 4 x 4 remain."""
+    x, y, w, h = (float(v) for v in box_xywh)
+    height, width = image.shape[:2]
+    x0, y0 = max(int(np.floor(x)), 0), max(int(np.floor(y)), 0)
+    x1, y1 = min(int(np.ceil(x + w)), width), min(int(np.ceil(y + h)), height)
+    if x1 - x0 < 4 or y1 - y0 < 4:
+        return None
+    return image[y0:y1, x0:x1]
