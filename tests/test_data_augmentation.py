@@ -4,9 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from hift.data.augmentation import (
-    Augmentation, crop_affine, crop_transform, cut_box, map_box, pad_values_of, paste_patch, place_distractor,
-)
+from hift.data.augmentation import Augmentation, crop_affine, crop_transform, map_box, pad_values_of
 from hift.tracking.crop import context_size, crop_patch, crop_window
 
 
@@ -100,35 +98,3 @@ def test_colour_blur_gray_keep_range_and_shape(texture):
     a, _ = aug(texture, box, 127, 127, pad_values_of(texture), np.random.default_rng(3))
     b, _ = aug(texture, box, 127, 127, pad_values_of(texture), np.random.default_rng(3))
     np.testing.assert_array_equal(a, b)
-
-
-def test_distractor_places_never_touch_the_target():
-    rng = np.random.default_rng(3)
-    target = (100.0, 80.0, 30.0, 20.0)
-    centre = np.array([100 + 29 / 2, 80 + 19 / 2])
-    placed = 0
-    for _ in range(300):
-        box = place_distractor(target, (25.0, 35.0), window=200.0, spread=0.35, rng=rng)
-        if box is None:
-            continue
-        placed += 1
-        x, y, w, h = box
-        assert (w, h) == (25.0, 35.0)
-        assert x + w <= 100 or 130 <= x or y + h <= 80 or 100 <= y  # apart in x or in y
-        assert (np.abs(box[:2] + (box[2:] - 1) / 2 - centre) <= 0.35 * 200 + 1e-9).all()
-    assert placed > 250
-    # no room: every draw lands on the target
-    assert place_distractor(target, (25.0, 35.0), window=200.0, spread=0.0, rng=rng) is None
-
-
-def test_paste_patch_blends_inside_its_box_only():
-    image = np.zeros((50, 60, 3), np.uint8)
-    paste_patch(image, np.full((10, 10, 3), 200, np.uint8), (40, 30, 30, 30))  # partly outside: clipped
-    assert image[:30].max() == 0 and image[:, :40].max() == 0
-    assert (image[45, 55] == 200).all()  # inside, away from the soft edge
-    assert 0 < image[30, 40, 0] < 200  # the edge is blended, not a hard rectangle
-    untouched = np.full((20, 20, 3), 7, np.uint8)
-    paste_patch(untouched, np.full((4, 4, 3), 200, np.uint8), (30, 30, 5, 5))  # wholly outside
-    assert (untouched == 7).all()
-    assert cut_box(untouched, (18, 18, 10, 10)) is None  # 2 x 2 px inside the image: too small
-    assert cut_box(untouched, (-3, 2, 10, 8)).shape == (8, 7, 3)

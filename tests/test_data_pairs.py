@@ -10,7 +10,7 @@ import torch
 from hift.config import from_dict
 from hift.data.augmentation import pad_values_of
 from hift.data.pairs import (
-    DataConfig, DistractorConfig, GlobalBatchSampler, PairSampler, SearchAugmentConfig, TemplateAugmentConfig,
+    DataConfig, GlobalBatchSampler, PairSampler, SearchAugmentConfig, TemplateAugmentConfig,
     build_pair_dataset, choose_frames, make_loader, published_sources,
 )
 from hift.data.sources import SourceConfig, Track
@@ -185,31 +185,6 @@ def test_negative_pairs(target_images):
     mixed = build_pair_dataset(DataConfig(sources=sources, samples_per_epoch=400, negative=0.05))
     rate = np.mean([mixed.sampler.sample(0, i)["negative"] for i in range(0, 400, 2)])
     assert 0.0 < rate < 0.15
-
-
-def test_distractors_are_pasted_beside_the_target(target_images):
-    # the other photo's target is a green rectangle of the same size: a perfect look-alike
-    cfg = image_config(target_images, template=TemplateAugmentConfig(**NO_AUG), search=SearchAugmentConfig(**NO_AUG),
-                       distractors=DistractorConfig(probability=1.0, max_count=3))
-    plain = build_pair_dataset(image_config(target_images, template=TemplateAugmentConfig(**NO_AUG),
-                                            search=SearchAugmentConfig(**NO_AUG)))
-    dataset = build_pair_dataset(cfg)
-    with_distractor = 0
-    for i in range(16):
-        pair = dataset[i]
-        np.testing.assert_array_equal(pair["bbox"], plain[i]["bbox"])  # labels follow the real target only
-        np.testing.assert_array_equal(pair["template"], plain[i]["template"])
-        hwc = pair["search"].transpose(1, 2, 0)
-        green = (hwc[:, :, 1] > 127) & (hwc[:, :, 2] < 127)
-        x1, y1, x2, y2 = np.round(pair["bbox"]).astype(int)
-        assert green[y1 + 1:y2 - 1, x1 + 1:x2 - 1].all()  # the target itself is never covered
-        green[max(y1 - 2, 0):y2 + 3, max(x1 - 2, 0):x2 + 3] = False
-        with_distractor += bool(green.sum() > 100)
-    # 1..3 picks each, and a pick of the target's own photo (one in two here) is left out: ~70% expected
-    assert with_distractor >= 8
-    with pytest.raises(ConfigError, match="distractors.area"):
-        from_dict(DataConfig, {"distractors": {"area": [2.0, 1.0]}})
-    assert DataConfig().distractors.probability == 0.0  # off unless asked for: the published pairs
 
 
 def test_rectangle_label_option(target_images):

@@ -47,7 +47,7 @@ import cv2
 import numpy as np
 import torch.utils.data
 
-from hift.data.augmentation import Augmentation, cut_box, paste_patch, place_distractor
+from hift.data.augmentation import Augmentation
 from hift.data.labels import make_targets
 from hift.data.sources import Source, SourceConfig, Track, build_source
 from hift.errors import HiftError, InputError
@@ -80,42 +80,12 @@ class SearchAugmentConfig:
 
 
 @dataclass
-class DistractorConfig:
-    """Copy-paste distractors (not in the published training; ``probability`` 0 turns them off).
-
-    With ``probability`` a pair's search image gets 1..``max_count`` objects cut from the boxes of
-    other random targets (any source, never the target's own track), each scaled to ``area``
-    (min, max) times the target's area with its own aspect ratio and pasted near the target, inside
-    ``spread`` x the search window per axis, not touching the target box; labels are unchanged.
-    Why: with a few hundred real tracks a Siamese head learns "the salient object near the
-    centre" and jumps to the nearest object of the same kind; pasted look-alikes make the
-    template's own appearance the only cue that lowers the loss (the idea of DaSiamRPN's
-    distractor-aware training, done by pasting because the data has few images with several
-    instances).
-    """
-
-    probability: float = 0.0
-    max_count: int = 2
-    area: List[float] = field(default_factory=lambda: [0.5, 1.5])
-    spread: float = 0.35
-
-    def __post_init__(self):
-        if not 0.0 <= self.probability <= 1.0:
-            raise ValueError(f"data.distractors.probability must be in 0..1, got {self.probability}")
-        if self.max_count < 1:
-            raise ValueError(f"data.distractors.max_count must be at least 1, got {self.max_count}")
-        if len(self.area) != 2 or not 0 < self.area[0] <= self.area[1]:
-            raise ValueError(f"data.distractors.area must be [min, max] with 0 < min <= max, got {self.area}")
-
-
-@dataclass
 class DataConfig:
     """Training data: sources and pair sampling. Defaults are the published settings.
 
     ``samples_per_epoch``: pairs per epoch (published 600000); 0 = the sum of the sources'
     ``num_use``. ``negative``: probability of a negative pair (published 0.05). ``gray``:
-    probability of a grayscale pair. ``distractors``: copy-paste distractors
-    (:class:`DistractorConfig`, off by default). ``cls2_label``: ``circular`` (HiFT) or ``rectangle`` (the
+    probability of a grayscale pair. ``cls2_label``: ``circular`` (HiFT) or ``rectangle`` (the
     "+HFT+RL" ablation). ``negative_labels``: ``background`` (a negative pair has no positive cell,
     zero cls2 and zero regression weight) or ``published`` (the released code labels a negative
     pair as if the search object were the target). ``max_tries``: attempts per pair when images
@@ -128,7 +98,6 @@ class DataConfig:
     gray: float = 0.0
     template: TemplateAugmentConfig = field(default_factory=TemplateAugmentConfig)
     search: SearchAugmentConfig = field(default_factory=SearchAugmentConfig)
-    distractors: DistractorConfig = field(default_factory=DistractorConfig)
     exemplar_size: int = 127
     instance_size: int = 287
     context_amount: float = 0.5
@@ -238,39 +207,12 @@ class PairSampler:
     # -- one pair -----------------------------------------------------------------------------
 
     def _random_target(self, rng: np.random.Generator):
-        """(source, track, visible position or None, (source index, track index))."""
-        source_index = int(rng.integers(len(self.sources)))
-        source = self.sources[source_index]
-        track_index = int(rng.integers(len(source)))
-        track = source.track(track_index, rng)
+        source = self.sources[int(rng.integers(len(self.sources)))]
+        track = source.track(int(rng.integers(len(source))), rng)
         visible = track.visible()
-        position = int(visible[rng.integers(visible.size)]) if visible.size else None
-        return source, track, position, (source_index, track_index)
-
-    def _add_distractors(self, image: np.ndarray, box: np.ndarray, own: Tuple[int, int],
-                         rng: np.random.Generator) -> np.ndarray:
-        """A copy of the search image with pasted distractors (:class:`DistractorConfig`)."""
-        cfg = self.cfg.distractors
-        count = int(rng.integers(1, cfg.max_count + 1))
-        out = image.copy()
-        window = context_size(box[2], box[3], self.cfg.context_amount) * self.cfg.instance_size / self.cfg.exemplar_size
-        for _ in range(count):
-            source, track, position, ids = self._random_target(rng)
-            if position is None or ids == own:
-                continue
-            other_image, other_box = self._read(source, track, position)
-            if other_image is None:
-                continue
-            patch = cut_box(other_image, other_box)
-            if patch is None:
-                continue
-            area = box[2] * box[3] * (cfg.area[0] + rng.random() * (cfg.area[1] - cfg.area[0]))
-            aspect = patch.shape[1] / patch.shape[0]
-            size = (np.sqrt(area * aspect), np.sqrt(area / aspect))
-            place = place_distractor(box, size, window, cfg.spread, rng)
-            if place is not None:
-                paste_patch(out, patch, place)
-        return out
+        if visible.size == 0:
+            return source, track, None
+        return source, track, int(visible[rng.integers(visible.size)])
 
     def _read(self, source: Source, track: Track, position: int):
         image = source.read(track.frames[position])
@@ -288,13 +230,10 @@ class PairSampler:
         index = int(index) % self.num_samples
         rng = pair_generator(cfg.seed, epoch, index)
         plan_sources, plan_tracks = self.plan(epoch)
-        source_index = int(plan_sources[index])
-        source = self.sources[source_index]
+        source = self.sources[int(plan_sources[index])]
         track_index = int(plan_tracks[index])
         gray = bool(cfg.gray and cfg.gray > rng.random())
         negative = bool(cfg.negative and cfg.negative > rng.random())
-        # drawn only when enabled, so the pairs of a run without distractors stay as they were
-        distract = bool(cfg.distractors.probability and cfg.distractors.probability > rng.random())
         skipped_before = self.skipped
         for attempt in range(max(1, cfg.max_tries)):
             if attempt:  # replace an unusable pick by another track of the same source
@@ -307,7 +246,7 @@ class PairSampler:
             template_pos, search_pos = choose_frames(track, source.frame_range, rng)
             search_source, search_track = source, track
             if negative:
-                search_source, search_track, search_pos, _ = self._random_target(rng)
+                search_source, search_track, search_pos = self._random_target(rng)
                 if search_pos is None:
                     continue
             template_image, template_box = self._read(source, track, template_pos)
@@ -319,8 +258,6 @@ class PairSampler:
                 search_image, search_box = self._read(search_source, search_track, search_pos)
                 if search_image is None:
                     continue
-            if distract:
-                search_image = self._add_distractors(search_image, search_box, (source_index, track_index), rng)
             return self._make_pair(template_image, template_box, search_image, search_box, rng, gray, negative,
                                    self.skipped - skipped_before)
         where = f"source {source.name!r} track {track_index}"
