@@ -40,6 +40,22 @@ def add_tracker_param_argument(parser) -> None:
                              "(the published values when it has none); may repeat")
 
 
+def add_segments_argument(parser) -> None:
+    """``--segments K``: OTB's temporal robustness evaluation instead of one pass per sequence."""
+    parser.add_argument("--segments", type=int, metavar="K",
+                        help="temporal robustness evaluation (OTB's TRE): K runs per sequence, starting at frames "
+                             "1, n/K + 1, 2n/K + 1, ... and going to the end; results and scores under "
+                             "RESULTS/<dataset>_TRE<K>/, one row per run")
+
+
+def load_benchmark_for(args, frames: bool):
+    """The benchmark of ``--dataset/--root/--sequences``, split into TRE runs when ``--segments`` is given."""
+    from hift.evaluation.benchmarks import load_benchmark, temporal_segments
+
+    benchmark = load_benchmark(args.dataset, args.root, args.sequences, frames=frames)
+    return temporal_segments(benchmark, args.segments) if args.segments is not None else benchmark
+
+
 def parse_params(items) -> dict:
     """``["window_influence=0.5", ...]`` -> {"window_influence": "0.5"} (values checked later)."""
     overrides = {}

@@ -8,6 +8,7 @@ from hift.errors import InputError
 
 
 def add_parser(subparsers):
+    from hift.cli.common import add_segments_argument
     from hift.evaluation.benchmarks import DATASETS
     from hift.evaluation.conventions import CONVENTIONS
 
@@ -24,6 +25,7 @@ def add_parser(subparsers):
     parser.add_argument("--results", required=True, metavar="DIR", help="results folder (RESULTS)")
     parser.add_argument("--trackers", nargs="+", metavar="NAME", help="trackers to score (default: all folders)")
     parser.add_argument("--sequences", action="append", metavar="A,B", help="only these sequences")
+    add_segments_argument(parser)
     parser.add_argument("--convention", default="hift", choices=CONVENTIONS,
                         help="hift (default: HiFT's bundled toolkit, the paper's numbers), pysot (pysot-toolkit) "
                              "or got10k (got10k 0.1.3)")
@@ -46,7 +48,7 @@ def _roots(datasets, roots):
 
 def run(args) -> int:
     from hift.evaluation import report as rep
-    from hift.evaluation.benchmarks import canonical_name, load_benchmark
+    from hift.evaluation.benchmarks import canonical_name, load_benchmark, temporal_segments
     from hift.evaluation.results import warnings_to_stderr
     from hift.io.atomic import write_text_atomic
 
@@ -55,6 +57,8 @@ def run(args) -> int:
     with warnings_to_stderr():
         for dataset, root in zip(datasets, _roots(datasets, args.root)):
             benchmark = load_benchmark(dataset, root, args.sequences, frames=False)
+            if args.segments is not None:
+                benchmark = temporal_segments(benchmark, args.segments)
             reports.append(rep.evaluate(benchmark, args.results, args.trackers, args.convention))
     mean = rep.mean_report(reports) if len(reports) > 1 else None
     shown = reports + ([mean] if mean is not None else [])

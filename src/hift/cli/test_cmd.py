@@ -14,7 +14,7 @@ TRACKERS = ("hift", "csrt", "kcf", "mil", "mosse", "medianflow", "tld", "boostin
 
 
 def add_parser(subparsers):
-    from hift.cli.common import add_tracker_param_argument
+    from hift.cli.common import add_segments_argument, add_tracker_param_argument
     from hift.evaluation.benchmarks import DATASETS
 
     parser = subparsers.add_parser(
@@ -35,6 +35,7 @@ def add_parser(subparsers):
     add_tracker_param_argument(parser)
     parser.add_argument("--sequences", action="append", metavar="A,B",
                         help="only these sequences (comma-separated, may repeat)")
+    add_segments_argument(parser)
     parser.add_argument("--resume", action="store_true", help="skip sequences whose result is already complete")
     parser.add_argument("--threads", type=int, help="CPU threads for PyTorch and OpenCV")
     parser.add_argument("--nano-backbone", metavar="ONNX", help="nano: NanoTrack backbone ONNX file")
@@ -80,14 +81,13 @@ def _terminate_as_interrupt():
 
 
 def run(args) -> int:
-    from hift.cli.common import set_threads
-    from hift.evaluation.benchmarks import load_benchmark
+    from hift.cli.common import load_benchmark_for, set_threads
     from hift.evaluation.experiment import run_benchmark
     from hift.evaluation.results import warnings_to_stderr
 
     with warnings_to_stderr():
         set_threads(args.threads)
-        benchmark = load_benchmark(args.dataset, args.root, args.sequences, frames=True)
+        benchmark = load_benchmark_for(args, frames=True)
         make_tracker = _tracker_factory(args)
         name = args.name or args.tracker
         try:

@@ -98,6 +98,12 @@ class Benchmark:
     layout: str = ""
     attribute_names: Dict[str, str] = field(default_factory=dict)
     complete: bool = True                    # all sequences of the benchmark are present
+    base: str = ""                           # the benchmark a derived one (TRE segments) comes from
+
+    @property
+    def dataset(self) -> str:
+        """The benchmark whose conventions apply (``name`` itself unless derived)."""
+        return self.base or self.name
 
     def __iter__(self) -> Iterator[Sequence]:
         return iter(self.sequences)
@@ -467,3 +473,36 @@ def load_benchmark(dataset: str, root: Union[str, Path], sequences: Union[None, 
     if not root.is_dir():
         raise InputError(f"{name}: {root} is not a folder")
     return _READERS[name](name, root, parse_sequence_list(sequences), frames)
+
+
+def segment_starts(ground_truth: np.ndarray, count: int) -> List[int]:
+    """0-based first frames of the ``count`` runs of OTB's temporal robustness evaluation (TRE; Wu et
+    al., CVPR 2013): frame ``floor(k n / count)`` for k = 0 .. count - 1, each moved forward to the
+    next frame with a valid box (finite, w and h > 0), duplicates dropped."""
+    valid = np.all(np.isfinite(ground_truth), axis=1) & (ground_truth[:, 2] > 0) & (ground_truth[:, 3] > 0)
+    n = len(ground_truth)
+    starts: List[int] = []
+    for k in range(count):
+        candidates = np.flatnonzero(valid[k * n // count:]) + k * n // count
+        if candidates.size and int(candidates[0]) not in starts:
+            starts.append(int(candidates[0]))
+    return starts
+
+
+def temporal_segments(benchmark: Benchmark, count: int) -> Benchmark:
+    """The TRE benchmark of ``benchmark``: every sequence becomes the runs from each of its
+    :func:`segment_starts` to its last frame, named ``<seq>_from<first frame, 1-based, 4 digits>``.
+    The result is named ``<name>_TRE<count>`` (its results sit apart from the one-pass ones) and
+    keeps ``benchmark``'s scoring conventions. Each run is scored like a sequence, so a report's
+    mean weighs every run the same."""
+    if count < 2:
+        raise InputError(f"{benchmark.name}: TRE needs at least 2 runs per sequence, got {count}")
+    segments = []
+    for sequence in benchmark:
+        for start in segment_starts(sequence.ground_truth, count):
+            segments.append(Sequence(
+                f"{sequence.name}_from{start + 1:04d}", sequence.frame_paths[start:],
+                sequence.ground_truth[start:], sequence.attributes,
+                None if sequence.absent is None else sequence.absent[start:], None))
+    return Benchmark(f"{benchmark.name}_TRE{count}", benchmark.root, segments, benchmark.layout,
+                     dict(benchmark.attribute_names), benchmark.complete, benchmark.dataset)

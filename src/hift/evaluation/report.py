@@ -96,7 +96,9 @@ def evaluate(benchmark: Benchmark, results_dir: Union[str, Path], trackers: Opti
     names = list(trackers) if trackers else list_trackers(results_dir, benchmark.name)
     report = Report(benchmark.name, convention, {}, len(benchmark), dict(benchmark.attribute_names))
     if not benchmark.complete:
-        report.notes.append(f"only {len(benchmark)} sequences of {benchmark.name}: not comparable with the full benchmark")
+        part = (f"{len(benchmark)} TRE runs of a partial {benchmark.dataset}" if benchmark.base
+                else f"only {len(benchmark)} sequences of {benchmark.name}")
+        report.notes.append(f"{part}: not comparable with the full benchmark")
     for name in names:
         tracker_dir = folder / name
         if not tracker_dir.is_dir():
@@ -109,7 +111,7 @@ def evaluate(benchmark: Benchmark, results_dir: Union[str, Path], trackers: Opti
                 raise InputError(f"{name}: no result for sequence {sequence.name} ({path})")
             boxes = fit_to_frames(read_boxes(path), len(sequence), str(path))
             per_sequence[sequence.name] = conv.score_sequence(
-                boxes, sequence.ground_truth, convention, benchmark.name, sequence.absent)
+                boxes, sequence.ground_truth, convention, benchmark.dataset, sequence.absent)
             time_file = find_time_file(path)
             if time_file is not None:
                 times.append(read_times(time_file))
