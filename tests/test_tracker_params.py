@@ -38,6 +38,9 @@ def frames(tmp_path_factory):
     ({"instance_size": 287.5}, "instance_size must be an integer"),
     ({"min_size": 0}, "min_size must be positive"),
     ({"cls1_weight": 0, "cls2_weight": 0}, "cannot both be 0"),
+    ({"template_update": 1.2}, "template_update must lie in [0, 1]"),
+    ({"template_update_every": 0}, "template_update_every must be positive"),
+    ({"template_update_every": 2.5}, "template_update_every must be an integer"),
 ])
 def test_bad_overrides_are_one_line_input_errors(overrides, needle):
     with pytest.raises(InputError) as error:
@@ -103,3 +106,89 @@ def test_param_is_refused_for_peer_trackers(tmp_path, capsys):
     code = main(["test", "--dataset", "folder", "--root", str(tmp_path / "bench"), "--tracker", "csrt",
                  "--results", str(tmp_path / "r"), "--param", "lr=0.1"])
     assert code == 2 and "--param is for --tracker hift" in capsys.readouterr().err
+
+
+class _Spy:
+    """A backend wrapper that records the template crops it is asked to blend."""
+
+    def __init__(self, inner):
+        self.inner, self.blends = inner, []
+
+    def set_template(self, patch):
+        self.inner.set_template(patch)
+
+    def predict(self, patch):
+        return self.inner.predict(patch)
+
+    def blend_template(self, patch, weight):
+        self.blends.append((patch.copy(), weight))
+        self.inner.blend_template(patch, weight)
+
+
+def _track(tracker, frames):
+    folder, box = frames
+    images = [cv2.imread(str(path)) for path in sorted(folder.glob("*.png"))]
+    tracker.init(images[0], box)
+    return [tracker.update(image)[0] for image in images[1:]]
+
+
+def test_template_update_blends_the_first_template_with_the_latest(checkpoint, frames):
+    tracker = HiFTTracker.from_checkpoint(checkpoint, device="cpu", template_update=0.25, template_update_every=2)
+    torch_backend = tracker.backend
+    tracker.backend = spy = _Spy(torch_backend)
+    _track(tracker, frames)
+    assert [weight for _, weight in spy.blends] == [0.25, 0.25]  # after updates 2 and 4 of 5
+    assert spy.blends[-1][0].shape == (127, 127, 3)
+    first = torch_backend.first_template_features
+    with torch.inference_mode():
+        latest = torch_backend.model.extract(torch_backend._tensor(spy.blends[-1][0]))
+    for blended, a, b in zip(torch_backend.template_features, first, latest):
+        assert torch.allclose(blended, 0.75 * a + 0.25 * b, atol=1e-6)
+        assert not torch.allclose(blended, a, atol=1e-4)  # the update changed the template
+
+    fixed = HiFTTracker.from_checkpoint(checkpoint, device="cpu")  # published: the template never changes
+    fixed.backend = spy = _Spy(fixed.backend)
+    _track(fixed, frames)
+    assert spy.blends == [] and fixed.backend.inner.template_features is fixed.backend.inner.first_template_features
+
+
+def test_backends_blend_templates_alike(checkpoint, tmp_path):
+    from hift.deploy.backends import make_backend, make_onnx_backend
+    from hift.io.checkpoint import load_model
+
+    model = load_model(checkpoint, device="cpu")
+    rng = np.random.default_rng(0)
+    first, latest = (rng.integers(0, 256, (127, 127, 3), dtype=np.uint8) for _ in range(2))
+    search = rng.integers(0, 256, (287, 287, 3), dtype=np.uint8)
+    outputs = {}
+    for name in ("eager", "fused", "onnxruntime"):
+        if name == "eager":
+            backend = HiFTTracker(model, device="cpu").backend
+        elif name == "fused":
+            backend = make_backend(name, model, "cpu")
+        else:
+            pytest.importorskip("onnxruntime")
+            backend = make_onnx_backend(model, directory=tmp_path, threads=1)  # not the user's cache
+        backend.set_template(first)
+        before = backend.predict(search)
+        backend.blend_template(latest, 0.4)
+        outputs[name] = backend.predict(search)
+        assert not np.allclose(outputs[name][0], before[0], atol=1e-4)
+    for name in ("fused", "onnxruntime"):
+        for got, want in zip(outputs[name], outputs["eager"]):
+            np.testing.assert_allclose(got, want, atol=2e-3)
+
+
+def test_template_update_needs_a_backend_that_can_blend(frames):
+    class PlainBackend:
+        name = "plain"
+
+        def set_template(self, patch):
+            pass
+
+        def predict(self, patch):
+            raise AssertionError("not reached")
+
+    tracker = HiFTTracker(params=TrackerParams(template_update=0.3), backend=PlainBackend())
+    with pytest.raises(InputError, match="template_update needs a backend that can blend templates; plain cannot"):
+        _track(tracker, frames)

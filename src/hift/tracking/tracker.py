@@ -24,6 +24,11 @@ class TrackerParams:
 
     ``cls1_weight`` and ``cls2_weight`` are the published ``w2`` and ``w3`` (weights of the
     two-class softmax score and of the circular-label score).
+
+    ``template_update`` is not in the published tracker (0 = its fixed first-frame template): every
+    ``template_update_every`` frames the template features become ``(1 - u) x`` the first frame's
+    ``+ u x`` those of a template crop at the current box (a linear template update, anchored to the
+    first frame so that the template cannot drift away from the target for good).
     """
 
     exemplar_size: int = 127
@@ -35,6 +40,8 @@ class TrackerParams:
     cls1_weight: float = 1.0
     cls2_weight: float = 1.0
     min_size: float = 10.0
+    template_update: float = 0.0
+    template_update_every: int = 5
 
     def with_overrides(self, overrides: Mapping[str, Any], where: str = "tracker parameters") -> "TrackerParams":
         """A copy with ``overrides`` applied; unknown names and out-of-range values are one-line
@@ -63,13 +70,13 @@ class TrackerParams:
         """Ranges that keep the tracker meaningful (weights and rates in [0, 1], sizes positive)."""
         from hift.errors import InputError
 
-        for name in ("window_influence", "lr"):
+        for name in ("window_influence", "lr", "template_update"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise InputError(f"{where}: {name} must lie in [0, 1], got {getattr(self, name)}")
         for name in ("penalty_k", "cls1_weight", "cls2_weight"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise InputError(f"{where}: {name} must be finite and >= 0, got {getattr(self, name)}")
-        for name in ("exemplar_size", "instance_size", "context_amount", "min_size"):
+        for name in ("exemplar_size", "instance_size", "context_amount", "min_size", "template_update_every"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise InputError(f"{where}: {name} must be positive, got {getattr(self, name)}")
         if self.cls1_weight + self.cls2_weight == 0:
@@ -124,7 +131,14 @@ class TorchBackend:
 
     @torch.inference_mode()
     def set_template(self, template_patch: np.ndarray) -> None:
-        self.template_features = self.model.extract(self._tensor(template_patch))
+        self.template_features = self.first_template_features = self.model.extract(self._tensor(template_patch))
+
+    @torch.inference_mode()
+    def blend_template(self, template_patch: np.ndarray, weight: float) -> None:
+        """Template features = (1 - weight) x the first template's + weight x ``template_patch``'s."""
+        latest = self.model.extract(self._tensor(template_patch))
+        self.template_features = [(1 - weight) * first + weight * new
+                                  for first, new in zip(self.first_template_features, latest)]
 
     @torch.inference_mode()
     def predict(self, search_patch: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -189,8 +203,14 @@ class HiFTTracker:
         self.template_side = round(context_size(w, h, p.context_amount))
         self.channel_mean = np.mean(frame, axis=(0, 1))
         template = crop_patch(frame, self.center, p.exemplar_size, self.template_side, self.channel_mean)
+        if p.template_update > 0 and not hasattr(self.backend, "blend_template"):
+            from hift.errors import InputError
+
+            raise InputError(f"template_update needs a backend that can blend templates; "
+                             f"{getattr(self.backend, 'name', type(self.backend).__name__)} cannot")
         self.backend.set_template(template)
         self.window = None
+        self.frames_tracked = 0
 
     def update(self, frame: np.ndarray) -> Tuple[Tuple[float, float, float, float], float]:
         if self.center is None:
@@ -231,4 +251,9 @@ class HiFTTracker:
         height = max(p.min_size, min(height, frame_height))
         self.center = np.array([cx, cy])
         self.size = np.array([width, height])
+        self.frames_tracked += 1
+        if p.template_update > 0 and self.frames_tracked % p.template_update_every == 0:
+            side = round(context_size(width, height, p.context_amount))
+            self.backend.blend_template(crop_patch(frame, self.center, p.exemplar_size, side, self.channel_mean),
+                                        p.template_update)
         return (float(cx - width / 2), float(cy - height / 2), float(width), float(height)), float(score[best])
