@@ -36,8 +36,8 @@ def add_tracker_param_argument(parser) -> None:
     """``--param NAME=VALUE`` (repeatable): override a tracker parameter of the checkpoint."""
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                         help="hift only: set a tracker parameter (window_influence, penalty_k, lr, cls1_weight, "
-                             "cls2_weight, context_amount, min_size, ...), over the checkpoint's own "
-                             "(the published values when it has none); may repeat")
+                             "cls2_weight, context_amount, min_size, template_update, template_update_every), over "
+                             "the checkpoint's own (the published values when it has none); may repeat")
 
 
 def add_segments_argument(parser) -> None:
