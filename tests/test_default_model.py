@@ -57,4 +57,4 @@ def test_demo_runs_offline_with_the_default_model(tmp_path):
     assert auc > AUC_FLOOR, auc
 
 
-AUC_FLOOR = 0.3  # measured 0.374 with the shipped model (hift demo, fused, this CPU)
+AUC_FLOOR = 0.3  # measured 0.376 with the shipped model (hift demo, fused, this CPU; session 5)
