@@ -48,12 +48,12 @@ def add_segments_argument(parser) -> None:
                              "RESULTS/<dataset>_TRE<K>/, one row per run")
 
 
-def load_benchmark_for(args, frames: bool):
+def load_benchmark_for(dataset: str, root, sequences, segments: Optional[int], frames: bool):
     """The benchmark of ``--dataset/--root/--sequences``, split into TRE runs when ``--segments`` is given."""
     from hift.evaluation.benchmarks import load_benchmark, temporal_segments
 
-    benchmark = load_benchmark(args.dataset, args.root, args.sequences, frames=frames)
-    return temporal_segments(benchmark, args.segments) if args.segments is not None else benchmark
+    benchmark = load_benchmark(dataset, root, sequences, frames=frames)
+    return temporal_segments(benchmark, segments) if segments is not None else benchmark
 
 
 def parse_params(items) -> dict:

@@ -48,7 +48,8 @@ def _roots(datasets, roots):
 
 def run(args) -> int:
     from hift.evaluation import report as rep
-    from hift.evaluation.benchmarks import canonical_name, load_benchmark, temporal_segments
+    from hift.cli.common import load_benchmark_for
+    from hift.evaluation.benchmarks import canonical_name
     from hift.evaluation.results import warnings_to_stderr
     from hift.io.atomic import write_text_atomic
 
@@ -56,9 +57,7 @@ def run(args) -> int:
     reports = []
     with warnings_to_stderr():
         for dataset, root in zip(datasets, _roots(datasets, args.root)):
-            benchmark = load_benchmark(dataset, root, args.sequences, frames=False)
-            if args.segments is not None:
-                benchmark = temporal_segments(benchmark, args.segments)
+            benchmark = load_benchmark_for(dataset, root, args.sequences, args.segments, frames=False)
             reports.append(rep.evaluate(benchmark, args.results, args.trackers, args.convention))
     mean = rep.mean_report(reports) if len(reports) > 1 else None
     shown = reports + ([mean] if mean is not None else [])

@@ -87,7 +87,7 @@ def run(args) -> int:
 
     with warnings_to_stderr():
         set_threads(args.threads)
-        benchmark = load_benchmark_for(args, frames=True)
+        benchmark = load_benchmark_for(args.dataset, args.root, args.sequences, args.segments, frames=True)
         make_tracker = _tracker_factory(args)
         name = args.name or args.tracker
         try:

@@ -36,18 +36,14 @@ class FusedBackend:
         self.network = FusedHiFT(model, torch.device(device))
 
     def set_template(self, template_patch: np.ndarray) -> None:
-        self.first_template_features = self._template_features(template_patch)
+        self.first_template_features = self.network.template_features(template_patch)
         self.network.set_template_features(self.first_template_features)
 
     def blend_template(self, template_patch: np.ndarray, weight: float) -> None:
         """Template = (1 - weight) x the first template's features + weight x ``template_patch``'s."""
-        latest = self._template_features(template_patch)
+        latest = self.network.template_features(template_patch)
         self.network.set_template_features([(1 - weight) * first + weight * new
                                             for first, new in zip(self.first_template_features, latest)])
-
-    def _template_features(self, patch: np.ndarray):
-        with torch.inference_mode():
-            return self.network.extract(self.network.patch_tensor(patch), template=True)
 
     def predict(self, search_patch: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         outputs = self.network.predict_tensors(search_patch)
@@ -118,7 +114,7 @@ class OnnxRuntimeBackend:
         ort = _require_onnxruntime()
         features = self.template_session.run_with_ort_values(
             self.feature_names, {self.template_input: ort.OrtValue.ortvalue_from_numpy(self._input(template_patch))})
-        self._first_features = [value.numpy() for value in features]
+        self._first_features = features  # OrtValues; read back only if the template is blended
         self._bind_template(features)
 
     def blend_template(self, template_patch: np.ndarray, weight: float) -> None:
@@ -126,7 +122,7 @@ class OnnxRuntimeBackend:
         ort = _require_onnxruntime()
         latest = self.template_session.run(self.feature_names, {self.template_input: self._input(template_patch)})
         # the bound values view these arrays: keep them alive while they are bound
-        self._blended = [((1 - weight) * first + weight * new).astype(np.float32)
+        self._blended = [((1 - weight) * first.numpy() + weight * new).astype(np.float32)
                          for first, new in zip(self._first_features, latest)]
         self._bind_template([ort.OrtValue.ortvalue_from_numpy(array) for array in self._blended])
 

@@ -449,9 +449,13 @@ class FusedHiFT:
             kernels.append(kernel.contiguous() if self.device.type != "cpu" else kernel)
         self.template_kernels = kernels
 
-    def set_template(self, patch: np.ndarray) -> None:
+    def template_features(self, patch: np.ndarray) -> List[torch.Tensor]:
+        """Backbone features of a template crop (before they become correlation kernels)."""
         with torch.inference_mode():
-            self.set_template_features(self.extract(self.patch_tensor(patch), template=True))
+            return self.extract(self.patch_tensor(patch), template=True)
+
+    def set_template(self, patch: np.ndarray) -> None:
+        self.set_template_features(self.template_features(patch))
 
     def correlate(self, search_features: Sequence[torch.Tensor]) -> List[torch.Tensor]:
         """Depth-wise correlation with the stored template kernels, then down-sampling to the grid."""
