@@ -13,7 +13,7 @@ onnx = pytest.importorskip("onnx", reason="the 'onnx' extra (onnx, onnxruntime) 
 ort = pytest.importorskip("onnxruntime", reason="the 'onnx' extra (onnx, onnxruntime) is not installed")
 
 from hift.deploy.backends import OnnxRuntimeBackend, make_onnx_backend  # noqa: E402
-from hift.deploy.onnx_export import FEATURE_NAMES, export_onnx  # noqa: E402
+from hift.deploy.onnx_export import FEATURE_NAMES, SEARCH_FEATURE_NAMES, export_onnx  # noqa: E402
 from hift.io.checkpoint import load_model  # noqa: E402
 from hift.tracking.tracker import HiFTTracker  # noqa: E402
 
@@ -42,7 +42,7 @@ def test_export_writes_two_valid_graphs_and_leaves_the_model_in_eval_mode(model,
     assert [i.name for i in template.graph.input] == ["template"]
     assert [o.name for o in template.graph.output] == list(FEATURE_NAMES)
     assert [i.name for i in search.graph.input] == ["search", *FEATURE_NAMES]
-    assert [o.name for o in search.graph.output] == ["cls1", "cls2", "loc"]
+    assert [o.name for o in search.graph.output] == ["cls1", "cls2", "loc", *SEARCH_FEATURE_NAMES]
     description = json.loads((out / "hift_onnx.json").read_text())
     assert description["model_config"]["modulation_layout"] == "published"
 
@@ -54,14 +54,17 @@ def test_both_graphs_agree_with_pytorch(model, exported, tag):
     z, x = vectors[f"{tag}_z"], vectors[f"{tag}_x"]
     with torch.inference_mode():
         features = [f.numpy() for f in model.extract(torch.from_numpy(z))]
-        expected = model.head_forward(model.extract(torch.from_numpy(x)), [torch.from_numpy(f) for f in features])
+        search_levels = model.extract(torch.from_numpy(x))
+        expected = model.head_forward(search_levels, [torch.from_numpy(f) for f in features])
+        expected.update({name: level for name, level in zip(SEARCH_FEATURE_NAMES, search_levels)})
     template = ort.InferenceSession(str(paths["template"]), providers=["CPUExecutionProvider"])
     for name, got, reference in zip(FEATURE_NAMES, template.run(list(FEATURE_NAMES), {"template": z}), features):
         assert got.shape == reference.shape and _close(got, reference), (name, np.abs(got - reference).max())
     search = ort.InferenceSession(str(paths["search"]), providers=["CPUExecutionProvider"])
     # the search graph on the PyTorch template features, so that each graph is checked on its own
-    outputs = search.run(["cls1", "cls2", "loc"], {"search": x, **dict(zip(FEATURE_NAMES, features))})
-    for key, got in zip(("cls1", "cls2", "loc"), outputs):
+    names = ["cls1", "cls2", "loc", *SEARCH_FEATURE_NAMES]
+    outputs = search.run(names, {"search": x, **dict(zip(FEATURE_NAMES, features))})
+    for key, got in zip(names, outputs):
         reference = expected[key].numpy()
         assert got.shape == reference.shape and _close(got, reference), (key, np.abs(got - reference).max())
 

@@ -41,6 +41,10 @@ def frames(tmp_path_factory):
     ({"template_update": 1.2}, "template_update must lie in [0, 1]"),
     ({"template_update_every": 0}, "template_update_every must be positive"),
     ({"template_update_every": 2.5}, "template_update_every must be an integer"),
+    ({"online_filter": 2}, "online_filter must be 0 (off) or 1 (on)"),
+    ({"online_lr": 1.5}, "online_lr must lie in [0, 1]"),
+    ({"online_mask": 0}, "online_mask must be positive"),
+    ({"online_sigma": -1}, "online_sigma must be positive"),
 ])
 def test_bad_overrides_are_one_line_input_errors(overrides, needle):
     with pytest.raises(InputError) as error:
@@ -179,7 +183,11 @@ def test_backends_blend_templates_alike(checkpoint, tmp_path):
             np.testing.assert_allclose(got, want, atol=2e-3)
 
 
-def test_template_update_needs_a_backend_that_can_blend(frames):
+@pytest.mark.parametrize("parameter, needle", [
+    ("template_update=0.3", "template_update needs a backend that can blend templates; the plain backend cannot"),
+    ("online_filter=1", "online_filter needs a backend that gives its backbone features; the plain backend cannot"),
+])
+def test_tracker_extensions_need_a_backend_that_can_do_them(parameter, needle, frames):
     class PlainBackend:
         name = "plain"
 
@@ -189,6 +197,8 @@ def test_template_update_needs_a_backend_that_can_blend(frames):
         def predict(self, patch):
             raise AssertionError("not reached")
 
-    tracker = HiFTTracker(params=TrackerParams(template_update=0.3), backend=PlainBackend())
-    with pytest.raises(InputError, match="template_update needs a backend that can blend templates; plain cannot"):
+    name, value = parameter.split("=")
+    tracker = HiFTTracker(params=TrackerParams().with_overrides({name: value}), backend=PlainBackend())
+    with pytest.raises(InputError) as error:
         _track(tracker, frames)
+    assert str(error.value) == needle

@@ -35,9 +35,16 @@ def resolve_weights(weights: Optional[str]) -> str:
 def add_tracker_param_argument(parser) -> None:
     """``--param NAME=VALUE`` (repeatable): override a tracker parameter of the checkpoint."""
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
-                        help="hift only: set a tracker parameter (window_influence, penalty_k, lr, cls1_weight, "
-                             "cls2_weight, context_amount, min_size, template_update, template_update_every), over "
+                        help="hift only: set a tracker parameter (" + ", ".join(_tracker_param_names()) + "), over "
                              "the checkpoint's own (the published values when it has none); may repeat")
+
+
+def _tracker_param_names():
+    from dataclasses import fields
+
+    from hift.tracking.tracker import TrackerParams
+
+    return [f.name for f in fields(TrackerParams) if f.name not in ("exemplar_size", "instance_size")]
 
 
 def add_segments_argument(parser) -> None:

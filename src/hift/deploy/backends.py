@@ -19,6 +19,7 @@ from typing import Optional, Tuple, Union
 import numpy as np
 import torch
 
+from hift.deploy.onnx_export import LAYOUT_VERSION, SEARCH_FEATURE_NAMES
 from hift.errors import HiftError, InputError
 
 BACKENDS = ("eager", "fused", "onnxruntime", "int8")
@@ -45,8 +46,15 @@ class FusedBackend:
         self.network.set_template_features([(1 - weight) * first + weight * new
                                             for first, new in zip(self.first_template_features, latest)])
 
+    def features(self, patch: np.ndarray):
+        """Backbone features (high, middle, low) of a crop."""
+        with torch.inference_mode():
+            return self.network.extract(self.network.patch_tensor(patch))
+
     def predict(self, search_patch: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        outputs = self.network.predict_tensors(search_patch)
+        with torch.inference_mode():
+            self.search_features = self.network.extract(self.network.patch_tensor(search_patch))
+            outputs = self.network.head_forward(self.search_features)
         if outputs["loc"].device.type != "cpu":
             outputs = {k: v.cpu() for k, v in outputs.items()}
         return tuple(outputs[k][0].numpy() for k in ("cls1", "cls2", "loc"))
@@ -97,6 +105,9 @@ class OnnxRuntimeBackend:
         self.template_path, self.search_path = Path(template_path), Path(search_path)
         self.feature_names = [o.name for o in self.template_session.get_outputs()]
         self.output_names = [o.name for o in self.search_session.get_outputs()]
+        if all(name in self.output_names for name in SEARCH_FEATURE_NAMES):
+            # graphs of layout version 1 lack the search levels: no online filter with them
+            self.features = self._features
         self.search_input = self.search_session.get_inputs()[0].name
         self.template_input = self.template_session.get_inputs()[0].name
         self._buffers = {}
@@ -140,7 +151,13 @@ class OnnxRuntimeBackend:
         self._binding.bind_cpu_input(self.search_input, buffer)
         self.search_session.run_with_iobinding(self._binding)
         outputs = dict(zip(self.output_names, self._binding.copy_outputs_to_cpu()))
+        self.search_features = [outputs[name] for name in SEARCH_FEATURE_NAMES if name in outputs]
         return tuple(outputs[k][0] for k in ("cls1", "cls2", "loc"))
+
+    def _features(self, patch: np.ndarray):
+        """Backbone levels of a search-sized crop (runs the search graph; the template must be set)."""
+        self.predict(patch)
+        return self.search_features
 
 
 def _onnx_cache_dir() -> Path:
@@ -171,7 +188,7 @@ def make_onnx_backend(model: torch.nn.Module, int8: bool = False, directory: Opt
     _require_onnxruntime()
     cached = directory is None
     if cached:
-        directory = _onnx_cache_dir() / model_fingerprint(model)
+        directory = _onnx_cache_dir() / f"{model_fingerprint(model)}-v{LAYOUT_VERSION}"
     directory = Path(directory)
     template_path, search_path = directory / "template.onnx", directory / "search.onnx"
     int8_path = directory / "search_int8.onnx"

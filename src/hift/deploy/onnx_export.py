@@ -4,8 +4,10 @@
   ``template_high``, ``template_middle``, ``template_low`` (the three backbone levels). It runs
   once per target.
 - ``search.onnx``: the search branch and the head, ``search`` (1, 3, 287, 287) plus the three
-  template features as inputs -> ``cls1`` (1, 2, 11, 11), ``cls2`` (1, 1, 11, 11), ``loc`` (1, 4, 11, 11).
-  It runs once per frame.
+  template features as inputs -> ``cls1`` (1, 2, 11, 11), ``cls2`` (1, 1, 11, 11), ``loc`` (1, 4, 11, 11),
+  and the search crop's own backbone levels ``search_high``, ``search_middle``, ``search_low``
+  (what the tracker's online filter learns on; a runtime without it may ignore them). It runs
+  once per frame.
 
 The graphs are traced from the eval-mode PyTorch model (the published layout quirk of the
 modulation layer included), with constant folding; onnxruntime folds BatchNorm into the
@@ -27,6 +29,9 @@ from hift.errors import HiftError, InputError
 OPSET = 17
 FEATURE_NAMES = ("template_high", "template_middle", "template_low")
 OUTPUT_NAMES = ("cls1", "cls2", "loc")
+SEARCH_FEATURE_NAMES = ("search_high", "search_middle", "search_low")
+# Bumped when the graphs' inputs or outputs change, so that cached exports are redone.
+LAYOUT_VERSION = 2
 
 
 class TemplateBranch(nn.Module):
@@ -42,15 +47,16 @@ class TemplateBranch(nn.Module):
 
 
 class SearchBranch(nn.Module):
-    """search (1, 3, 287, 287) + template levels -> cls1, cls2, loc."""
+    """search (1, 3, 287, 287) + template levels -> cls1, cls2, loc and the search levels."""
 
     def __init__(self, model: nn.Module):
         super().__init__()
         self.model = model
 
     def forward(self, search, template_high, template_middle, template_low):
-        outputs = self.model.head_forward(self.model.extract(search), [template_high, template_middle, template_low])
-        return outputs["cls1"], outputs["cls2"], outputs["loc"]
+        search_features = self.model.extract(search)
+        outputs = self.model.head_forward(search_features, [template_high, template_middle, template_low])
+        return (outputs["cls1"], outputs["cls2"], outputs["loc"], *search_features)
 
 
 def _export(module: nn.Module, inputs, path: Path, input_names, output_names) -> None:
@@ -90,7 +96,8 @@ def export_onnx(model: nn.Module, out_dir: Union[str, Path], exemplar_size: int 
             _export(TemplateBranch(model).eval(), (template,), tmp, ["template"], FEATURE_NAMES)
             onnx.checker.check_model(str(tmp))
         with atomic_path(paths["search"]) as tmp:
-            _export(SearchBranch(model).eval(), (search, *features), tmp, ["search", *FEATURE_NAMES], OUTPUT_NAMES)
+            _export(SearchBranch(model).eval(), (search, *features), tmp, ["search", *FEATURE_NAMES],
+                    OUTPUT_NAMES + SEARCH_FEATURE_NAMES)
             onnx.checker.check_model(str(tmp))
     except (RuntimeError, onnx.checker.ValidationError) as error:
         raise HiftError(f"{out_dir}: ONNX export failed ({str(error).strip().splitlines()[0][:160]})") from None
@@ -99,12 +106,13 @@ def export_onnx(model: nn.Module, out_dir: Union[str, Path], exemplar_size: int 
     description = {
         "format": "hift-onnx",
         "opset": OPSET,
+        "layout_version": LAYOUT_VERSION,
         "template": {"file": "template.onnx", "input": {"template": [1, 3, exemplar_size, exemplar_size]},
                      "outputs": {name: list(f.shape) for name, f in zip(FEATURE_NAMES, features)}},
         "search": {"file": "search.onnx",
                    "inputs": {"search": [1, 3, instance_size, instance_size],
                               **{name: list(f.shape) for name, f in zip(FEATURE_NAMES, features)}},
-                   "outputs": list(OUTPUT_NAMES)},
+                   "outputs": list(OUTPUT_NAMES + SEARCH_FEATURE_NAMES)},
         "pixels": "BGR float32 0..255, no normalisation",
         "model_config": _config_dict(model),
     }

@@ -13,9 +13,15 @@ from typing import Any, Mapping, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from hift.models.grid import decode_loc_to_center_boxes
+from hift.models.grid import OFFSET as GRID_OFFSET, STRIDE as GRID_STRIDE, decode_loc_to_center_boxes
 from hift.tracking.crop import context_size, crop_patch, patch_to_tensor_layout
+from hift.tracking.online import CorrelationFilter, peak_position, stack_levels
 from hift.tracking.scoring import combined_score, cosine_window, scale_ratio_penalty, windowed_score
+
+# The online filter works on the backbone's stride-8 maps; feature cell u is taken to sit at crop
+# pixel 8 u + 8 (an error in the offset cancels: training labels and read-out use the same map).
+FEATURE_STRIDE = 8
+FEATURE_OFFSET = 8
 
 
 @dataclass
@@ -29,6 +35,13 @@ class TrackerParams:
     ``template_update_every`` frames the template features become ``(1 - u) x`` the first frame's
     ``+ u x`` those of a template crop at the current box (a linear template update, anchored to the
     first frame so that the template cannot drift away from the target for good).
+
+    ``online_filter`` is not in the published tracker either (0 = off): 1 locates the target with a
+    correlation filter learnt online on the search crop's backbone features
+    (:mod:`hift.tracking.online`), and the network's box at the grid cell nearest to the filter's
+    peak gives the size. ``online_lr`` is the filter's learning rate, ``online_sigma`` its label's
+    standard deviation and ``online_mask`` its training window, both in target sizes;
+    ``online_lambda`` its relative regularisation.
     """
 
     exemplar_size: int = 127
@@ -42,6 +55,11 @@ class TrackerParams:
     min_size: float = 10.0
     template_update: float = 0.0
     template_update_every: int = 5
+    online_filter: int = 0
+    online_lr: float = 0.02
+    online_sigma: float = 0.25
+    online_lambda: float = 0.01
+    online_mask: float = 1.5
 
     def with_overrides(self, overrides: Mapping[str, Any], where: str = "tracker parameters") -> "TrackerParams":
         """A copy with ``overrides`` applied; unknown names and out-of-range values are one-line
@@ -70,15 +88,18 @@ class TrackerParams:
         """Ranges that keep the tracker meaningful (weights and rates in [0, 1], sizes positive)."""
         from hift.errors import InputError
 
-        for name in ("window_influence", "lr", "template_update"):
+        for name in ("window_influence", "lr", "template_update", "online_lr"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise InputError(f"{where}: {name} must lie in [0, 1], got {getattr(self, name)}")
         for name in ("penalty_k", "cls1_weight", "cls2_weight"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise InputError(f"{where}: {name} must be finite and >= 0, got {getattr(self, name)}")
-        for name in ("exemplar_size", "instance_size", "context_amount", "min_size", "template_update_every"):
+        for name in ("exemplar_size", "instance_size", "context_amount", "min_size", "template_update_every",
+                     "online_sigma", "online_lambda", "online_mask"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise InputError(f"{where}: {name} must be positive, got {getattr(self, name)}")
+        if self.online_filter not in (0, 1):
+            raise InputError(f"{where}: online_filter must be 0 (off) or 1 (on), got {self.online_filter}")
         if self.cls1_weight + self.cls2_weight == 0:
             raise InputError(f"{where}: cls1_weight and cls2_weight cannot both be 0")
 
@@ -141,9 +162,16 @@ class TorchBackend:
                                   for first, new in zip(self.first_template_features, latest)]
 
     @torch.inference_mode()
+    def features(self, patch: np.ndarray):
+        """Backbone features (high, middle, low) of a crop."""
+        return self.model.extract(self._tensor(patch))
+
+    @torch.inference_mode()
     def predict(self, search_patch: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(cls1 (2,H,W), cls2 (1,H,W), loc (4,H,W)) as float32 numpy arrays."""
-        outputs = self.model.head_forward(self.model.extract(self._tensor(search_patch)), self.template_features)
+        """(cls1 (2,H,W), cls2 (1,H,W), loc (4,H,W)) as float32 numpy arrays; the search crop's
+        backbone features stay in ``search_features``."""
+        self.search_features = self.model.extract(self._tensor(search_patch))
+        outputs = self.model.head_forward(self.search_features, self.template_features)
         return tuple(outputs[k][0].float().cpu().numpy() for k in ("cls1", "cls2", "loc"))
 
     def _tensor(self, patch: np.ndarray) -> torch.Tensor:
@@ -203,19 +231,26 @@ class HiFTTracker:
         self.template_side = round(context_size(w, h, p.context_amount))
         self.channel_mean = np.mean(frame, axis=(0, 1))
         template = crop_patch(frame, self.center, p.exemplar_size, self.template_side, self.channel_mean)
-        if p.template_update > 0 and not hasattr(self.backend, "blend_template"):
-            from hift.errors import InputError
-
-            raise InputError(f"template_update needs a backend that can blend templates; "
-                             f"{getattr(self.backend, 'name', type(self.backend).__name__)} cannot")
+        self._require(p.template_update > 0, "template_update", "blend_template", "can blend templates")
+        self._require(p.online_filter, "online_filter", "features", "gives its backbone features")
         self.backend.set_template(template)
         self.window = None
         self.frames_tracked = 0
+        self.online = None
+        if p.online_filter:
+            self.online = CorrelationFilter(p.online_lambda, p.online_lr, p.online_mask)
+            search, scale = self._search_crop(frame)
+            self._train_online(stack_levels(self.backend.features(search)), self.center, scale)
 
-    def update(self, frame: np.ndarray) -> Tuple[Tuple[float, float, float, float], float]:
-        if self.center is None:
-            raise RuntimeError("call init() before update()")
-        frame = self._as_bgr(frame)
+    def _require(self, wanted, parameter: str, method: str, ability: str) -> None:
+        if wanted and not callable(getattr(self.backend, method, None)):
+            from hift.errors import InputError
+
+            name = getattr(self.backend, "name", type(self.backend).__name__)
+            raise InputError(f"{parameter} needs a backend that {ability}; the {name} backend cannot")
+
+    def _search_crop(self, frame: np.ndarray):
+        """(search crop around the current center, crop pixels per frame pixel)."""
         p = self.params
         frame_height, frame_width = frame.shape[:2]
         side = context_size(self.size[0], self.size[1], p.context_amount)
@@ -223,7 +258,25 @@ class HiFTTracker:
             side = self.template_side
         scale = p.exemplar_size / side
         search_side = round(side * (p.instance_size / p.exemplar_size))
-        search = crop_patch(frame, self.center, p.instance_size, search_side, self.channel_mean)
+        return crop_patch(frame, self.center, p.instance_size, search_side, self.channel_mean), scale
+
+    def _train_online(self, features: np.ndarray, crop_center: np.ndarray, scale: float) -> None:
+        """Fit (first frame) or update the online filter on the features of the search crop taken
+        around ``crop_center``, the target now being at ``self.center`` with ``self.size``."""
+        p = self.params
+        x, y = ((p.instance_size - 1) / 2 + (self.center - crop_center) * scale - FEATURE_OFFSET) / FEATURE_STRIDE
+        width, height = self.size * scale / FEATURE_STRIDE
+        sigma = max(p.online_sigma * math.sqrt(width * height), 0.5)
+        train = self.online.update if self.online.numerator is not None else self.online.fit
+        train(features, (y, x), (height, width), sigma)
+
+    def update(self, frame: np.ndarray) -> Tuple[Tuple[float, float, float, float], float]:
+        if self.center is None:
+            raise RuntimeError("call init() before update()")
+        frame = self._as_bgr(frame)
+        p = self.params
+        frame_height, frame_width = frame.shape[:2]
+        search, scale = self._search_crop(frame)
 
         cls1, cls2, loc = self.backend.predict(search)
         boxes = decode_loc_to_center_boxes(loc)  # (4, cells): cx, cy offsets, w, h in crop pixels
@@ -240,7 +293,20 @@ class HiFTTracker:
         best = int(np.argmax(np.where(np.isnan(ranked), -np.inf, ranked)))
 
         box = boxes[:, best] / scale
+        confidence = score[best]
+        if self.online is not None:
+            search_features = stack_levels(self.backend.search_features)
+            response = self.online.response(search_features)
+            row, col = peak_position(response)
+            peak = np.array([col, row]) * FEATURE_STRIDE + FEATURE_OFFSET  # (x, y) on the search crop
+            grid = int(math.isqrt(score.size))
+            j, i = (int(np.clip(round((v - GRID_OFFSET) / GRID_STRIDE), 0, grid - 1)) for v in peak)
+            best = i * grid + j
+            box = boxes[:, best] / scale
+            box[:2] = (peak - (p.instance_size - 1) / 2) / scale
+            confidence = float(response.max())
         lr = penalty[best] * score[best] * p.lr
+        crop_center = self.center
         cx = box[0] + self.center[0]
         cy = box[1] + self.center[1]
         width = self.size[0] * (1 - lr) + box[2] * lr
@@ -252,8 +318,10 @@ class HiFTTracker:
         self.center = np.array([cx, cy])
         self.size = np.array([width, height])
         self.frames_tracked += 1
+        if self.online is not None:
+            self._train_online(search_features, crop_center, scale)
         if p.template_update > 0 and self.frames_tracked % p.template_update_every == 0:
             side = round(context_size(width, height, p.context_amount))
             self.backend.blend_template(crop_patch(frame, self.center, p.exemplar_size, side, self.channel_mean),
                                         p.template_update)
-        return (float(cx - width / 2), float(cy - height / 2), float(width), float(height)), float(score[best])
+        return (float(cx - width / 2), float(cy - height / 2), float(width), float(height)), float(confidence)
