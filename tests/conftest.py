@@ -32,6 +32,18 @@ def reference_dir() -> Path:
     return shared_path("reference")
 
 
+def backends_of(model, onnx_dir):
+    """(name, backend) for the eager, fused and onnxruntime backends of one model, the ONNX graphs
+    written to ``onnx_dir`` (not the user's cache); skips the test when onnxruntime is absent."""
+    from hift.deploy.backends import make_backend, make_onnx_backend
+    from hift.tracking.tracker import HiFTTracker
+
+    yield "eager", HiFTTracker(model, device="cpu").backend
+    yield "fused", make_backend("fused", model, "cpu")
+    pytest.importorskip("onnxruntime")
+    yield "onnxruntime", make_onnx_backend(model, directory=onnx_dir, threads=1)
+
+
 def track_reference_sequence(tracker, frames, outputs):
     """Run ``tracker`` over the reference frames from the reference init box: (boxes, scores),
     the first entries being the init box and None, as in tracker_outputs.json."""

@@ -30,6 +30,7 @@ def test_shipped_tracker_parameters_are_used_by_default():
     assert tracker.params == TrackerParams().with_overrides(stored)
     assert tracker.params.window_influence == 0.55  # chosen on held-out data (MODEL.md)
     assert tracker.params.template_update == 0.2 and tracker.params.template_update_every == 5
+    assert tracker.params.online_filter == 1
 
 
 def test_loading_needs_neither_the_imagenet_weights_package_nor_shared(tmp_path):

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import backends_of
 from hift.tracking.online import (CorrelationFilter, circular_gaussian_label, peak_position, raised_cosine,
                                   stack_levels)
 from hift.tracking.tracker import HiFTTracker, TrackerParams
@@ -128,18 +129,9 @@ def test_tracker_with_the_online_filter_follows_a_moving_target(shipped_model):
 
 
 def test_backends_locate_alike_with_the_online_filter(shipped_model, tmp_path):
-    from hift.deploy.backends import make_backend, make_onnx_backend
-
     images, boxes = _moving_patch_clip(frames=6)
     tracks = {}
-    for name in ("eager", "fused", "onnxruntime"):
-        if name == "eager":
-            backend = HiFTTracker(shipped_model, device="cpu").backend
-        elif name == "fused":
-            backend = make_backend(name, shipped_model, "cpu")
-        else:
-            pytest.importorskip("onnxruntime")
-            backend = make_onnx_backend(shipped_model, directory=tmp_path, threads=1)  # not the user's cache
+    for name, backend in backends_of(shipped_model, tmp_path):
         tracker = HiFTTracker(params=TrackerParams(online_filter=1), backend=backend)
         tracker.init(images[0], boxes[0])
         tracks[name] = np.array([tracker.update(image)[0] for image in images[1:]])

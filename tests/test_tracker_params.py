@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import backends_of
 from hift.cli.main import main
 from hift.errors import InputError
 from hift.io.checkpoint import read_checkpoint, save_checkpoint
@@ -157,7 +158,6 @@ def test_template_update_blends_the_first_template_with_the_latest(checkpoint, f
 
 
 def test_backends_blend_templates_alike(checkpoint, tmp_path):
-    from hift.deploy.backends import make_backend, make_onnx_backend
     from hift.io.checkpoint import load_model
 
     model = load_model(checkpoint, device="cpu")
@@ -165,14 +165,7 @@ def test_backends_blend_templates_alike(checkpoint, tmp_path):
     first, latest = (rng.integers(0, 256, (127, 127, 3), dtype=np.uint8) for _ in range(2))
     search = rng.integers(0, 256, (287, 287, 3), dtype=np.uint8)
     outputs = {}
-    for name in ("eager", "fused", "onnxruntime"):
-        if name == "eager":
-            backend = HiFTTracker(model, device="cpu").backend
-        elif name == "fused":
-            backend = make_backend(name, model, "cpu")
-        else:
-            pytest.importorskip("onnxruntime")
-            backend = make_onnx_backend(model, directory=tmp_path, threads=1)  # not the user's cache
+    for name, backend in backends_of(model, tmp_path):
         backend.set_template(first)
         before = backend.predict(search)
         backend.blend_template(latest, 0.4)
