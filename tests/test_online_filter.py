@@ -141,3 +141,14 @@ def test_backends_locate_alike_with_the_online_filter(shipped_model, tmp_path):
 
 def test_published_parameters_leave_the_online_filter_off():
     assert TrackerParams().online_filter == 0
+
+
+def test_a_blank_frame_neither_moves_the_filter_nor_teaches_it(shipped_model):
+    images, boxes = _moving_patch_clip(frames=4)
+    tracker = HiFTTracker(shipped_model, TrackerParams(online_filter=1), device="cpu")
+    tracker.init(images[0], boxes[0])
+    tracker.update(images[1])
+    numerator = tracker.online.numerator.clone()
+    box, confidence = tracker.update(np.zeros_like(images[0]))
+    assert confidence == 0.0 and all(np.isfinite(box))
+    assert torch.equal(tracker.online.numerator, numerator)

@@ -22,6 +22,8 @@ from hift.tracking.scoring import combined_score, cosine_window, scale_ratio_pen
 # pixel 8 u + 8 (an error in the offset cancels: training labels and read-out use the same map).
 FEATURE_STRIDE = 8
 FEATURE_OFFSET = 8
+# Below this response (relative to the first frame's peak) the online filter has found nothing.
+MIN_ONLINE_PEAK = 0.1
 
 
 @dataclass
@@ -270,6 +272,18 @@ class HiFTTracker:
         train = self.online.update if self.online.numerator is not None else self.online.fit
         train(features, (y, x), (height, width), sigma)
 
+    def _locate(self, response: np.ndarray, boxes: np.ndarray, scale: float) -> Tuple[int, np.ndarray]:
+        """(grid cell nearest to the filter's peak, box: centre offset at the peak in frame pixels,
+        size of the network's box at that cell)."""
+        row, col = peak_position(response)
+        peak = np.array([col, row]) * FEATURE_STRIDE + FEATURE_OFFSET  # (x, y) on the search crop
+        grid = int(math.isqrt(boxes.shape[1]))
+        j, i = (int(np.clip(round((v - GRID_OFFSET) / GRID_STRIDE), 0, grid - 1)) for v in peak)
+        best = i * grid + j
+        box = boxes[:, best] / scale
+        box[:2] = (peak - (self.params.instance_size - 1) / 2) / scale
+        return best, box
+
     def update(self, frame: np.ndarray) -> Tuple[Tuple[float, float, float, float], float]:
         if self.center is None:
             raise RuntimeError("call init() before update()")
@@ -294,17 +308,16 @@ class HiFTTracker:
 
         box = boxes[:, best] / scale
         confidence = score[best]
+        located = False
         if self.online is not None:
             search_features = stack_levels(self.backend.search_features)
             response = self.online.response(search_features)
-            row, col = peak_position(response)
-            peak = np.array([col, row]) * FEATURE_STRIDE + FEATURE_OFFSET  # (x, y) on the search crop
-            grid = int(math.isqrt(score.size))
-            j, i = (int(np.clip(round((v - GRID_OFFSET) / GRID_STRIDE), 0, grid - 1)) for v in peak)
-            best = i * grid + j
-            box = boxes[:, best] / scale
-            box[:2] = (peak - (p.instance_size - 1) / 2) / scale
-            confidence = float(response.max())
+            # no peak worth the name (a blank frame; on real footage frames on the target peak at
+            # 0.4-0.9): keep the network's choice and learn nothing from this frame
+            located = bool(np.isfinite(response).all() and response.max() >= MIN_ONLINE_PEAK)
+            confidence = float(response.max()) if located else 0.0
+            if located:
+                best, box = self._locate(response, boxes, scale)
         lr = penalty[best] * score[best] * p.lr
         crop_center = self.center
         cx = box[0] + self.center[0]
@@ -318,7 +331,7 @@ class HiFTTracker:
         self.center = np.array([cx, cy])
         self.size = np.array([width, height])
         self.frames_tracked += 1
-        if self.online is not None:
+        if located:
             self._train_online(search_features, crop_center, scale)
         if p.template_update > 0 and self.frames_tracked % p.template_update_every == 0:
             side = round(context_size(width, height, p.context_amount))
