@@ -94,6 +94,30 @@ def test_stack_levels_takes_tensors_and_arrays():
     assert stacked[2:].abs().max() == 0
 
 
+def test_stack_levels_crops_levels_of_different_sizes_about_their_centres():
+    large = torch.arange(36.0).reshape(1, 1, 6, 6)
+    small = torch.zeros(1, 1, 4, 4)
+    stacked = stack_levels([large, small])
+    assert stacked.shape == (2, 4, 4)
+    assert torch.equal(stacked[0], large[0, 0, 1:5, 1:5])
+
+
+def test_online_filter_runs_on_the_published_alexnet_model():
+    from hift.models.hift import build_model
+
+    torch.manual_seed(0)
+    images, boxes = _moving_patch_clip(frames=3)
+    tracker = HiFTTracker(build_model().eval(), TrackerParams(online_filter=1), device="cpu")
+    tracker.init(images[0], boxes[0])
+    for image in images[1:]:
+        box, confidence = tracker.update(image)
+        assert all(np.isfinite(box)) and np.isfinite(confidence)
+    assert tracker.online.numerator.shape[-2:] == (26, 14)  # AlexNet's smallest level, 26 x 26
+    # no origin declared: the map is taken as centred on the crop
+    assert tracker.backend.feature_origin is None
+    np.testing.assert_array_equal(tracker._crop_centre_cell((26, 26)), [12.5, 12.5])
+
+
 def _moving_patch_clip(frames=12, step=(5, 3)):
     """A textured 40 x 30 patch moving over a textured background, and its true boxes."""
     rng = np.random.default_rng(7)
@@ -132,6 +156,7 @@ def test_backends_locate_alike_with_the_online_filter(shipped_model, tmp_path):
     images, boxes = _moving_patch_clip(frames=6)
     tracks = {}
     for name, backend in backends_of(shipped_model, tmp_path):
+        assert backend.feature_origin == shipped_model.backbone.search_feature_origin == 8.0
         tracker = HiFTTracker(params=TrackerParams(online_filter=1), backend=backend)
         tracker.init(images[0], boxes[0])
         tracks[name] = np.array([tracker.update(image)[0] for image in images[1:]])

@@ -556,6 +556,3 @@ class FusedHiFT:
         classes = self.class_output(outs[1])
         return {"cls1": classes[:, :2], "cls2": classes[:, 2:3], "loc": loc}
 
-    def predict_tensors(self, patch: np.ndarray) -> Dict[str, torch.Tensor]:
-        with torch.inference_mode():
-            return self.head_forward(self.extract(self.patch_tensor(patch)))

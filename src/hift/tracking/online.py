@@ -65,9 +65,19 @@ def peak_position(image: np.ndarray) -> Tuple[float, float]:
 
 
 def stack_levels(levels: Sequence) -> torch.Tensor:
-    """Feature levels of one crop (each (1, C, H, W), torch tensors or numpy arrays, one size) ->
-    one float32 (sum of C, H, W) tensor, on the levels' device."""
-    return torch.cat([torch.as_tensor(level)[0].float() for level in levels], dim=0)
+    """Feature levels of one crop (each (1, C, H, W), torch tensors or numpy arrays) -> one float32
+    (sum of C, h, w) tensor on the levels' device. Levels of different sizes (AlexNet's 30, 28, 26
+    on a search crop: unpadded convolutions) are cropped about their centres to the smallest,
+    where they are aligned."""
+    levels = [torch.as_tensor(level)[0].float() for level in levels]
+    height = min(level.shape[-2] for level in levels)
+    width = min(level.shape[-1] for level in levels)
+
+    def central(level):
+        top, left = (level.shape[-2] - height) // 2, (level.shape[-1] - width) // 2
+        return level[:, top:top + height, left:left + width]
+
+    return torch.cat([central(level) for level in levels], dim=0)
 
 
 class CorrelationFilter:

@@ -18,10 +18,10 @@ from hift.tracking.crop import context_size, crop_patch, patch_to_tensor_layout
 from hift.tracking.online import CorrelationFilter, peak_position, stack_levels
 from hift.tracking.scoring import combined_score, cosine_window, scale_ratio_penalty, windowed_score
 
-# The online filter works on the backbone's stride-8 maps; feature cell u is taken to sit at crop
-# pixel 8 u + 8 (an error in the offset cancels: training labels and read-out use the same map).
+# The online filter works on the backbone's stride-8 maps: cell u at crop pixel 8 u + origin, the
+# origin being the backbone's ``search_feature_origin`` where it has one, else that of a map
+# centred on the crop (exact for AlexNet's unpadded convolutions).
 FEATURE_STRIDE = 8
-FEATURE_OFFSET = 8
 # Below this response (relative to the first frame's peak) the online filter has found nothing.
 MIN_ONLINE_PEAK = 0.1
 
@@ -168,6 +168,11 @@ class TorchBackend:
         """Backbone features (high, middle, low) of a crop."""
         return self.model.extract(self._tensor(patch))
 
+    @property
+    def feature_origin(self) -> Optional[float]:
+        """Crop pixel of search feature cell 0 (None: a map centred on the crop)."""
+        return getattr(self.model.backbone, "search_feature_origin", None)
+
     @torch.inference_mode()
     def predict(self, search_patch: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(cls1 (2,H,W), cls2 (1,H,W), loc (4,H,W)) as float32 numpy arrays; the search crop's
@@ -266,22 +271,30 @@ class HiFTTracker:
         """Fit (first frame) or update the online filter on the features of the search crop taken
         around ``crop_center``, the target now being at ``self.center`` with ``self.size``."""
         p = self.params
-        x, y = ((p.instance_size - 1) / 2 + (self.center - crop_center) * scale - FEATURE_OFFSET) / FEATURE_STRIDE
+        x, y = (self.center - crop_center) * scale / FEATURE_STRIDE + self._crop_centre_cell(features.shape[-2:])
         width, height = self.size * scale / FEATURE_STRIDE
         sigma = max(p.online_sigma * math.sqrt(width * height), 0.5)
         train = self.online.update if self.online.numerator is not None else self.online.fit
         train(features, (y, x), (height, width), sigma)
 
+    def _crop_centre_cell(self, shape) -> np.ndarray:
+        """(x, y) feature coordinates of the search crop's centre on maps of ``shape`` (h, w)."""
+        origin = getattr(self.backend, "feature_origin", None)
+        if origin is None:
+            return (np.array([shape[1], shape[0]], dtype=np.float64) - 1) / 2
+        return np.full(2, ((self.params.instance_size - 1) / 2 - origin) / FEATURE_STRIDE)
+
     def _locate(self, response: np.ndarray, boxes: np.ndarray, scale: float) -> Tuple[int, np.ndarray]:
         """(grid cell nearest to the filter's peak, box: centre offset at the peak in frame pixels,
         size of the network's box at that cell)."""
         row, col = peak_position(response)
-        peak = np.array([col, row]) * FEATURE_STRIDE + FEATURE_OFFSET  # (x, y) on the search crop
+        offset = (np.array([col, row]) - self._crop_centre_cell(response.shape)) * FEATURE_STRIDE  # from the crop's centre
         grid = int(math.isqrt(boxes.shape[1]))
+        peak = offset + (self.params.instance_size - 1) / 2
         j, i = (int(np.clip(round((v - GRID_OFFSET) / GRID_STRIDE), 0, grid - 1)) for v in peak)
         best = i * grid + j
         box = boxes[:, best] / scale
-        box[:2] = (peak - (self.params.instance_size - 1) / 2) / scale
+        box[:2] = offset / scale
         return best, box
 
     def update(self, frame: np.ndarray) -> Tuple[Tuple[float, float, float, float], float]:
