@@ -43,7 +43,9 @@ class TrackerParams:
     (:mod:`hift.tracking.online`), and the network's box at the grid cell nearest to the filter's
     peak gives the size. ``online_lr`` is the filter's learning rate, ``online_sigma`` its label's
     standard deviation and ``online_mask`` its training window, both in target sizes;
-    ``online_lambda`` its relative regularisation.
+    ``online_lambda`` its relative regularisation. With the filter, ``update`` returns the filter's
+    peak relative to the first frame's as its score (0 when it found nothing: below 0.1, where
+    the network's choice is kept and the filter learns nothing from the frame).
     """
 
     exemplar_size: int = 127
@@ -288,7 +290,8 @@ class HiFTTracker:
         """(grid cell nearest to the filter's peak, box: centre offset at the peak in frame pixels,
         size of the network's box at that cell)."""
         row, col = peak_position(response)
-        offset = (np.array([col, row]) - self._crop_centre_cell(response.shape)) * FEATURE_STRIDE  # from the crop's centre
+        # (x, y) of the peak from the crop's centre, in crop pixels
+        offset = (np.array([col, row]) - self._crop_centre_cell(response.shape)) * FEATURE_STRIDE
         grid = int(math.isqrt(boxes.shape[1]))
         peak = offset + (self.params.instance_size - 1) / 2
         j, i = (int(np.clip(round((v - GRID_OFFSET) / GRID_STRIDE), 0, grid - 1)) for v in peak)
