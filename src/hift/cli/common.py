@@ -42,7 +42,7 @@ def add_tracker_param_argument(parser) -> None:
 def _tracker_param_names():
     from dataclasses import fields
 
-    from hift.tracking.tracker import TrackerParams
+    from hift.tracking.params import TrackerParams
 
     return [f.name for f in fields(TrackerParams) if f.name not in ("exemplar_size", "instance_size")]
 

@@ -35,7 +35,7 @@ class FusedBackend:
         from hift.deploy.fuse import FusedHiFT
 
         self.network = FusedHiFT(model, torch.device(device))
-        self._feature_origin = getattr(model.backbone, "search_feature_origin", None)
+        self.feature_origin = model.search_feature_origin  # crop pixel of search feature cell 0
 
     def set_template(self, template_patch: np.ndarray) -> None:
         self.first_template_features = self.network.template_features(template_patch)
@@ -51,11 +51,6 @@ class FusedBackend:
         """Backbone features (high, middle, low) of a crop."""
         with torch.inference_mode():
             return self.network.extract(self.network.patch_tensor(patch))
-
-    @property
-    def feature_origin(self) -> Optional[float]:
-        """Crop pixel of search feature cell 0 (None: a map centred on the crop)."""
-        return self._feature_origin
 
     def predict(self, search_patch: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         with torch.inference_mode():
@@ -219,7 +214,7 @@ def make_onnx_backend(model: torch.nn.Module, int8: bool = False, directory: Opt
         search_path = int8_path
     backend = OnnxRuntimeBackend(template_path, search_path, threads)
     backend.name = "int8" if int8 else "onnxruntime"
-    backend.feature_origin = getattr(model.backbone, "search_feature_origin", None)
+    backend.feature_origin = model.search_feature_origin
     backend.directory = directory
     return backend
 

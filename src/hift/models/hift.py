@@ -14,7 +14,7 @@ Ablation variants (``ModelConfig.variant``), the rows of the paper's ablation ta
 
 from __future__ import annotations
 
-from typing import Dict, List
+from typing import Dict, List, Optional
 
 import torch
 from torch import nn
@@ -80,6 +80,12 @@ class HiFT(nn.Module):
             )
         self.head = HiFTHead(d_model, config.head_groups)
         nn.init.normal_(self.downsample_high[0].weight, std=0.01)  # as published
+
+    @property
+    def search_feature_origin(self) -> Optional[float]:
+        """Crop pixel of search feature cell 0 (cell u at stride x u + origin), as the backbone
+        declares it; None when it declares none (its maps are centred on the crop)."""
+        return getattr(self.backbone, "search_feature_origin", None)
 
     def extract(self, image: torch.Tensor) -> List[torch.Tensor]:
         """Backbone features (high, middle, low resolution) of a template or search crop."""

@@ -7,7 +7,6 @@ release), as pinned down by ``shared/reference``; see ``TrackerParams`` for the 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
@@ -16,6 +15,7 @@ import torch
 from hift.models.grid import OFFSET as GRID_OFFSET, STRIDE as GRID_STRIDE, decode_loc_to_center_boxes
 from hift.tracking.crop import context_size, crop_patch, patch_to_tensor_layout
 from hift.tracking.online import CorrelationFilter, peak_position, stack_levels
+from hift.tracking.params import TrackerParams
 from hift.tracking.scoring import combined_score, cosine_window, scale_ratio_penalty, windowed_score
 
 # The online filter works on the backbone's stride-8 maps: cell u at crop pixel 8 u + origin, the
@@ -24,91 +24,6 @@ from hift.tracking.scoring import combined_score, cosine_window, scale_ratio_pen
 FEATURE_STRIDE = 8
 # Below this response (relative to the first frame's peak) the online filter has found nothing.
 MIN_ONLINE_PEAK = 0.1
-
-
-@dataclass
-class TrackerParams:
-    """Inference parameters; the defaults are the published ones.
-
-    ``cls1_weight`` and ``cls2_weight`` are the published ``w2`` and ``w3`` (weights of the
-    two-class softmax score and of the circular-label score).
-
-    ``template_update`` is not in the published tracker (0 = its fixed first-frame template): every
-    ``template_update_every`` frames the template features become ``(1 - u) x`` the first frame's
-    ``+ u x`` those of a template crop at the current box (a linear template update, anchored to the
-    first frame so that the template cannot drift away from the target for good).
-
-    ``online_filter`` is not in the published tracker either (0 = off): 1 locates the target with a
-    correlation filter learnt online on the search crop's backbone features
-    (:mod:`hift.tracking.online`), and the network's box at the grid cell nearest to the filter's
-    peak gives the size. ``online_lr`` is the filter's learning rate, ``online_sigma`` its label's
-    standard deviation and ``online_mask`` its training window, both in target sizes;
-    ``online_lambda`` its relative regularisation. With the filter, ``update`` returns the filter's
-    peak relative to the first frame's as its score (0 when it found nothing: below 0.1, where
-    the network's choice is kept and the filter learns nothing from the frame).
-    """
-
-    exemplar_size: int = 127
-    instance_size: int = 287
-    context_amount: float = 0.5
-    penalty_k: float = 0.08
-    window_influence: float = 0.42
-    lr: float = 0.30
-    cls1_weight: float = 1.0
-    cls2_weight: float = 1.0
-    min_size: float = 10.0
-    template_update: float = 0.0
-    template_update_every: int = 5
-    online_filter: int = 0
-    online_lr: float = 0.02
-    online_sigma: float = 0.25
-    online_lambda: float = 0.01
-    online_mask: float = 1.5
-
-    def with_overrides(self, overrides: Mapping[str, Any], where: str = "tracker parameters") -> "TrackerParams":
-        """A copy with ``overrides`` applied; unknown names and out-of-range values are one-line
-        :class:`~hift.errors.InputError`s naming ``where`` (a file, or ``--param``)."""
-        from hift.errors import InputError
-
-        known = {f.name: f.type for f in fields(self)}
-        values = {}
-        for name, value in overrides.items():
-            if name not in known:
-                raise InputError(f"{where}: unknown tracker parameter {name!r} (known: {', '.join(known)})")
-            try:
-                number = float(value)
-            except (TypeError, ValueError):
-                raise InputError(f"{where}: tracker parameter {name} must be a number, got {value!r}") from None
-            if known[name] in (int, "int"):
-                if number != int(number):
-                    raise InputError(f"{where}: tracker parameter {name} must be an integer, got {value!r}")
-                number = int(number)
-            values[name] = number
-        params = replace(self, **values)
-        params.check(where)
-        return params
-
-    def check(self, where: str = "tracker parameters") -> None:
-        """Ranges that keep the tracker meaningful (weights and rates in [0, 1], sizes positive)."""
-        from hift.errors import InputError
-
-        for name in ("window_influence", "lr", "template_update", "online_lr"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise InputError(f"{where}: {name} must lie in [0, 1], got {getattr(self, name)}")
-        for name in ("penalty_k", "cls1_weight", "cls2_weight"):
-            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
-                raise InputError(f"{where}: {name} must be finite and >= 0, got {getattr(self, name)}")
-        for name in ("exemplar_size", "instance_size", "context_amount", "min_size", "template_update_every",
-                     "online_sigma", "online_lambda", "online_mask"):
-            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
-                raise InputError(f"{where}: {name} must be positive, got {getattr(self, name)}")
-        if self.online_filter not in (0, 1):
-            raise InputError(f"{where}: online_filter must be 0 (off) or 1 (on), got {self.online_filter}")
-        if self.cls1_weight + self.cls2_weight == 0:
-            raise InputError(f"{where}: cls1_weight and cls2_weight cannot both be 0")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def tracker_params_from_checkpoint(data: Mapping[str, Any], where: str = "<checkpoint>") -> TrackerParams:
@@ -152,6 +67,7 @@ class TorchBackend:
     def __init__(self, model: torch.nn.Module, device: str = "auto"):
         self.device = resolve_device(device)
         self.model = model.to(self.device).eval()
+        self.feature_origin = model.search_feature_origin  # crop pixel of search feature cell 0
         self.template_features = None
 
     @torch.inference_mode()
@@ -169,11 +85,6 @@ class TorchBackend:
     def features(self, patch: np.ndarray):
         """Backbone features (high, middle, low) of a crop."""
         return self.model.extract(self._tensor(patch))
-
-    @property
-    def feature_origin(self) -> Optional[float]:
-        """Crop pixel of search feature cell 0 (None: a map centred on the crop)."""
-        return getattr(self.model.backbone, "search_feature_origin", None)
 
     @torch.inference_mode()
     def predict(self, search_patch: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
