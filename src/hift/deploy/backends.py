@@ -53,8 +53,8 @@ class FusedBackend:
             return self.network.extract(self.network.patch_tensor(patch))
 
     def predict(self, search_patch: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        self.search_features = self.features(search_patch)
         with torch.inference_mode():
-            self.search_features = self.network.extract(self.network.patch_tensor(search_patch))
             outputs = self.network.head_forward(self.search_features)
         if outputs["loc"].device.type != "cpu":
             outputs = {k: v.cpu() for k, v in outputs.items()}

@@ -90,7 +90,7 @@ class TorchBackend:
     def predict(self, search_patch: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(cls1 (2,H,W), cls2 (1,H,W), loc (4,H,W)) as float32 numpy arrays; the search crop's
         backbone features stay in ``search_features``."""
-        self.search_features = self.model.extract(self._tensor(search_patch))
+        self.search_features = self.features(search_patch)
         outputs = self.model.head_forward(self.search_features, self.template_features)
         return tuple(outputs[k][0].float().cpu().numpy() for k in ("cls1", "cls2", "loc"))
 
@@ -103,7 +103,9 @@ class HiFTTracker:
 
     Frames are BGR uint8 (H, W, 3) (grayscale is converted); boxes are (x, y, w, h), 0-based.
     ``backend`` is anything with ``set_template(patch)`` and ``predict(patch)``; by default the
-    network runs in PyTorch on ``device``.
+    network runs in PyTorch on ``device``. The template update also needs
+    ``blend_template(patch, weight)``; the online filter ``features(patch)``, the
+    ``search_features`` of the last ``predict`` and ``feature_origin`` (None: maps centred on the crop).
     """
 
     name = "hift"
