@@ -18,8 +18,13 @@ class ModelConfig:
     """
 
     architecture: str = "hift"
-    backbone: Literal["alexnet", "efficientnet_lite0"] = "alexnet"
+    backbone: Literal["alexnet", "efficientnet_lite0", "nanotrack_v3_mobilenet"] = "alexnet"
     backbone_pretrained: bool = False
+    # Pretrained file of a backbone that takes one from a path (nanotrack_v3_mobilenet:
+    # nanotrackv3_state_dict.pt; empty = $HIFT_NANOTRACK_V3_DIR or ../shared/peers/nanotrack_v3).
+    backbone_weights: str = ""
+    # Width of the backbone's adjust neck (0 = the backbone's default; alexnet has none).
+    backbone_adjust_channels: int = 0
     d_model: int = 192
     num_heads: int = 6
     num_encoder_layers: int = 1

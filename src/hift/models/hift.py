@@ -26,10 +26,11 @@ from hift.models.heads import HiFTHead
 from hift.models.transformer import HierarchicalFeatureTransformer, ObjectQueryTransformer, map_to_sequence
 
 
-def _downsample(in_channels: int, out_channels: int) -> nn.Sequential:
-    # 21 x 21 correlation map -> 11 x 11, as the published conv 3x3 stride 2 (no bias) + BN + ReLU
+def _downsample(in_channels: int, out_channels: int, stride: int = 2) -> nn.Sequential:
+    # Stride-8 backbones: 21 x 21 correlation map -> 11 x 11, as the published conv 3x3 stride 2
+    # (no bias) + BN + ReLU. Stride-16 backbones correlate to 11 x 11 already: the same layer at stride 1.
     return nn.Sequential(
-        nn.Conv2d(in_channels, out_channels, 3, stride=2, padding=1, bias=False),
+        nn.Conv2d(in_channels, out_channels, 3, stride=stride, padding=1, bias=False),
         nn.BatchNorm2d(out_channels),
         nn.ReLU(inplace=True),
     )
@@ -59,12 +60,14 @@ class HiFT(nn.Module):
     def __init__(self, config: ModelConfig = None):
         super().__init__()
         self.config = config = config or ModelConfig()
-        self.backbone = build_backbone(config.backbone, config.backbone_pretrained)
+        self.backbone = build_backbone(config.backbone, config.backbone_pretrained, config.backbone_weights,
+                                       config.backbone_adjust_channels)
         high_channels, middle_channels, low_channels = self.backbone.out_channels
         d_model = config.d_model
-        self.downsample_high = _downsample(high_channels, d_model)
-        self.downsample_middle = _downsample(middle_channels, d_model)
-        self.downsample_low = _downsample(low_channels, d_model)
+        stride = 2 if self.feature_stride == 8 else 1
+        self.downsample_high = _downsample(high_channels, d_model, stride)
+        self.downsample_middle = _downsample(middle_channels, d_model, stride)
+        self.downsample_low = _downsample(low_channels, d_model, stride)
         self.position = PositionEmbedding(d_model, config.position_table_size)
         self.transformer = None
         if config.variant in ("hift", "ft", "hft_pe", "hft_rl"):
@@ -80,6 +83,11 @@ class HiFT(nn.Module):
             )
         self.head = HiFTHead(d_model, config.head_groups)
         nn.init.normal_(self.downsample_high[0].weight, std=0.01)  # as published
+
+    @property
+    def feature_stride(self) -> int:
+        """Stride (crop pixels per cell) of the backbone's three maps: 8 or 16."""
+        return int(getattr(self.backbone, "stride", 8))
 
     @property
     def search_feature_origin(self) -> Optional[float]:

@@ -16,6 +16,7 @@ class AlexNetBN(nn.Module):
     """
 
     out_channels = (384, 384, 256)
+    stride = 8
 
     def __init__(self):
         super().__init__()

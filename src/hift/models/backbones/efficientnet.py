@@ -241,6 +241,7 @@ class EfficientNetLite0(nn.Module):
     """
 
     out_channels = (ADJUST_CHANNELS, ADJUST_CHANNELS, ADJUST_CHANNELS)
+    stride = 8
     # Crop pixel of search feature cell 0 (cell u at 8 u + origin): 6 at level 1 and 10 at the
     # upsampled levels 2-3 ("SAME" padding is not symmetric), so 8 for the three together.
     search_feature_origin = 8.0

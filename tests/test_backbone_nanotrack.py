@@ -1,0 +1,115 @@
+"""NanoTrack v3's MobileNetV3 trunk as a HiFT backbone, and NanoTrack v3's own network.
+
+The weights come from ../shared/peers/nanotrack_v3 (skipped with a reason when absent); the
+network definitions are checked against the authors' ONNX export of the same weights.
+"""
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import shared_path
+from hift.errors import CheckpointError, InputError
+from hift.models.backbones.mobilenetv3 import (LEVEL_BLOCKS, MobileNetV3Trunk, NanoTrackV3MobileNet, load_trunk,
+                                              read_nanotrack_v3_state)
+from hift.models.config import ModelConfig
+from hift.models.hift import HiFT
+from hift.models.nanotrack import nanotrack_v3_from_state, on_hift_grid, output_positions
+
+
+@pytest.fixture(scope="module")
+def v3_dir():
+    return shared_path("peers", "nanotrack_v3")
+
+
+@pytest.fixture(scope="module")
+def v3_state(v3_dir):
+    return read_nanotrack_v3_state(v3_dir / "nanotrackv3_state_dict.pt")
+
+
+def test_trunk_loads_strictly_and_matches_the_authors_onnx(v3_dir, v3_state):
+    ort = pytest.importorskip("onnxruntime")
+    trunk = MobileNetV3Trunk()
+    load_trunk(trunk, v3_state, where="v3")
+    trunk.eval()
+    image = np.random.default_rng(0).uniform(0, 255, (1, 3, 255, 255)).astype(np.float32)
+    expected = ort.InferenceSession(str(v3_dir / "nanotrack_backbone.onnx")).run(None, {"input": image})[0]
+    with torch.no_grad():
+        low = trunk(torch.from_numpy(image))[-1].numpy()
+    assert low.shape == expected.shape == (1, 96, 16, 16)
+    np.testing.assert_allclose(low, expected, rtol=1e-4, atol=1e-4 * np.abs(expected).max())
+
+
+def test_trunk_refuses_a_file_of_another_layout(v3_state):
+    damaged = {k: v for k, v in v3_state.items() if k != "backbone.features.4.conv.5.fc.0.weight"}
+    with pytest.raises(CheckpointError, match="features.4.conv.5.fc.0.weight"):
+        load_trunk(MobileNetV3Trunk(), damaged)
+    reshaped = dict(v3_state)
+    reshaped["backbone.features.9.conv.7.weight"] = torch.zeros(64, 288, 1, 1)
+    with pytest.raises(CheckpointError, match="shape"):
+        load_trunk(MobileNetV3Trunk(), reshaped)
+    extra = {**v3_state, "backbone.features.10.conv.0.weight": torch.zeros(1)}
+    with pytest.raises(CheckpointError, match="unexpected"):
+        load_trunk(MobileNetV3Trunk(), extra)
+
+
+def test_missing_weights_file_is_a_clear_error(tmp_path, monkeypatch):
+    with pytest.raises(InputError, match="not found"):
+        read_nanotrack_v3_state(tmp_path / "absent.pt")
+    monkeypatch.setenv("HIFT_NANOTRACK_V3_DIR", str(tmp_path))
+    with pytest.raises(InputError, match="nanotrackv3_state_dict.pt"):
+        HiFT(ModelConfig(backbone="nanotrack_v3_mobilenet", backbone_pretrained=True))
+
+
+def test_three_levels_at_stride_16_give_the_11x11_grid(v3_dir):
+    backbone = NanoTrackV3MobileNet(pretrained=True, weights=v3_dir / "nanotrackv3_state_dict.pt").eval()
+    assert backbone.stride == 16 and LEVEL_BLOCKS == (6, 8, 9)
+    with torch.no_grad():
+        trunk_levels = backbone.trunk(torch.zeros(1, 3, 287, 287))
+        template = backbone(torch.zeros(1, 3, 127, 127))
+        search = backbone(torch.zeros(1, 3, 287, 287))
+    assert [tuple(level.shape[1:]) for level in trunk_levels] == [(40, 18, 18), (48, 18, 18), (96, 18, 18)]
+    assert all(tuple(level.shape[-2:]) == (8, 8) for level in template)
+    assert all(tuple(level.shape[-2:]) == (18, 18) for level in search)
+    model = HiFT(ModelConfig(backbone="nanotrack_v3_mobilenet", d_model=96, num_heads=4, feedforward_dim=256,
+                             head_groups=16, modulation_layout="fixed")).eval()
+    with torch.no_grad():
+        outputs = model(torch.zeros(2, 3, 127, 127), torch.zeros(2, 3, 287, 287))
+    assert {k: tuple(v.shape) for k, v in outputs.items()} == {
+        "cls1": (2, 2, 11, 11), "cls2": (2, 1, 11, 11), "loc": (2, 4, 11, 11)}
+
+
+def test_search_cells_follow_the_target_by_16_pixels(v3_dir):
+    """A feature blob moves one cell for a 16-pixel shift of the crop content (cell u at 16 u)."""
+    backbone = NanoTrackV3MobileNet(pretrained=True, weights=v3_dir / "nanotrackv3_state_dict.pt").eval()
+    peaks = []
+    for shift in (0, 16, 32):
+        image = torch.full((1, 3, 287, 287), 100.0)
+        image[..., 100 + shift:124 + shift, 100:124] = 250.0
+        with torch.no_grad():
+            energy = backbone.trunk(image)[0].abs().sum(1)[0] - backbone.trunk(torch.full_like(image, 100.0))[0].abs().sum(1)[0]
+        peaks.append(np.unravel_index(int(energy.abs().argmax()), energy.shape))
+    assert [p[0] - peaks[0][0] for p in peaks] == [0, 1, 2]
+
+
+def test_nanotrack_v3_network_matches_the_authors_onnx_head(v3_dir, v3_state):
+    ort = pytest.importorskip("onnxruntime")
+    net = nanotrack_v3_from_state(v3_state, where="v3")
+    rng = np.random.default_rng(1)
+    search = rng.uniform(0, 255, (1, 3, 255, 255)).astype(np.float32)
+    template = rng.uniform(0, 255, (1, 3, 127, 127)).astype(np.float32)
+    with torch.no_grad():
+        search_features = net.features(torch.from_numpy(search))
+        template_features = net.features(torch.from_numpy(template))
+        logits, distances = net.head(template_features, search_features)
+    head = ort.InferenceSession(str(v3_dir / "nanotrack_head.onnx"))
+    expected_logits, expected_distances = head.run(None, {"input1": template_features.numpy(),
+                                                          "input2": search_features.numpy()})
+    assert logits.shape == (1, 2, 15, 15)
+    np.testing.assert_allclose(logits.numpy(), expected_logits, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(distances.numpy(), expected_distances, rtol=1e-4, atol=1e-3)
+    # on a 287 crop: 17 x 17 cells at 16 j + 15, of which 3..13 are HiFT's grid at 16 i + 63
+    with torch.no_grad():
+        grid = on_hift_grid(*net(torch.from_numpy(template), torch.zeros(1, 3, 287, 287)))
+    assert grid["score"].shape == (1, 1, 11, 11) and grid["distances"].shape == (1, 4, 11, 11)
+    assert output_positions(17)[3] == 63 and output_positions(17)[13] == 16 * 10 + 63
