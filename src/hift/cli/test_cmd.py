@@ -37,7 +37,13 @@ def add_parser(subparsers):
                         help="only these sequences (comma-separated, may repeat)")
     add_segments_argument(parser)
     parser.add_argument("--resume", action="store_true", help="skip sequences whose result is already complete")
-    parser.add_argument("--threads", type=int, help="CPU threads for PyTorch and OpenCV")
+    parser.add_argument("--threads", type=int, help="CPU threads for PyTorch and OpenCV (per worker with --workers; "
+                        "default there: the usable cores divided by the workers)")
+    parser.add_argument("--workers", type=int, default=1, metavar="N",
+                        help="track the sequences in N processes at once (same result boxes as one process)")
+    parser.add_argument("--shard", metavar="K/N", help="run only the K-th of N disjoint shares of the sequences "
+                        "(sorted by name and dealt out in turn), e.g. one per job of a Slurm array, into one "
+                        "shared --results folder; `hift eval` then scores the whole")
     parser.add_argument("--nano-backbone", metavar="ONNX", help="nano: NanoTrack backbone ONNX file")
     parser.add_argument("--nano-neckhead", metavar="ONNX", help="nano: NanoTrack neck/head ONNX file "
                         "(default for both: $HIFT_NANOTRACK_DIR or ../shared/peers/nanotrack_v2 beside the checkout)")
@@ -45,18 +51,31 @@ def add_parser(subparsers):
     return parser
 
 
-def _tracker_factory(args):
-    if args.tracker == "hift":
-        from hift.cli.common import build_hift_tracker
+class TrackerMaker:
+    """Makes the tracker of ``hift test`` for each sequence, in this process or in a worker (it
+    pickles without the tracker, which each process builds once for hift)."""
 
-        tracker = build_hift_tracker(args.weights, args.device, args.backend, args.param)
-        return lambda: tracker  # one model; init() restarts it on each sequence
-    if args.weights or args.param:
-        raise InputError(f"--{'weights' if args.weights else 'param'} is for --tracker hift, not {args.tracker}")
-    from hift.tracking.peers import create_peer
+    def __init__(self, args):
+        self.tracker = args.tracker
+        self.weights, self.device, self.backend, self.param = args.weights, args.device, args.backend, args.param
+        self.nano = (args.nano_backbone, args.nano_neckhead)
+        if self.tracker != "hift" and (args.weights or args.param):
+            raise InputError(f"--{'weights' if args.weights else 'param'} is for --tracker hift, not {args.tracker}")
+        self._hift = None
 
-    create_peer(args.tracker, args.nano_backbone, args.nano_neckhead)  # fail early on a missing peer
-    return lambda: create_peer(args.tracker, args.nano_backbone, args.nano_neckhead)
+    def __getstate__(self):
+        return {**self.__dict__, "_hift": None}
+
+    def __call__(self):
+        if self.tracker == "hift":
+            if self._hift is None:  # one model; init() restarts it on each sequence
+                from hift.cli.common import build_hift_tracker
+
+                self._hift = build_hift_tracker(self.weights, self.device, self.backend, self.param)
+            return self._hift
+        from hift.tracking.peers import create_peer
+
+        return create_peer(self.tracker, *self.nano)
 
 
 class _Terminated(KeyboardInterrupt):
@@ -83,17 +102,28 @@ def _terminate_as_interrupt():
 def run(args) -> int:
     from hift.cli.common import load_benchmark_for, set_threads
     from hift.evaluation.experiment import run_benchmark
+    from hift.evaluation.parallel import parse_shard, shard_benchmark, threads_per_worker
     from hift.evaluation.results import warnings_to_stderr
 
     with warnings_to_stderr():
-        set_threads(args.threads)
+        threads_per_worker(args.workers, args.threads)  # a bad --workers or --threads fails before any work
+        shard = parse_shard(args.shard) if args.shard else None
+        if args.workers == 1:
+            set_threads(args.threads)
         benchmark = load_benchmark_for(args.dataset, args.root, args.sequences, args.segments, frames=True)
-        make_tracker = _tracker_factory(args)
+        if shard is not None:
+            benchmark = shard_benchmark(benchmark, *shard)
+            if not benchmark.sequences:
+                print(f"hift test: shard {args.shard} of {benchmark.name} holds no sequences", file=sys.stdout)
+                return 0
+        make_tracker = TrackerMaker(args)
+        if args.workers == 1 or args.tracker != "hift":
+            make_tracker()  # a missing model or peer fails now, in this process
         name = args.name or args.tracker
         try:
             with _terminate_as_interrupt():
-                summary = run_benchmark(make_tracker, benchmark, args.results, name,
-                                        resume=args.resume, progress=not args.quiet)
+                summary = run_benchmark(make_tracker, benchmark, args.results, name, resume=args.resume,
+                                        progress=not args.quiet, workers=args.workers, threads=args.threads)
         except KeyboardInterrupt as interrupt:
             if getattr(args, "debug", False):
                 raise

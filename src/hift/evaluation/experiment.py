@@ -148,11 +148,14 @@ class RunSummary:
 
 
 def run_benchmark(make_tracker: Callable[[], Tracker], benchmark: Benchmark, results_dir: Union[str, Path],
-                  tracker_name: str, resume: bool = False, progress: bool = True) -> RunSummary:
+                  tracker_name: str, resume: bool = False, progress: bool = True, workers: int = 1,
+                  threads: Optional[int] = None) -> RunSummary:
     """Track every sequence of ``benchmark`` and write its result and time files.
 
     ``make_tracker`` is called once per sequence (it may return the same object each time).
-    With ``resume``, sequences whose result is complete are skipped.
+    With ``resume``, sequences whose result is complete are skipped. With ``workers`` > 1 the
+    sequences run in that many processes of ``threads`` threads each
+    (:mod:`hift.evaluation.parallel`; ``make_tracker`` must then pickle), writing the same boxes.
     """
     from tqdm import tqdm
 
@@ -160,15 +163,33 @@ def run_benchmark(make_tracker: Callable[[], Tracker], benchmark: Benchmark, res
     summary = RunSummary(benchmark.name, tracker_name, out_dir)
     for sequence in benchmark.sequences:  # a NaN or empty first box fails now, not hours into the run
         first_box(sequence)
-    total = tqdm(benchmark.sequences, desc=f"{tracker_name} on {benchmark.name}", unit="seq",
-                 disable=not progress, position=0, dynamic_ncols=True)
-    for sequence in total:
+    todo = []
+    for sequence in benchmark.sequences:
         target = result_path(results_dir, benchmark.name, tracker_name, sequence.name)
         if resume and is_finished(target, len(sequence)):
             summary.skipped.append(sequence.name)
-            continue
+        else:
+            remove_stale_temporaries(target)
+            todo.append(sequence)
+
+    def finished(sequence: Sequence, boxes: List[Box], seconds: List[float]) -> None:
+        target = result_path(results_dir, benchmark.name, tracker_name, sequence.name)
+        write_times(time_path(target), seconds)
+        write_boxes(target, boxes)
+        summary.run.append(sequence.name)
+        summary.frames += len(boxes)
+        summary.seconds += float(sum(seconds))
+
+    label = f"{tracker_name} on {benchmark.name}"
+    if workers > 1 and len(todo) > 1:
+        from hift.evaluation.parallel import threads_per_worker, track_in_workers
+
+        track_in_workers(make_tracker, todo, workers, threads_per_worker(workers, threads), finished, label, progress)
+        summary.run.sort(key=[s.name for s in todo].index)  # finished in any order; reported in the benchmark's
+        return summary
+    total = tqdm(todo, desc=label, unit="seq", disable=not progress, position=0, dynamic_ncols=True)
+    for sequence in total:
         total.set_postfix_str(sequence.name)
-        remove_stale_temporaries(target)
         with tqdm(total=len(sequence), desc=sequence.name, unit="frame", leave=False,
                   disable=not progress, position=1, dynamic_ncols=True) as bar:
             try:
@@ -177,10 +198,6 @@ def run_benchmark(make_tracker: Callable[[], Tracker], benchmark: Benchmark, res
                 raise FrameError(f"{sequence.name}: {error}", error.index) from None
             except HiftError as error:
                 raise type(error)(f"{sequence.name}: {error}") from None
-        write_times(time_path(target), seconds)
-        write_boxes(target, boxes)
-        summary.run.append(sequence.name)
-        summary.frames += len(boxes)
-        summary.seconds += float(sum(seconds))
+        finished(sequence, boxes, seconds)
     total.close()
     return summary
