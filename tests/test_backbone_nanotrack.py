@@ -113,3 +113,48 @@ def test_nanotrack_v3_network_matches_the_authors_onnx_head(v3_dir, v3_state):
         grid = on_hift_grid(*net(torch.from_numpy(template), torch.zeros(1, 3, 287, 287)))
     assert grid["score"].shape == (1, 1, 11, 11) and grid["distances"].shape == (1, 4, 11, 11)
     assert output_positions(17)[3] == 63 and output_positions(17)[13] == 16 * 10 + 63
+
+
+def test_distillation_terms_are_zero_only_for_the_teachers_own_maps():
+    from hift.models.grid import cell_positions, encode_distances
+    from hift.training.distill import distillation_terms
+
+    score = torch.zeros(1, 1, 11, 11)
+    score[0, 0, 5, 5] = 0.9
+    distances = torch.full((1, 4, 11, 11), 30.0)
+    positions = torch.as_tensor(cell_positions(11), dtype=torch.float32)
+    from hift.models.grid import distances_to_boxes
+
+    targets = {"score": score, "boxes": distances_to_boxes(distances, positions)}
+    logit = torch.log(score / (1 - score)).clamp(-30, 30)
+    exact = {"cls1": torch.cat([torch.zeros_like(logit), logit], 1), "cls2": logit, "loc": encode_distances(distances)}
+    terms = distillation_terms(exact, targets)
+    assert terms["distill_box"] < 1e-5
+    wrong = dict(exact, loc=encode_distances(distances * 2))
+    assert distillation_terms(wrong, targets)["distill_box"] > 0.5
+    flipped = dict(exact, cls1=-exact["cls1"], cls2=-logit)
+    assert distillation_terms(flipped, targets)["distill_score"] > terms["distill_score"] + 1
+
+
+def test_one_training_step_with_the_teacher(tmp_path, v3_dir, one_torch_thread):
+    from hift.training.config import load_train_config
+    from hift.training.loop import Trainer
+
+    root = shared_path("data", "train", "sequences")
+    config = load_train_config("hift_nanotrack_v3", [
+        f"out_dir={tmp_path}", "batch_size=2", "data.samples_per_epoch=2", "epochs=1", "num_workers=0",
+        f"model.backbone_weights={v3_dir / 'nanotrackv3_state_dict.pt'}",
+        f"distillation.teacher_weights={v3_dir / 'nanotrackv3_state_dict.pt'}",
+        "data.sources=[{kind: sequences, name: s, root: " + str(root) + ", frame_range: 10, num_use: 2}]",
+        "checkpoint.every_steps=0", "checkpoint.keep_epochs=false", "log.progress=false"])
+    trainer = Trainer(config)
+    before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    trainer.train(max_steps=1)
+    row = trainer.history[0]
+    assert all(np.isfinite(row[k]) for k in ("total", "cls1", "cls2", "iou", "distill_score", "distill_box"))
+    assert row["total"] > row["distill_score"] + row["distill_box"]
+    after = trainer.model.state_dict()
+    assert torch.equal(after["backbone.trunk.features.9.conv.7.weight"], before["backbone.trunk.features.9.conv.7.weight"])
+    assert not torch.equal(after["backbone.adjust.2.0.weight"], before["backbone.adjust.2.0.weight"])
+    for key in ("downsample_low.0.weight", "head.box_output.weight"):  # the head learns
+        assert not torch.equal(after[key], before[key]), key

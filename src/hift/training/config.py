@@ -125,6 +125,19 @@ class LossConfig:
 
 
 @dataclass
+class DistillationConfig:
+    """Distillation from NanoTrack v3 (:mod:`hift.training.distill`): ``enabled`` adds its terms to
+    the loss; ``teacher_weights``: its ``nanotrackv3_state_dict.pt`` (empty: ``$HIFT_NANOTRACK_V3_DIR``
+    or ``../shared/peers/nanotrack_v3``); ``score_weight`` / ``box_weight``: the weights of the
+    score and box terms in the total loss."""
+
+    enabled: bool = False
+    teacher_weights: str = ""
+    score_weight: float = 1.0
+    box_weight: float = 1.0
+
+
+@dataclass
 class TrainConfig:
     """A whole training run. ``batch_size`` is the GLOBAL batch (published 220 = 2 GPUs x 110).
 
@@ -161,6 +174,7 @@ class TrainConfig:
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     validation: ValidationConfig = field(default_factory=ValidationConfig)
     log: LogConfig = field(default_factory=LogConfig)
+    distillation: DistillationConfig = field(default_factory=DistillationConfig)
     epochs: int = 70
     batch_size: int = 220
     accumulation_steps: int = 1

@@ -332,6 +332,15 @@ class Trainer:
         self.use_amp = bool(config.amp and self.device.type == "cuda")
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp)
         self.loss_weights = LossWeights(cls=config.loss.cls_weight, loc=config.loss.loc_weight)
+        self.distiller = None
+        self.loss_keys = LOSS_KEYS
+        if config.distillation.enabled:
+            from hift.training.distill import DISTILL_KEYS, Distiller
+
+            distill = config.distillation
+            teacher = str(_resolve(distill.teacher_weights, self.base_dir)) if distill.teacher_weights else ""
+            self.distiller = Distiller(teacher, distill.score_weight, distill.box_weight, self.device)
+            self.loss_keys = LOSS_KEYS + DISTILL_KEYS
 
         self.local_batch = config.local_batch_size(ctx.world_size)
         data_config = config.data
@@ -456,7 +465,7 @@ class Trainer:
         batch = self._to_device(batch)
         parts = _split(batch, self.config.accumulation_steps)
         self.optimizer.zero_grad(set_to_none=True)
-        sums = torch.zeros(len(LOSS_KEYS), dtype=torch.float64, device=self.device)
+        sums = torch.zeros(len(self.loss_keys), dtype=torch.float64, device=self.device)
         for index, part in enumerate(parts):
             last = index == len(parts) - 1
             sync = contextlib.nullcontext() if last or not hasattr(self.net, "no_sync") else self.net.no_sync()
@@ -464,10 +473,12 @@ class Trainer:
                 with torch.autocast(device_type=self.device.type, dtype=torch.float16, enabled=self.use_amp):
                     outputs = self.net(part["template"], part["search"])
                 losses = hift_loss(outputs, part, self.loss_weights, self.config.loss.box_loss)
+                if self.distiller is not None:
+                    losses = self.distiller.add_terms(losses, outputs, part)
                 self.scaler.scale(losses["total"] / len(parts)).backward()
-            sums += torch.stack([losses[k].detach().double() for k in LOSS_KEYS])
+            sums += torch.stack([losses[k].detach().double() for k in self.loss_keys])
         means = all_reduce_mean(sums / len(parts), self.context)
-        result = {k: float(v) for k, v in zip(LOSS_KEYS, means.tolist())}
+        result = {k: float(v) for k, v in zip(self.loss_keys, means.tolist())}
         grad_norm = float("nan")
         if all(math.isfinite(v) for v in result.values()):
             self.scaler.unscale_(self.optimizer)
@@ -493,7 +504,7 @@ class Trainer:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         write_text_atomic(self.out_dir / "config.yaml", config_to_yaml(self.config))
         self._csv = CsvLog(self.out_dir / "train_log.csv",
-                           ["step", "epoch", "batch", "lr", *LOSS_KEYS, "grad_norm", "pairs_per_s",
+                           ["step", "epoch", "batch", "lr", *self.loss_keys, "grad_norm", "pairs_per_s",
                             "skipped_images", "skipped_steps", "time"])
         self._validation_csv = CsvLog(self.out_dir / "validation.csv", ["epoch", "step", "success_auc", "best_auc"])
         if self.config.log.tensorboard:
@@ -636,7 +647,7 @@ class Trainer:
                    "time": f"{time.time():.1f}"}
             self._csv.write(row)
             if self._tensorboard is not None:
-                for key in (*LOSS_KEYS, "lr", "pairs_per_s", "grad_norm"):
+                for key in (*self.loss_keys, "lr", "pairs_per_s", "grad_norm"):
                     self._tensorboard.add_scalar(f"train/{key}", values[key], self.step)
                 self._tensorboard.add_scalar("train/skipped_images", self.skipped_images, self.step)
 
