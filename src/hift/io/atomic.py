@@ -3,18 +3,28 @@
 Each writer writes to a temporary file in the destination folder and renames it over the target
 (``os.replace`` is atomic on POSIX and Windows within one file system), so an interrupted run
 never leaves a truncated file that a later ``--resume`` would take as finished.
+
+Only regular files (and paths that do not exist yet) are written that way. A FIFO, a character
+device (``/dev/null``), ``/dev/stdout``, a process substitution ``>(cmd)`` or a socket is written
+straight into: renaming a file over it would take it away from whoever reads it. A symbolic link
+to a regular file is followed, the link kept, the file it points to replaced. ``-`` is standard
+output (:func:`write_text_atomic` only).
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
+import stat
+import sys
 import tempfile
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Optional
 
 from hift.errors import HiftError, InputError
 
+STDOUT = "-"
 _UMASK = os.umask(0)
 os.umask(_UMASK)
 
@@ -29,43 +39,133 @@ def ensure_folder(folder: str | Path) -> Path:
     return folder
 
 
+def is_stdout(path) -> bool:
+    """Whether an output argument names standard output (``-``)."""
+    return path is not None and str(path) == STDOUT
+
+
+def is_standard_output(path) -> bool:
+    """Whether an output argument is standard output: ``-``, or a path to the very file, pipe or
+    terminal that standard output is (``/dev/stdout``, ``/proc/self/fd/1``)."""
+    if path is None:
+        return False
+    if is_stdout(path):
+        return True
+    try:
+        return os.path.samestat(os.stat(path), os.fstat(sys.stdout.fileno()))
+    except (OSError, ValueError, AttributeError):  # no such path; stdout replaced by an object without a file
+        return False
+
+
+def _existing_special(path: Path) -> Optional[os.stat_result]:
+    """The stat of ``path`` (links followed) when it exists and is neither a regular file nor a
+    folder: a FIFO, a device, a socket, ``/dev/stdout``. None otherwise."""
+    try:
+        info = os.stat(path)
+    except OSError:
+        return None
+    if stat.S_ISREG(info.st_mode) or stat.S_ISDIR(info.st_mode):
+        return None
+    return info
+
+
+def is_special_file(path: str | Path) -> bool:
+    """Whether ``path`` exists as something other than a regular file or a folder."""
+    return _existing_special(Path(path)) is not None
+
+
+def _target(path: Path) -> Path:
+    """The file to replace: a symbolic link is followed (the link stays, its file is replaced)."""
+    return Path(os.path.realpath(path)) if path.is_symlink() else path
+
+
+def _reason(error: OSError) -> str:
+    if error.errno == errno.ENOSPC:
+        return "no space left on the device"
+    if error.errno == errno.EDQUOT:
+        return "disk quota exceeded"
+    return error.strerror or str(error)
+
+
+def check_writable(path: str | Path, what: str = "output") -> None:
+    """Raise InputError now, before a long run, if ``path`` cannot be written: a folder, a
+    read-only or uncreatable folder, a file without write permission."""
+    if is_stdout(path):
+        return
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder, not a file ({what})")
+    if is_special_file(path):
+        if not os.access(path, os.W_OK):
+            raise InputError(f"{path}: cannot write there ({what}: permission denied)")
+        return
+    target = _target(path)
+    folder = target.parent
+    if not folder.exists():
+        ensure_folder(folder)
+    if not folder.is_dir():
+        raise InputError(f"{path}: {folder} is not a folder ({what})")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise InputError(f"{path}: cannot write there ({what}: the folder {folder} is not writable)")
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; on success it is renamed to ``path``."""
+    """Yield a temporary path beside ``path``; on success it is renamed to ``path``.
+
+    When ``path`` is a FIFO, a device or another special file, ``path`` itself is yielded and
+    written in place. On an exception the temporary file is removed and ``path`` left untouched.
+    """
     path = Path(path)
-    ensure_folder(path.parent)
+    if is_special_file(path):
+        yield path
+        return
+    target = _target(path)
+    ensure_folder(target.parent)
     # keep the real suffix last: writers such as cv2.VideoWriter choose the format by it
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.stem}.", suffix=f".tmp{target.suffix}", dir=target.parent)
     except OSError as error:
-        raise InputError(f"{path}: cannot write there ({error.strerror or error})") from None
+        raise InputError(f"{path}: cannot write there ({_reason(error)})") from None
     os.close(fd)
     tmp_path = Path(tmp)
-    os.chmod(tmp_path, 0o666 & ~_UMASK)  # mkstemp makes 0600; results should get the usual mode
     try:
+        os.chmod(tmp_path, 0o666 & ~_UMASK)  # mkstemp makes 0600; results should get the usual mode
         yield tmp_path
         try:
-            os.replace(tmp_path, path)
+            os.replace(tmp_path, target)
         except OSError as error:  # e.g. the target is a folder
-            raise InputError(f"{path}: cannot write there ({error.strerror or error})") from None
+            raise InputError(f"{path}: cannot write there ({_reason(error)})") from None
     finally:
-        if tmp_path.exists():
+        with contextlib.suppress(OSError):
             tmp_path.unlink()
 
 
-def write_text_atomic(path: str | Path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically."""
-    with atomic_path(path) as tmp:
-        try:
-            tmp.write_text(text)
-        except OSError as error:  # a full disk, a quota: the target is left as it was
-            raise HiftError(f"{path}: cannot write ({error.strerror or error})") from None
+def _write_in_place(path: Path, data: bytes) -> None:
+    try:
+        with open(path, "wb") as stream:
+            stream.write(data)
+    except OSError as error:
+        raise HiftError(f"{path}: cannot write ({_reason(error)})") from None
 
 
 def write_bytes_atomic(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically."""
+    """Write ``data`` to ``path`` atomically (special files: straight into them)."""
+    path = Path(path)
+    if is_special_file(path):
+        _write_in_place(path, data)
+        return
     with atomic_path(path) as tmp:
         try:
             tmp.write_bytes(data)
-        except OSError as error:
-            raise HiftError(f"{path}: cannot write ({error.strerror or error})") from None
+        except OSError as error:  # a full disk, a quota: the target is left as it was
+            raise HiftError(f"{path}: cannot write ({_reason(error)})") from None
+
+
+def write_text_atomic(path: str | Path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically; ``-`` writes it to standard output."""
+    if is_stdout(path):
+        sys.stdout.write(text)
+        sys.stdout.flush()
+        return
+    write_bytes_atomic(path, text.encode())

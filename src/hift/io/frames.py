@@ -59,34 +59,62 @@ def list_frames(folder: Union[str, Path]) -> List[Path]:
     return files
 
 
+STREAM_SCHEMES = ("rtsp", "rtsps", "rtmp", "http", "https", "udp", "tcp")
+
+
+def is_stream_url(text: str) -> bool:
+    """Whether ``text`` names a network stream (``rtsp://...``, ``http://...``)."""
+    scheme, sep, _ = str(text).partition("://")
+    return bool(sep) and scheme.lower() in STREAM_SCHEMES
+
+
+def frames_folder(folder: Path) -> Path:
+    """``folder``, or its ``img/`` when the frames are there (the benchmarks' sequence layout)."""
+    inner = folder / "img"
+    has_frames = any(p.suffix.lower() in IMAGE_SUFFIXES for p in folder.iterdir() if p.is_file())
+    return inner if not has_frames and inner.is_dir() else folder
+
+
 class FrameSource:
-    """Frames of a video file, a folder of images or a camera index, in order.
+    """Frames of a video file, a folder of images, one image, a camera index or a stream URL, in order.
 
     Iterating yields ``(index, frame)``. ``names[i]`` says where frame i came from, for messages.
+    After iterating, ``warning`` says why fewer frames came than the video's container declared
+    (a truncated file), or is empty.
     """
 
     def __init__(self, source: Union[str, Path, int]):
         self.source = source
         self.files: Optional[List[Path]] = None
         self.capture = None
+        self.warning = ""
+        self._first = None
         text = str(source)
         if isinstance(source, int) or text.isdigit():
             self.kind = "camera"
             self.capture = cv2.VideoCapture(int(text))
             if not self.capture.isOpened():
                 raise InputError(f"camera {text}: cannot be opened")
+        elif is_stream_url(text):
+            self.kind = "stream"
+            self.capture = cv2.VideoCapture(text)
+            if not self.capture.isOpened():
+                raise InputError(f"{text}: the stream cannot be opened (address, network, or an OpenCV build "
+                                 "without FFmpeg?)")
         else:
             path = Path(text)
             if path.is_dir():
                 self.kind = "folder"
-                self.files = list_frames(path)
+                self.files = list_frames(frames_folder(path))
+            elif path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES:
+                self.kind = "image"
+                self.files = [path]
             elif path.is_file():
                 self.kind = "video"
                 self.capture = cv2.VideoCapture(str(path))
                 ok = self.capture.isOpened()
-                if ok:
-                    ok, first = self.capture.read()
-                    self.capture.set(cv2.CAP_PROP_POS_FRAMES, 0)
+                if ok:  # decode the first frame now, to refuse a file that is no video; kept for iteration
+                    ok, self._first = self.capture.read()
                 if not ok:
                     raise InputError(f"{path}: not a readable video")
             else:
@@ -97,7 +125,7 @@ class FrameSource:
             return len(self.files)
         if self.kind == "video":
             return max(int(self.capture.get(cv2.CAP_PROP_FRAME_COUNT)), 0)
-        return 0  # camera: unknown
+        return 0  # camera, stream: unknown
 
     @property
     def fps(self) -> float:
@@ -123,13 +151,20 @@ class FrameSource:
                     error.index = index
                     yield index, error
             return
+        declared = len(self)
         index = 0
         while True:
-            ok, frame = self.capture.read()
-            if not ok:
-                break
+            if self._first is not None:
+                frame, self._first = self._first, None
+            else:
+                ok, frame = self.capture.read()
+                if not ok:
+                    break
             yield index, to_bgr_uint8(frame)
             index += 1
+        if self.kind == "video" and declared and index < declared:
+            self.warning = (f"{self.source}: the video declares {declared} frames but only {index} decode "
+                            "(a truncated or damaged file?); tracked those")
 
     def close(self) -> None:
         if self.capture is not None:

@@ -35,13 +35,13 @@ class TrackRun:
 
 def run_tracker(tracker, frames: Iterable[Tuple[int, Union[np.ndarray, FrameError]]], init_box: Sequence[float],
                 skip_bad_frames: bool = False, frame_name: Callable[[int], str] = str,
-                on_frame: Optional[Callable[[int, np.ndarray, Tuple[float, ...]], None]] = None) -> TrackRun:
+                on_frame: Optional[Callable[[int, Optional[np.ndarray], Tuple[float, ...]], None]] = None) -> TrackRun:
     """Init ``tracker`` on the first frame with ``init_box`` and update it on every later frame.
 
     A frame that does not decode, or whose size differs from the first frame's, stops the run:
     ``run.error`` holds the reason and ``run.boxes`` what was tracked before it. With
     ``skip_bad_frames`` such a frame repeats the last box instead and its index is counted in
-    ``run.skipped``. The first frame must be good.
+    ``run.skipped``, and ``on_frame`` gets None for its frame. The first frame must be good.
     """
     run = TrackRun()
     start = time.perf_counter()
@@ -61,6 +61,8 @@ def run_tracker(tracker, frames: Iterable[Tuple[int, Union[np.ndarray, FrameErro
             run.skipped.append(index)
             run.boxes.append(run.boxes[-1])
             run.scores.append(None)
+            if on_frame is not None:
+                on_frame(index, None, run.boxes[-1])
             continue
         tick = time.perf_counter()
         if first_shape is None:
