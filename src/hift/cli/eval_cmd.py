@@ -34,6 +34,9 @@ def add_parser(subparsers):
     parser.add_argument("--json", metavar="FILE", help="write the scores as JSON")
     parser.add_argument("--markdown", metavar="FILE", help="write Markdown tables")
     parser.add_argument("--latex", metavar="FILE", help="write LaTeX tables")
+    parser.add_argument("--html", metavar="FILE", help="write one self-contained HTML report (plots, sortable "
+                        "tables, per-attribute and per-sequence results, precision against speed)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
 
@@ -54,11 +57,13 @@ def run(args) -> int:
     from hift.io.atomic import write_text_atomic
 
     datasets = [canonical_name(d) for d in args.dataset]
-    reports = []
+    reports, benchmarks = [], []
     with warnings_to_stderr():
         for dataset, root in zip(datasets, _roots(datasets, args.root)):
             benchmark = load_benchmark_for(dataset, root, args.sequences, args.segments, frames=False)
-            reports.append(rep.evaluate(benchmark, args.results, args.trackers, args.convention))
+            reports.append(rep.evaluate(benchmark, args.results, args.trackers, args.convention,
+                                        progress=not args.quiet))
+            benchmarks.append(_with_frames(benchmark, dataset, root, args) if args.html else benchmark)
     mean = rep.mean_report(reports) if len(reports) > 1 else None
     shown = reports + ([mean] if mean is not None else [])
     print("\n\n".join(rep.format_terminal(r, attributes=args.attributes and r is not mean) for r in shown))
@@ -69,10 +74,32 @@ def run(args) -> int:
     if args.latex:
         write_text_atomic(args.latex, rep.format_latex(shown))
     if args.plots:
-        from hift.evaluation.plots import plot_all
+        from hift.evaluation.plots import plot_all, run_palette
 
-        paths = []
+        paths, palette = [], run_palette(reports)
         for r in shown:
-            paths += plot_all(r, args.plots, attributes=args.attributes and r is not mean)
+            paths += plot_all(r, args.plots, attributes=args.attributes and r is not mean, palette=palette)
         print(f"hift eval: {len(paths)} plot files in {args.plots}")
+    if args.html:
+        from hift.evaluation.html import write_html
+
+        write_html(args.html, reports, benchmarks, mean)
+        print(f"hift eval: report in {args.html}")
     return 0
+
+
+def _with_frames(benchmark, dataset, root, args):
+    """The benchmark with its frame paths, for the report's thumbnails; without them (said once)
+    where the frames are not there."""
+    import sys
+    import warnings
+
+    from hift.cli.common import load_benchmark_for
+
+    try:
+        with warnings.catch_warnings():  # said already when the benchmark was read for scoring
+            warnings.simplefilter("ignore")
+            return load_benchmark_for(dataset, root, args.sequences, args.segments, frames=True)
+    except InputError as error:
+        print(f"hift eval: {dataset}: no first-frame thumbnails in the report ({error})", file=sys.stderr)
+        return benchmark

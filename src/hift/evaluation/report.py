@@ -89,8 +89,11 @@ def list_trackers(results_dir: Union[str, Path], dataset: str) -> List[str]:
 
 
 def evaluate(benchmark: Benchmark, results_dir: Union[str, Path], trackers: Optional[Seq[str]] = None,
-             convention: str = "hift") -> Report:
-    """Score ``trackers`` (default: all folders) of ``RESULTS/<dataset>`` on ``benchmark``."""
+             convention: str = "hift", progress: bool = False) -> Report:
+    """Score ``trackers`` (default: all folders) of ``RESULTS/<dataset>`` on ``benchmark``; with
+    ``progress``, a bar over the result files (on standard error)."""
+    from tqdm import tqdm
+
     conv.check_convention(convention)
     folder = dataset_results_dir(results_dir, benchmark.name)
     names = list(trackers) if trackers else list_trackers(results_dir, benchmark.name)
@@ -99,33 +102,43 @@ def evaluate(benchmark: Benchmark, results_dir: Union[str, Path], trackers: Opti
         part = (f"{len(benchmark)} TRE runs of a partial {benchmark.dataset}" if benchmark.base
                 else f"only {len(benchmark)} sequences of {benchmark.name}")
         report.notes.append(f"{part}: not comparable with the full benchmark")
-    for name in names:
-        tracker_dir = folder / name
-        if not tracker_dir.is_dir():
-            raise InputError(f"{name}: no results folder {tracker_dir}")
-        per_sequence: Dict[str, conv.SequenceScores] = {}
-        times = []
-        for sequence in benchmark:
-            path = tracker_dir / f"{sequence.name}.txt"
-            if not path.is_file():
-                raise InputError(f"{name}: no result for sequence {sequence.name} ({path})")
-            boxes = fit_to_frames(read_boxes(path), len(sequence), str(path))
-            per_sequence[sequence.name] = conv.score_sequence(
-                boxes, sequence.ground_truth, convention, benchmark.dataset, sequence.absent)
-            time_file = find_time_file(path)
-            if time_file is not None:
-                times.append(read_times(time_file))
-        attributes: Dict[str, conv.SequenceScores] = {}
-        counts: Dict[str, int] = {}
-        for attribute in _attribute_order(benchmark):
-            members = [per_sequence[s.name] for s in benchmark if attribute in s.attributes]
-            if members:
-                attributes[attribute] = conv.mean_scores(members)
-                counts[attribute] = len(members)
-        report.trackers[name] = TrackerScores(
-            name, conv.mean_scores(per_sequence.values()), conv.mean_fps(times, convention) if times else None,
-            per_sequence, attributes, counts, len(per_sequence))
+    bar = tqdm(total=len(names) * len(benchmark), desc=f"scoring {benchmark.name}", unit="result",
+               disable=not progress, leave=False, dynamic_ncols=True)
+    try:
+        for name in names:
+            report.trackers[name] = _score_tracker(benchmark, folder / name, name, convention, bar.update)
+    finally:
+        bar.close()  # before any error line, which would otherwise share the bar's line
     return report
+
+
+def _score_tracker(benchmark: Benchmark, tracker_dir: Path, name: str, convention: str, on_result) -> TrackerScores:
+    """One tracker's scores per sequence, overall and per attribute, from its result folder."""
+    if not tracker_dir.is_dir():
+        raise InputError(f"{name}: no results folder {tracker_dir}")
+    per_sequence: Dict[str, conv.SequenceScores] = {}
+    times = []
+    for sequence in benchmark:
+        path = tracker_dir / f"{sequence.name}.txt"
+        if not path.is_file():
+            raise InputError(f"{name}: no result for sequence {sequence.name} ({path})")
+        boxes = fit_to_frames(read_boxes(path), len(sequence), str(path))
+        per_sequence[sequence.name] = conv.score_sequence(
+            boxes, sequence.ground_truth, convention, benchmark.dataset, sequence.absent)
+        time_file = find_time_file(path)
+        if time_file is not None:
+            times.append(read_times(time_file))
+        on_result(1)
+    attributes: Dict[str, conv.SequenceScores] = {}
+    counts: Dict[str, int] = {}
+    for attribute in _attribute_order(benchmark):
+        members = [per_sequence[s.name] for s in benchmark if attribute in s.attributes]
+        if members:
+            attributes[attribute] = conv.mean_scores(members)
+            counts[attribute] = len(members)
+    return TrackerScores(name, conv.mean_scores(per_sequence.values()),
+                         conv.mean_fps(times, convention) if times else None,
+                         per_sequence, attributes, counts, len(per_sequence))
 
 
 def _attribute_order(benchmark: Benchmark) -> List[str]:
@@ -188,7 +201,7 @@ def format_terminal(report: Report, attributes: bool = False) -> str:
 
 
 def _attribute_lines(report: Report) -> List[str]:
-    names = [a for a in _report_attributes(report)]
+    names = [a for a in report_attributes(report)]
     if not names:
         return [f"(no attributes known for {report.dataset})"]
     lines = []
@@ -205,7 +218,8 @@ def _attribute_lines(report: Report) -> List[str]:
     return lines
 
 
-def _report_attributes(report: Report) -> List[str]:
+def report_attributes(report: Report) -> List[str]:
+    """The attributes that some tracker of ``report`` has scores for, in the dataset's order."""
     order = list(report.attribute_names)
     for t in report.trackers.values():
         for a in t.attributes:
@@ -228,8 +242,8 @@ def format_markdown(reports: Seq[Report], attributes: bool = False) -> str:
         out.append("| " + " | ".join(HEADER) + " |")
         out.append("|---|" + "---:|" * (len(HEADER) - 1))
         out += ["| " + " | ".join(row) + " |" for row in _rows(report)]
-        if attributes and _report_attributes(report):
-            names = _report_attributes(report)
+        if attributes and report_attributes(report):
+            names = report_attributes(report)
             for metric, title in (("success_auc", "Success AUC"), ("precision_20", "Precision@20")):
                 out.append(f"\n{report.dataset} per attribute, {title}:\n")
                 out.append("| Tracker | " + " | ".join(f"{a} ({_count(report, a)})" for a in names) + " |")

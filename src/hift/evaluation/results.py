@@ -186,12 +186,15 @@ def find_time_file(result_file: Union[str, Path]) -> Optional[Path]:
 
 @contextlib.contextmanager
 def warnings_to_stderr() -> Iterator[None]:
-    """Show :class:`ResultWarning` as one ``hift: warning: ...`` line each on stderr (for the CLI)."""
+    """Show :class:`ResultWarning` as one ``hift: warning: ...`` line each on stderr (for the CLI),
+    on a line of its own above any progress bar."""
+    from tqdm import tqdm
+
     previous = warnings.showwarning
 
     def show(message, category, filename, lineno, file=None, line=None):
         if issubclass(category, ResultWarning):
-            print(f"hift: warning: {message}", file=sys.stderr)
+            tqdm.write(f"hift: warning: {message}", file=sys.stderr)
         else:
             previous(message, category, filename, lineno, file, line)
 
