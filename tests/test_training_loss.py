@@ -49,7 +49,7 @@ def _iou(a, b):
     h = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
     inter = w * h
     union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return max(0.0, inter / (union + 1e-6))
+    return max(0.0, inter / (union + 1e-6)) + 1e-6  # published: + 1e-6 after the clamp
 
 
 def _giou(a, b):
@@ -120,10 +120,12 @@ def test_empty_selections_give_zero_terms_with_a_graph():
 def test_iou_of_a_perfect_prediction_is_one_and_an_inverted_box_gets_no_gradient():
     _, batch = _random_batch(3)
     weight = torch.ones_like(batch["loc_weight"])
-    assert L.iou_loss(batch["loc_target"], batch["loc_target"], weight).item() == pytest.approx(0.0, abs=1e-6)
+    # published arithmetic: IoU + 1e-6 per cell, weighted mean over (sum of weights + 1e-6)
+    cells = float(weight.sum())
+    assert L.iou_loss(batch["loc_target"], batch["loc_target"], weight).item() == pytest.approx(-1e-6, abs=1e-7)
     inverted = (-batch["loc_target"].abs() - 0.1).requires_grad_(True)  # left + right < 0 everywhere
     loss = L.iou_loss(inverted, batch["loc_target"], weight)
-    assert loss.item() == pytest.approx(1.0, abs=1e-6)
+    assert loss.item() == pytest.approx((1.0 - 1e-6) * cells / (cells + 1e-6), abs=1e-7)  # 1 - IoU is float32
     loss.backward()
     assert float(inverted.grad.abs().sum()) == 0.0  # an inverted box gets no gradient from 1 - IoU
     inverted.grad = None

@@ -82,6 +82,10 @@ class HiFT(nn.Module):
                 config.feedforward_dim, config.dropout,
             )
         self.head = HiFTHead(d_model, config.head_groups)
+        # The FFT form of the correlation when gradients flow (faster backward on a CPU, equal to
+        # rounding); False keeps the exact grouped convolution in training too (the training
+        # config's ``correlation`` sets it; not part of the architecture).
+        self.fft_correlation_in_training = True
         nn.init.normal_(self.downsample_high[0].weight, std=0.01)  # as published
 
     @property
@@ -102,7 +106,7 @@ class HiFT(nn.Module):
     def head_forward(self, search_features: List[torch.Tensor], template_features: List[torch.Tensor]) -> Dict[str, torch.Tensor]:
         """Correlation, transformer and heads: dict of ``cls1`` (B,2,11,11), ``cls2`` (B,1,11,11), ``loc`` (B,4,11,11)."""
         high, middle, low = (
-            downsample(correlate(search, template, self.training))
+            downsample(correlate(search, template, self.training and self.fft_correlation_in_training))
             for downsample, search, template in zip(
                 (self.downsample_high, self.downsample_middle, self.downsample_low), search_features, template_features)
         )
@@ -125,8 +129,11 @@ class HiFT(nn.Module):
         return self.head(fused)
 
     def forward(self, template: torch.Tensor, search: torch.Tensor) -> Dict[str, torch.Tensor]:
-        """Raw outputs for a batch of (template, search) crops, as used in training."""
-        return self.head_forward(self.extract(search), self.extract(template))
+        """Raw outputs for a batch of (template, search) crops, as used in training. The backbone
+        sees the templates first, then the search crops (the published order, which decides how
+        training-mode BatchNorm updates its running statistics)."""
+        template_features = self.extract(template)
+        return self.head_forward(self.extract(search), template_features)
 
 
 def build_model(config: ModelConfig = None) -> HiFT:

@@ -31,11 +31,17 @@ from hift.models.config import ModelConfig
 
 @dataclass
 class OptimizerConfig:
-    """SGD as published: momentum 0.9, weight decay 1e-4, gradient norm clipped to 10."""
+    """SGD as published: momentum 0.9, weight decay 1e-4, gradient norm clipped to 10.
+
+    ``weight_decay_after_clip``: true (published) lets SGD add the decay to the already clipped
+    gradient, so the decay is never clipped; false adds it before clipping (the clip then bounds
+    the norm of gradient + decay).
+    """
 
     momentum: float = 0.9
     weight_decay: float = 1e-4
     grad_clip: float = 10.0  # 0 = no clipping
+    weight_decay_after_clip: bool = True
 
 
 @dataclass
@@ -53,6 +59,11 @@ class ScheduleConfig:
     the whole run. Frozen layers keep their BatchNorm in eval mode (running statistics fixed).
     ``reset_momentum_on_unfreeze``: the released code builds a new optimizer when the backbone
     layers start training, which drops the momentum of the head; true reproduces that.
+
+    ``lr_scale`` multiplies the whole table. The published scheduler scales its table by
+    (the group's initial lr) / (the first post-warm-up value) = BASE_LR 0.005 / start_lr 0.01 = 0.5,
+    so the published code applied HALF the schedule it printed (0.0025 at epoch 0, 0.005 at epoch
+    5); the paper preset sets 0.5 to reproduce what that code did, 1.0 is the printed schedule.
 
     ``box_output_lr_multiplier`` scales the learning rate of the last regression convolution
     (1 = published). Its outputs are tanh codes that the loss decodes with atanh x 143 after a clip
@@ -72,6 +83,7 @@ class ScheduleConfig:
     backbone_lr_multiplier: float = 0.1
     reset_momentum_on_unfreeze: bool = True
     box_output_lr_multiplier: float = 1.0
+    lr_scale: float = 1.0
 
 
 @dataclass
@@ -117,11 +129,22 @@ class LogConfig:
 class LossConfig:
     """Weights of the total loss (published: IoU 2.4, classification 1.0) and the box term:
     ``iou`` (1 - IoU, the reference) or ``giou`` (1 - GIoU with sorted corners, which also trains
-    boxes that are inverted or miss the target; see :mod:`hift.training.loss`)."""
+    boxes that are inverted or miss the target; see :mod:`hift.training.loss`).
+
+    The published loss's corner cases (:mod:`hift.training.loss`; the paper preset sets the
+    published values): ``cls1_pooling`` ``batch`` (published: one mean over the positives and one
+    over the negatives of the whole chunk) or ``sample``; ``cls1_single_positive`` ``dropped``
+    (published: a chunk with exactly one positive cell has no positive term) or ``kept``;
+    ``loc_decode`` ``replace`` (published: codes <= -1 / >= 1 become -0.99 / 0.99) or ``clip``
+    (clamped to +-0.99 as the tracker decodes).
+    """
 
     loc_weight: float = 2.4
     cls_weight: float = 1.0
     box_loss: Literal["iou", "giou"] = "iou"
+    cls1_pooling: Literal["batch", "sample"] = "batch"
+    cls1_single_positive: Literal["dropped", "kept"] = "kept"
+    loc_decode: Literal["replace", "clip"] = "clip"
 
 
 @dataclass
@@ -164,6 +187,24 @@ class TrainConfig:
     gradient and the regression branch never trains (measured: the IoU term stayed at 1.0 for 30
     overfitting steps, AlexNet and pretrained EfficientNet-Lite0 alike). The released code has the
     same default initialisation; this is a deliberate change of the starting point, not of the loss.
+
+    ``chunk_pairs`` (0 = one chunk per process and micro-batch): pairs per loss chunk. The
+    published run used ``nn.DataParallel`` on 2 GPUs: each GPU computed the whole loss on its own
+    110 pairs (cls1 means over its positives and negatives, BCE and IoU means, BatchNorm statistics,
+    the published modulation reshape mixing only within them) and the two totals were averaged.
+    A process splits its share of the global batch into chunks of ``chunk_pairs`` (at least
+    ``accumulation_steps`` of them), computes each chunk's loss and steps on their mean. Under DDP,
+    ``batch_size: 220`` over 2 ranks already gives chunks of 110; ``chunk_pairs: 110`` keeps that
+    on one GPU. (DataParallel kept the first GPU's BatchNorm running statistics; DDP broadcasts
+    rank 0's, chunks on one process update them one after the other.)
+
+    ``correlation``: the depth-wise correlation while training: ``exact`` (the grouped
+    convolution, as published) or ``fft`` (the same correlation through the FFT, about 4x faster
+    backward on a CPU; equal to float32 rounding in the forward, gradients about 5e-4 relative off).
+
+    ``backbone_bn_statistics``: the backbone runs twice per chunk, template then search, each pass
+    normalised by its own batch statistics; ``both_passes`` (published) updates the running
+    statistics after each pass (twice per step), ``search_pass`` only after the search pass.
     """
 
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -187,6 +228,9 @@ class TrainConfig:
     init_weights: str = ""
     init_backbone: str = ""
     box_init_distance: float = 32.0
+    chunk_pairs: int = 0
+    correlation: Literal["exact", "fft"] = "fft"
+    backbone_bn_statistics: Literal["both_passes", "search_pass"] = "both_passes"
     out_dir: str = "runs/hift"
 
     def __post_init__(self):
@@ -197,6 +241,8 @@ class TrainConfig:
         if self.batch_size % self.accumulation_steps:
             raise ValueError(f"batch_size {self.batch_size} is not a multiple of accumulation_steps "
                              f"{self.accumulation_steps}")
+        if self.chunk_pairs < 0:
+            raise ValueError(f"chunk_pairs must be 0 or positive, got {self.chunk_pairs}")
         bad = [layer for layer in self.schedule.backbone_train_layers if not 1 <= layer <= 5]
         if bad:
             raise ValueError(f"schedule.backbone_train_layers: layer {bad[0]} is not in 1..5")
@@ -206,7 +252,19 @@ class TrainConfig:
         if self.batch_size % (world_size * self.accumulation_steps):
             raise ConfigError(f"batch_size {self.batch_size} is not divisible by world size {world_size} x "
                               f"accumulation_steps {self.accumulation_steps}")
-        return self.batch_size // world_size
+        local = self.batch_size // world_size
+        if self.chunk_pairs and local % self.chunk_pairs:
+            raise ConfigError(f"chunk_pairs {self.chunk_pairs} does not divide the {local} pairs per process "
+                              f"(batch_size {self.batch_size} / world size {world_size})")
+        return local
+
+    def chunks_per_process(self, world_size: int) -> int:
+        """Loss chunks (micro-batches) each process splits its share of a step into."""
+        local = self.local_batch_size(world_size)
+        chunks = max(self.accumulation_steps, local // self.chunk_pairs if self.chunk_pairs else 1)
+        if local % chunks:
+            raise ConfigError(f"the {local} pairs per process do not split into {chunks} chunks")
+        return chunks
 
 
 def parse_override(text: str) -> tuple:

@@ -50,8 +50,11 @@ from hift.training.distributed import (
     DistributedContext, all_reduce_mean, all_reduce_sum, barrier, broadcast_object, init_distributed,
     seed_everything, wrap_model,
 )
-from hift.training.loss import LossWeights, hift_loss
-from hift.training.schedule import EpochSchedule, build_optimizer, set_backbone_trainable, set_learning_rate, set_train_mode
+from hift.training.loss import LossSemantics, LossWeights, hift_loss
+from hift.training.schedule import (
+    EpochSchedule, add_weight_decay, build_optimizer, format_schedule, keep_search_pass_statistics,
+    set_backbone_trainable, set_learning_rate, set_train_mode,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -325,6 +328,7 @@ class Trainer:
             initialise_box_output(self.model, config.box_init_distance)
         load_initial_weights(self.model, config.init_weights, config.init_backbone, self.base_dir)
         self.model = self.model.to(self.device)
+        self.model.fft_correlation_in_training = config.correlation == "fft"
         if config.sync_batchnorm and ctx.is_distributed and self.device.type == "cuda":
             self.model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(self.model)
         self.schedule = EpochSchedule(config.schedule, config.epochs)
@@ -341,6 +345,11 @@ class Trainer:
             teacher = str(_resolve(distill.teacher_weights, self.base_dir)) if distill.teacher_weights else ""
             self.distiller = Distiller(teacher, distill.score_weight, distill.box_weight, self.device)
             self.loss_keys = LOSS_KEYS + DISTILL_KEYS
+        self.loss_semantics = LossSemantics(config.loss.cls1_pooling, config.loss.cls1_single_positive,
+                                            config.loss.loc_decode)
+        self.chunks = config.chunks_per_process(ctx.world_size)
+        if config.backbone_bn_statistics == "search_pass":
+            keep_search_pass_statistics(self.model, config.data.exemplar_size)
 
         self.local_batch = config.local_batch_size(ctx.world_size)
         data_config = config.data
@@ -463,7 +472,7 @@ class Trainer:
         """One optimisation step on this process's share of a global batch; returns the loss terms
         averaged over processes (and micro-batches), plus ``grad_norm`` and ``skipped_step``."""
         batch = self._to_device(batch)
-        parts = _split(batch, self.config.accumulation_steps)
+        parts = _split(batch, self.chunks)
         self.optimizer.zero_grad(set_to_none=True)
         sums = torch.zeros(len(self.loss_keys), dtype=torch.float64, device=self.device)
         for index, part in enumerate(parts):
@@ -472,7 +481,7 @@ class Trainer:
             with sync:
                 with torch.autocast(device_type=self.device.type, dtype=torch.float16, enabled=self.use_amp):
                     outputs = self.net(part["template"], part["search"])
-                losses = hift_loss(outputs, part, self.loss_weights, self.config.loss.box_loss)
+                losses = hift_loss(outputs, part, self.loss_weights, self.config.loss.box_loss, self.loss_semantics)
                 if self.distiller is not None:
                     losses = self.distiller.add_terms(losses, outputs, part)
                 self.scaler.scale(losses["total"] / len(parts)).backward()
@@ -483,6 +492,8 @@ class Trainer:
         if all(math.isfinite(v) for v in result.values()):
             self.scaler.unscale_(self.optimizer)
             parameters = [p for p in self.model.parameters() if p.grad is not None]
+            if not self.config.optimizer.weight_decay_after_clip:
+                add_weight_decay(parameters, self.config.optimizer.weight_decay)
             if self.config.optimizer.grad_clip > 0:
                 grad_norm = float(torch.nn.utils.clip_grad_norm_(parameters, self.config.optimizer.grad_clip))
             self.scaler.step(self.optimizer)
@@ -559,6 +570,8 @@ class Trainer:
         total_steps = cfg.epochs * self.steps_per_epoch
         goal = min(total_steps, max_steps) if max_steps else total_steps
         self._open_logs()
+        if ctx.is_main:
+            logger.info("%s", format_schedule(cfg.schedule, cfg.epochs))
         progress = None
         if ctx.is_main and cfg.log.progress and goal > self.step:
             from tqdm import tqdm

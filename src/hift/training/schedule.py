@@ -5,6 +5,10 @@ from 0.005 towards 0.01 geometrically (0.005 * 2 ** (e / 5)), then log-spaced fr
 0.0001 over the remaining epochs; the learning rate is constant within an epoch. Backbone layers
 1-2 are frozen for the whole run, layers 3-5 from epoch 10 on train at 0.1 x the learning rate.
 Frozen layers keep their BatchNorm layers in eval mode.
+
+The published scheduler multiplies that table by BASE_LR / start_lr = 0.5, so the rates its
+optimizer really used are half the printed ones (``ScheduleConfig.lr_scale``; 0.5 in the paper
+preset): :func:`learning_rates` returns the applied rates, :func:`format_schedule` lists them.
 """
 
 from __future__ import annotations
@@ -37,12 +41,25 @@ def log_learning_rates(start_lr: float, end_lr: float, epochs: int) -> np.ndarra
 
 
 def learning_rates(schedule: ScheduleConfig, epochs: int) -> np.ndarray:
-    """Learning rate of every epoch of a run of ``epochs`` epochs."""
+    """Learning rate applied in every epoch of a run of ``epochs`` epochs (the table x ``lr_scale``)."""
     warmup = min(schedule.warmup_epochs, epochs)
-    return np.concatenate([
+    return schedule.lr_scale * np.concatenate([
         warmup_learning_rates(schedule.warmup_start_lr, schedule.warmup_end_lr, warmup),
         log_learning_rates(schedule.start_lr, schedule.end_lr, epochs - warmup),
     ])
+
+
+def format_schedule(schedule: ScheduleConfig, epochs: int) -> str:
+    """One line per epoch: the learning rate applied to the head and to the backbone layers
+    (``-`` while they are frozen), and the printed table value when ``lr_scale`` is not 1."""
+    rates = learning_rates(schedule, epochs)
+    lines = [f"learning rate per epoch (lr_scale {schedule.lr_scale:g} x the warm-up/log table):"]
+    for epoch, lr in enumerate(rates):
+        backbone = (f"{lr * schedule.backbone_lr_multiplier:.10g}" if trainable_backbone_layers(schedule, epoch)
+                    else "-")
+        table = f"  (table {lr / schedule.lr_scale:.10g})" if schedule.lr_scale != 1 else ""
+        lines.append(f"  epoch {epoch:3d}: head {lr:.10g}  backbone {backbone}{table}")
+    return "\n".join(lines)
 
 
 def trainable_backbone_layers(schedule: ScheduleConfig, epoch: int) -> List[int]:
@@ -84,9 +101,48 @@ def parameter_groups(model: nn.Module, schedule: ScheduleConfig) -> List[Dict]:
 
 
 def build_optimizer(model: nn.Module, optimizer: OptimizerConfig, schedule: ScheduleConfig) -> torch.optim.SGD:
-    """SGD with momentum and weight decay over :func:`parameter_groups` (lr set per epoch)."""
+    """SGD with momentum and weight decay over :func:`parameter_groups` (lr set per epoch).
+
+    With ``weight_decay_after_clip`` false SGD gets no decay: :func:`add_weight_decay` adds it to
+    the gradients before clipping instead.
+    """
+    decay = optimizer.weight_decay if optimizer.weight_decay_after_clip else 0.0
     return torch.optim.SGD(parameter_groups(model, schedule), lr=schedule.warmup_start_lr,
-                           momentum=optimizer.momentum, weight_decay=optimizer.weight_decay)
+                           momentum=optimizer.momentum, weight_decay=decay)
+
+
+def add_weight_decay(parameters: Iterable[nn.Parameter], weight_decay: float) -> None:
+    """grad += weight_decay x parameter for every parameter with a gradient (as SGD does it)."""
+    with torch.no_grad():
+        for parameter in parameters:
+            if parameter.grad is not None:
+                parameter.grad.add_(parameter, alpha=weight_decay)
+
+
+def keep_search_pass_statistics(model: nn.Module, template_size: int) -> List:
+    """Make the backbone's template pass leave the BatchNorm running statistics alone.
+
+    The published step runs the backbone twice, template then search, and each training-mode
+    BatchNorm normalises each pass with its own batch statistics and updates its running
+    statistics after both. With these hooks the template pass (inputs of ``template_size`` pixels)
+    still normalises with its batch statistics but does not update them (momentum 0 for that pass;
+    ``num_batches_tracked`` still counts it). Returns the hook handles.
+    """
+    norms = [m for m in model.backbone.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    saved: Dict[int, float] = {}
+
+    def before(_module, inputs):
+        if inputs[0].shape[-1] == template_size:
+            for norm in norms:
+                saved[id(norm)] = norm.momentum
+                norm.momentum = 0.0
+
+    def after(_module, _inputs, _output):
+        for norm in norms:
+            if id(norm) in saved:
+                norm.momentum = saved.pop(id(norm))
+
+    return [model.backbone.register_forward_pre_hook(before), model.backbone.register_forward_hook(after)]
 
 
 def set_learning_rate(optimizer: torch.optim.Optimizer, lr: float) -> None:
