@@ -241,17 +241,3 @@ def test_launcher_environment_is_checked():
         launch_info({"RANK": "2", "WORLD_SIZE": "2", "LOCAL_RANK": "0", "MASTER_ADDR": "h", "MASTER_PORT": "1"})
     with pytest.raises(InputError, match="not an integer"):
         launch_info({"RANK": "x", "WORLD_SIZE": "2", "LOCAL_RANK": "0"})
-
-
-# -- validation metric ---------------------------------------------------------------------------
-
-
-def test_success_auc():
-    from hift.training.loop import iou_xywh, success_auc
-
-    gt = np.array([[10, 10, 20, 20], [12, 10, 20, 20], [np.nan] * 4, [0, 0, 10, 10]], dtype=float)
-    assert success_auc(gt, gt) == pytest.approx(20 / 21)  # no IoU exceeds the threshold 1
-    shifted = gt + np.array([10, 0, 0, 0])  # IoU 1/3, 1/3, (no ground truth), 0
-    np.testing.assert_allclose(iou_xywh(shifted, gt)[[0, 1, 3]], [1 / 3, 1 / 3, 0])
-    assert success_auc(shifted, gt) == pytest.approx(7 * (2 / 3) / 21)  # thresholds 0 .. 0.30 by 2 of 3 frames
-    assert np.isnan(success_auc(gt[[2]], gt[[2]]))

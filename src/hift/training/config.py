@@ -326,7 +326,20 @@ def resolve_config_path(name: str) -> Path:
     return preset_path(name)
 
 
-def read_config_mapping(name: str) -> Dict[str, Any]:
+def merge_mappings(base: Dict[str, Any], changes: Dict[str, Any]) -> Dict[str, Any]:
+    """``base`` with ``changes`` applied: mappings merge key by key, anything else is replaced."""
+    merged = copy.deepcopy(base)
+    for key, value in changes.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = merge_mappings(merged[key], value)
+        else:
+            merged[key] = copy.deepcopy(value)
+    return merged
+
+
+def read_config_mapping(name: str, _seen: tuple = ()) -> Dict[str, Any]:
+    """The YAML mapping of a preset or file. ``extends: OTHER`` (a preset name or a path relative to
+    this file) starts from OTHER's mapping and changes only what this file sets."""
     path = resolve_config_path(name)
     try:
         data = yaml.safe_load(path.read_text()) or {}
@@ -336,7 +349,16 @@ def read_config_mapping(name: str) -> Dict[str, Any]:
         raise ConfigError(f"{path}: not valid YAML ({str(error).splitlines()[0]})") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level")
-    return data
+    base = data.pop("extends", None)
+    if base is None:
+        return data
+    if not isinstance(base, str) or not base:
+        raise ConfigError(f"{path}: extends must name a preset or a YAML file")
+    if path.resolve() in _seen:
+        raise ConfigError(f"{path}: extends loops back to itself")
+    relative = path.parent / base
+    base_name = str(relative) if relative.is_file() else base
+    return merge_mappings(read_config_mapping(base_name, _seen + (path.resolve(),)), data)
 
 
 def load_train_config(name: str, overrides: Sequence[str] = ()) -> TrainConfig:

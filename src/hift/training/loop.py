@@ -21,7 +21,7 @@ as an uninterrupted one: the data pairs are functions of (data seed, epoch, inde
 restarts at the saved batch, and the DataLoader is created without touching the global RNG.
 
 Validation is one-pass evaluation (OPE) of the tracker on a small sequence set (by default a
-fixed synthetic set), scored by success AUC.
+fixed synthetic set), scored by success AUC in the ``hift`` convention of ``hift eval``.
 """
 
 from __future__ import annotations
@@ -65,39 +65,18 @@ STATE_KIND = "hift-training-state"
 # ----------------------------------------------------------------------------------------------
 # validation metric
 
-SUCCESS_THRESHOLDS = np.linspace(0.0, 1.0, 21)  # 0, 0.05, ..., 1 as in pysot/OTB
+def success_auc(predicted: np.ndarray, ground_truth: np.ndarray) -> float:
+    """Success AUC of one sequence as ``hift eval`` scores it by default (the ``hift`` convention:
+    every frame is in the denominator, a frame without a valid ground-truth box fails every
+    threshold, the first frame counts), computed by :mod:`hift.evaluation.conventions` itself.
 
-
-def iou_xywh(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
-    """IoU of (N, 4) boxes (x, y, w, h), continuous coordinates (area w * h)."""
-    a = np.asarray(boxes_a, dtype=np.float64)
-    b = np.asarray(boxes_b, dtype=np.float64)
-    left = np.maximum(a[:, 0], b[:, 0])
-    top = np.maximum(a[:, 1], b[:, 1])
-    right = np.minimum(a[:, 0] + a[:, 2], b[:, 0] + b[:, 2])
-    bottom = np.minimum(a[:, 1] + a[:, 3], b[:, 1] + b[:, 3])
-    intersection = np.clip(right - left, 0, None) * np.clip(bottom - top, 0, None)
-    union = a[:, 2] * a[:, 3] + b[:, 2] * b[:, 3] - intersection
-    return np.where(union > 0, intersection / np.where(union > 0, union, 1.0), 0.0)
-
-
-def success_auc(predicted: np.ndarray, ground_truth: np.ndarray, thresholds: np.ndarray = SUCCESS_THRESHOLDS) -> float:
-    """Area under the success plot of one sequence: mean over thresholds t in {0, 0.05, ..., 1} of
-    the fraction of frames whose IoU exceeds t (OTB/pysot OPE; a perfect run scores 20/21, since no
-    IoU exceeds 1). Frames without a valid ground-truth box (NaN or zero size) are left out; the
-    first frame (the init box) counts, as in pysot.
-
-    TODO: use hift.evaluation's metrics (the benchmark conventions) once they are settled; the
-    training layer cannot import hift.evaluation (it sits above training), so the CLI would pass
-    such a scorer in as ``Trainer(validator=...)``.
+    That module is pure numpy and imports nothing above ``hift.errors``: it is imported here, in
+    the one place training needs a benchmark score, so that ``best.pt`` is chosen by the number
+    ``hift eval`` would report rather than by a look-alike.
     """
-    gt = np.asarray(ground_truth, dtype=np.float64)
-    pred = np.asarray(predicted, dtype=np.float64)
-    valid = np.isfinite(gt).all(axis=1) & (gt[:, 2] > 0) & (gt[:, 3] > 0)
-    if not valid.any():
-        return float("nan")
-    ious = iou_xywh(pred[valid], gt[valid])
-    return float(np.mean([(ious > t).mean() for t in thresholds]))
+    from hift.evaluation.conventions import score_sequence
+
+    return score_sequence(predicted, ground_truth, convention="hift").success_auc
 
 
 class SequenceValidator:
