@@ -136,7 +136,7 @@ def test_test_input_errors_exit_2(bench, tmp_path, capsys, checkpoint):
         (["--tracker", "hift", "--weights", root / "seq0" / "groundtruth.txt"], ["groundtruth.txt: not a", "PyTorch checkpoint"]),
         (["--tracker", "kcf", "--weights", checkpoint], ["--weights is for --tracker hift"]),
         (["--tracker", "kcf", "--threads", "0"], ["--threads must be at least 1"]),
-        (["--tracker", "nano", "--nano-backbone", tmp_path / "b.onnx", "--nano-neckhead", tmp_path / "h.onnx"],
+        (["--tracker", "nano", "--nano-backbone", tmp_path / "b.onnx", "--nano-head", tmp_path / "h.onnx"],
          ["nano: no ONNX file", tmp_path / "b.onnx"]),
         (["--tracker", "kcf", "--results", root / "seq0" / "groundtruth.txt"], ["cannot create the output folder"]),
         (["--tracker", "hift", "--weights", checkpoint, "--device", "tpu"], ["unknown device 'tpu'"]),

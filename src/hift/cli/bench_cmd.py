@@ -2,19 +2,15 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 
 from hift.errors import InputError
 
 BACKENDS = ("eager", "fused", "onnxruntime", "int8")
 
 
-def _default_nano_dir() -> Path:
-    # <repo>/../shared/peers/nanotrack_v2 for a source checkout (src/hift/cli/bench_cmd.py)
-    return Path(__file__).resolve().parents[3].parent / "shared" / "peers" / "nanotrack_v2"
-
-
 def add_parser(subparsers):
+    from hift.cli.peer_options import PEER_NAMES, add_peer_arguments, tracker_lines
+
     parser = subparsers.add_parser(
         "bench", help="measure tracker speed (per stage, end to end) on a fixed generated sequence",
         description="Time the tracker on a fixed generated sequence: per-stage latency (crop, backbone, "
@@ -32,13 +28,9 @@ def add_parser(subparsers):
     parser.add_argument("--repeats", type=int, default=3,
                         help="timed runs; the best and the median are reported (default 3)")
     parser.add_argument("--json", metavar="FILE", help="write the results as JSON")
-    parser.add_argument("--peer", choices=("nano",), help="also time a peer tracker on the same sequence: "
-                        "nano = NanoTrack v2 through OpenCV's TrackerNano")
-    parser.add_argument("--nano-dir", default=str(_default_nano_dir()),
-                        help="folder with nanotrack_backbone_sim.onnx and nanotrack_head_sim.onnx "
-                             "(default <repo>/../shared/peers/nanotrack_v2)")
-    parser.add_argument("--nano-backbone", help="NanoTrack backbone ONNX file (default: in --nano-dir)")
-    parser.add_argument("--nano-head", help="NanoTrack neck/head ONNX file (default: in --nano-dir)")
+    parser.add_argument("--peer", choices=PEER_NAMES, metavar="NAME",
+                        help="also time a peer tracker on the same sequence: " + tracker_lines(PEER_NAMES))
+    add_peer_arguments(parser)
     return parser
 
 
@@ -55,16 +47,17 @@ def run(args) -> int:
     if args.repeats < 1:
         raise InputError(f"--repeats must be at least 1, got {args.repeats}")
     set_threads(args.threads)
-    nano = None
-    if args.peer == "nano":
-        folder = Path(args.nano_dir)
-        nano = (Path(args.nano_backbone) if args.nano_backbone else folder / "nanotrack_backbone_sim.onnx",
-                Path(args.nano_head) if args.nano_head else folder / "nanotrack_head_sim.onnx")
-        for path in nano:
-            if not path.is_file():
-                raise InputError(f"{path}: NanoTrack model file not found (use --nano-dir or --nano-backbone/--nano-head)")
+    peer = None
+    if args.peer:
+        from hift.cli.peer_options import TRACKERS, peer_files
+        from hift.tracking.peers import create_peer
+
+        files = peer_files(args)
+        create_peer(args.peer, files, args.threads)  # fail early on a missing model file
+        label = f"{args.peer}: {TRACKERS[args.peer]}" + (f", {files.nano3_backend}" if args.peer == "nano3" else "")
+        peer = (label, lambda: create_peer(args.peer, files, args.threads))
     result = run_bench(weights=args.weights, backend=args.backend, device=args.device, frames=args.frames,
-                       repeats=args.repeats, backbone=args.backbone, nano=nano, threads=args.threads)
+                       repeats=args.repeats, backbone=args.backbone, peer=peer, threads=args.threads)
     print(format_report(result))
     if args.json:
         write_json(args.json, result)

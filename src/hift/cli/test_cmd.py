@@ -9,12 +9,12 @@ import threading
 from pathlib import Path
 
 from hift.errors import InputError
-
-TRACKERS = ("hift", "csrt", "kcf", "mil", "mosse", "medianflow", "tld", "boosting", "nano")
+from hift.tracking.peers import TRACKERS
 
 
 def add_parser(subparsers):
     from hift.cli.common import add_segments_argument, add_tracker_param_argument
+    from hift.cli.peer_options import add_peer_arguments, tracker_lines
     from hift.evaluation.benchmarks import DATASETS
 
     parser = subparsers.add_parser(
@@ -25,7 +25,7 @@ def add_parser(subparsers):
     parser.add_argument("--dataset", required=True, help=f"benchmark: {', '.join(DATASETS)}")
     parser.add_argument("--root", required=True, help="benchmark folder (official or HiFT's flattened layout)")
     parser.add_argument("--tracker", required=True, choices=TRACKERS, metavar="NAME",
-                        help=f"tracker: {', '.join(TRACKERS)}")
+                        help=f"tracker: {tracker_lines()}")
     parser.add_argument("--results", required=True, metavar="DIR", help="results folder (RESULTS)")
     parser.add_argument("--name", help="folder name of this run under RESULTS/<dataset>/ (default: the tracker name)")
     parser.add_argument("--weights", help="HiFT checkpoint (hift only; default: the shipped model, if any)")
@@ -44,10 +44,8 @@ def add_parser(subparsers):
     parser.add_argument("--shard", metavar="K/N", help="run only the K-th of N disjoint shares of the sequences "
                         "(sorted by name and dealt out in turn), e.g. one per job of a Slurm array, into one "
                         "shared --results folder; `hift eval` then scores the whole")
-    parser.add_argument("--nano-backbone", metavar="ONNX", help="nano: NanoTrack backbone ONNX file")
-    parser.add_argument("--nano-neckhead", metavar="ONNX", help="nano: NanoTrack neck/head ONNX file "
-                        "(default for both: $HIFT_NANOTRACK_DIR or ../shared/peers/nanotrack_v2 beside the checkout)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_peer_arguments(parser)
     return parser
 
 
@@ -58,24 +56,31 @@ class TrackerMaker:
     def __init__(self, args):
         self.tracker = args.tracker
         self.weights, self.device, self.backend, self.param = args.weights, args.device, args.backend, args.param
-        self.nano = (args.nano_backbone, args.nano_neckhead)
+        from hift.cli.peer_options import peer_files
+
+        self.files, self.threads = peer_files(args), args.threads
         if self.tracker != "hift" and (args.weights or args.param):
             raise InputError(f"--{'weights' if args.weights else 'param'} is for --tracker hift, not {args.tracker}")
-        self._hift = None
+        self._network = None
 
     def __getstate__(self):
-        return {**self.__dict__, "_hift": None}
+        return {**self.__dict__, "_network": None}
 
     def __call__(self):
-        if self.tracker == "hift":
-            if self._hift is None:  # one model; init() restarts it on each sequence
-                from hift.cli.common import build_hift_tracker
+        if self.tracker in ("hift", "nano3"):
+            if self._network is None:  # one network; init() restarts the tracker on each sequence
+                self._network = self._build()
+            return self._network
+        return self._build()
 
-                self._hift = build_hift_tracker(self.weights, self.device, self.backend, self.param)
-            return self._hift
+    def _build(self):
+        if self.tracker == "hift":
+            from hift.cli.common import build_hift_tracker
+
+            return build_hift_tracker(self.weights, self.device, self.backend, self.param)
         from hift.tracking.peers import create_peer
 
-        return create_peer(self.tracker, *self.nano)
+        return create_peer(self.tracker, self.files, self.threads)
 
 
 class _Terminated(KeyboardInterrupt):

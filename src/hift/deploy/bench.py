@@ -26,7 +26,7 @@ import statistics
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple
+from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -263,20 +263,10 @@ def time_tracker(make_tracker, frames: np.ndarray, init_box, split_stages: bool 
     return RunTiming(updates / total, stages, boxes, 1e3 * cpu / updates)
 
 
-def time_nano(frames: np.ndarray, init_box, backbone_path: Path, head_path: Path) -> float:
-    """fps of OpenCV's TrackerNano (NanoTrack v2) over the updates of the same sequence."""
-    import cv2
-
-    from hift.errors import InputError
-
-    for path in (backbone_path, head_path):
-        if not Path(path).is_file():
-            raise InputError(f"{path}: NanoTrack model file not found (see --nano-backbone/--nano-head)")
-    params = cv2.TrackerNano_Params()
-    params.backbone = str(backbone_path)
-    params.neckhead = str(head_path)
-    tracker = cv2.TrackerNano_create(params)
-    tracker.init(frames[0], tuple(int(round(v)) for v in init_box))
+def time_peer(frames: np.ndarray, init_box, make_peer) -> float:
+    """fps of a peer tracker (``make_peer()``: init/update) over the updates of the same sequence."""
+    tracker = make_peer()
+    tracker.init(frames[0], init_box)
     start = time.perf_counter()
     for frame in frames[1:]:
         tracker.update(frame)
@@ -378,7 +368,7 @@ def load_bench_model(weights: Optional[str], backbone: Optional[str] = None):
 
 
 def run_bench(weights: Optional[str] = None, backend: str = "fused", device: str = "cpu", frames: int = 100,
-              repeats: int = 3, backbone: Optional[str] = None, nano: Optional[Tuple[Path, Path]] = None,
+              repeats: int = 3, backbone: Optional[str] = None, peer: Optional[Tuple[str, Callable]] = None,
               threads: Optional[int] = None) -> dict:
     """Run the benchmark; returns the result dict (the JSON schema plus details)."""
     from hift.deploy.backends import make_backend
@@ -442,11 +432,11 @@ def run_bench(weights: Optional[str] = None, backend: str = "fused", device: str
         "weights": weights_description,
         "sequence": f"{generator}, {sequence.shape[2]}x{sequence.shape[1]}, {frames} updates",
     }
-    if nano is not None:
-        nano_runs = [time_nano(sequence, init_box, *nano) for _ in range(repeats)]
-        result["peer"] = {"name": "NanoTrack v2 (cv2.TrackerNano)", "fps": max(nano_runs),
-                          "fps_median": statistics.median(nano_runs), "fps_runs": nano_runs,
-                          "backbone": str(nano[0]), "head": str(nano[1])}
+    if peer is not None:
+        name, make_peer = peer
+        peer_runs = [time_peer(sequence, init_box, make_peer) for _ in range(repeats)]
+        result["peer"] = {"name": name, "fps": max(peer_runs), "fps_median": statistics.median(peer_runs),
+                          "fps_runs": peer_runs}
     return result
 
 

@@ -1,21 +1,28 @@
-"""OpenCV's trackers as peers, behind the two-method protocol of :mod:`hift.tracking.base`.
+"""Peer trackers behind the two-method protocol of :mod:`hift.tracking.base`, and the one list
+of tracker names that ``hift test``, ``hift bench --peer`` and the docs use (:data:`TRACKERS`).
 
-``csrt``, ``kcf``, ``mil`` and ``nano`` use OpenCV's current API (``cv2.Tracker*_create``);
+``csrt``, ``kcf``, ``mil``, ``nano`` and ``vit`` use OpenCV's current API (``cv2.Tracker*_create``);
 ``mosse``, ``medianflow``, ``tld`` and ``boosting`` exist only in ``cv2.legacy`` of
 opencv-contrib. A peer missing from the installed OpenCV is an InputError saying which.
+``nano3`` is NanoTrack v3 in this project's code (:mod:`hift.tracking.nanotrack_v3`).
 
-``nano`` is ``cv2.TrackerNano`` with NanoTrack's two ONNX files (backbone, neck/head). Their
-folder comes from, in order: the explicit paths, ``$HIFT_NANOTRACK_DIR``, and
-``<checkout>/../shared/peers/nanotrack_v2`` when present.
+Model files (each an option of :class:`PeerFiles`, else an environment variable, else
+``<checkout>/../shared/peers/<folder>`` when present):
+
+- ``nano``: NanoTrack v2's two ONNX files for ``cv2.TrackerNano`` (``$HIFT_NANOTRACK_DIR``, nanotrack_v2/);
+- ``nano3``: ``nanotrackv3_state_dict.pt`` (``$HIFT_NANOTRACK_V3_DIR``, nanotrack_v3/);
+- ``vit``: ``vitTracker.onnx`` for ``cv2.TrackerVit`` (``$HIFT_VITTRACK_DIR``, vittrack/).
 
 The current API takes integer boxes, so those peers start from the rounded box; when a peer
 reports a lost target (``ok`` false, often with an all-zero box), the wrapper keeps the previous
-box with score 0, so a result file never holds a made-up (0, 0, 0, 0) box.
+box, so a result file never holds a made-up (0, 0, 0, 0) box, with the peer's own tracking score
+where it computes one, else 0.
 """
 
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Dict, Optional, Sequence, Tuple, Union
 
@@ -24,7 +31,26 @@ import numpy as np
 from hift.errors import HiftError, InputError
 from hift.tracking.base import Box
 
-#: peer name -> (module attribute path, uses the current integer-box API)
+PathLike = Union[None, str, Path]
+
+#: every tracker name, with the line the help and the docs give it
+TRACKERS: Dict[str, str] = {
+    "hift": "this project's HiFT (the shipped model, or --weights)",
+    "nano3": "NanoTrack v3, its authors' network and tracker (PyTorch or onnxruntime)",
+    "nano": "NanoTrack v2, OpenCV's TrackerNano",
+    "vit": "VitTrack, OpenCV's TrackerVit",
+    "csrt": "OpenCV's CSRT",
+    "kcf": "OpenCV's KCF",
+    "mil": "OpenCV's MIL",
+    "mosse": "OpenCV's MOSSE",
+    "medianflow": "OpenCV's MedianFlow",
+    "tld": "OpenCV's TLD",
+    "boosting": "OpenCV's Boosting",
+}
+#: the trackers other than hift
+PEER_NAMES: Tuple[str, ...] = tuple(name for name in TRACKERS if name != "hift")
+
+#: OpenCV peer name -> (module attribute path, uses the current integer-box API)
 PEERS: Dict[str, Tuple[str, bool]] = {
     "csrt": ("TrackerCSRT_create", True),
     "kcf": ("TrackerKCF_create", True),
@@ -34,32 +60,52 @@ PEERS: Dict[str, Tuple[str, bool]] = {
     "tld": ("legacy.TrackerTLD_create", False),
     "boosting": ("legacy.TrackerBoosting_create", False),
     "nano": ("TrackerNano_create", True),
+    "vit": ("TrackerVit_create", True),
 }
 
 NANO_BACKBONE = "nanotrack_backbone_sim.onnx"
 NANO_NECKHEAD = "nanotrack_head_sim.onnx"
 NANO_ENV = "HIFT_NANOTRACK_DIR"
+NANO3_WEIGHTS = "nanotrackv3_state_dict.pt"  # = hift.models.backbones.mobilenetv3.WEIGHTS_FILE, without torch
+NANO3_ENV = "HIFT_NANOTRACK_V3_DIR"
+NANO3_BACKENDS = ("torch", "onnxruntime")
+VIT_NET = "vitTracker.onnx"
+VIT_ENV = "HIFT_VITTRACK_DIR"
+
+
+@dataclass(frozen=True)
+class PeerFiles:
+    """Where the peers' model files are; None: the environment variable, else the shared folder."""
+
+    nano_dir: PathLike = None
+    nano_backbone: PathLike = None
+    nano_head: PathLike = None
+    nano3_dir: PathLike = None  # folder of nanotrackv3_state_dict.pt, or the file itself
+    nano3_backend: str = "torch"  # or onnxruntime
+    vit_dir: PathLike = None  # folder of vitTracker.onnx, or the file itself
+
+
+def _shared_peer_dir(folder: str) -> Optional[Path]:
+    checkout = Path(__file__).resolve().parents[3]  # src/hift/tracking/peers.py -> checkout
+    candidate = checkout.parent / "shared" / "peers" / folder
+    return candidate if candidate.is_dir() else None
 
 
 def default_nanotrack_dir() -> Optional[Path]:
     """``$HIFT_NANOTRACK_DIR`` if set, else ``<checkout>/../shared/peers/nanotrack_v2`` if present."""
     env = os.environ.get(NANO_ENV)
-    if env:
-        return Path(env)
-    checkout = Path(__file__).resolve().parents[3]  # src/hift/tracking/peers.py -> checkout
-    candidate = checkout.parent / "shared" / "peers" / "nanotrack_v2"
-    return candidate if candidate.is_dir() else None
+    return Path(env) if env else _shared_peer_dir("nanotrack_v2")
 
 
-def nanotrack_paths(backbone: Union[None, str, Path] = None,
-                    neckhead: Union[None, str, Path] = None) -> Tuple[Path, Path]:
-    """Resolve NanoTrack's ONNX files; missing files are an InputError naming the path."""
-    folder = default_nanotrack_dir()
+def nanotrack_paths(backbone: PathLike = None, neckhead: PathLike = None,
+                    folder: PathLike = None) -> Tuple[Path, Path]:
+    """Resolve NanoTrack v2's ONNX files; missing files are an InputError naming the path."""
+    folder = Path(folder) if folder else default_nanotrack_dir()
     if backbone is None or neckhead is None:
         if folder is None:
             raise InputError(
-                f"nano needs NanoTrack ONNX files: give --nano-backbone and --nano-neckhead, or set ${NANO_ENV} "
-                f"to a folder with {NANO_BACKBONE} and {NANO_NECKHEAD}")
+                f"nano needs NanoTrack v2's ONNX files: give --nano-dir (or --nano-backbone and --nano-head), "
+                f"or set ${NANO_ENV} to a folder with {NANO_BACKBONE} and {NANO_NECKHEAD}")
         backbone = backbone or folder / NANO_BACKBONE
         neckhead = neckhead or folder / NANO_NECKHEAD
     backbone, neckhead = Path(backbone), Path(neckhead)
@@ -67,6 +113,27 @@ def nanotrack_paths(backbone: Union[None, str, Path] = None,
         if not path.is_file():
             raise InputError(f"nano: no ONNX file {path}")
     return backbone, neckhead
+
+
+def model_file(given: PathLike, default: PathLike, file_name: str, peer: str, option: str, env: str,
+               kind: str = "ONNX") -> Path:
+    """A peer's model file: ``given`` (the file, or a folder holding ``file_name``), else ``default``;
+    an InputError naming the path (or, with neither, the option and the variable) when absent."""
+    path = given if given is not None else default
+    if path is None:
+        raise InputError(f"{peer} needs {file_name}: give {option}, or set ${env} to its folder")
+    path = Path(path)
+    if path.is_dir():
+        path = path / file_name
+    if not path.is_file():
+        raise InputError(f"{peer}: no {kind} file {path}")
+    return path
+
+
+def vittrack_path(net: PathLike = None) -> Path:
+    """Resolve VitTrack's ``vitTracker.onnx`` (a file, or a folder holding it)."""
+    env = os.environ.get(VIT_ENV)
+    return model_file(net, Path(env) if env else _shared_peer_dir("vittrack"), VIT_NET, "vit", "--vit-dir", VIT_ENV)
 
 
 def _factory(name: str) -> Callable:
@@ -108,31 +175,42 @@ def _cv_reason(error) -> str:
 class OpenCVTracker:
     """One OpenCV tracker behind ``init(frame, box)`` / ``update(frame) -> (box, score)``."""
 
-    def __init__(self, name: str, nano_backbone: Union[None, str, Path] = None,
-                 nano_neckhead: Union[None, str, Path] = None):
+    def __init__(self, name: str, files: PeerFiles = PeerFiles()):
         if name not in PEERS:
-            raise InputError(f"unknown peer tracker {name!r} (known: {', '.join(PEERS)})")
+            raise InputError(f"unknown OpenCV peer tracker {name!r} (known: {', '.join(PEERS)})")
         self.name = name
         self._create = _factory(name)
         self._integer_boxes = PEERS[name][1]
-        self._nano = nanotrack_paths(nano_backbone, nano_neckhead) if name == "nano" else None
+        self._model_files: Tuple[Path, ...] = ()
+        if name == "nano":
+            self._model_files = nanotrack_paths(files.nano_backbone, files.nano_head, files.nano_dir)
+        elif name == "vit":
+            self._model_files = (vittrack_path(files.vit_dir),)
         self._tracker = None
         self._box: Box = (0.0, 0.0, 0.0, 0.0)
 
+    def _params(self):
+        import cv2
+
+        if self.name == "nano":
+            params = cv2.TrackerNano_Params()
+            params.backbone, params.neckhead = (str(path) for path in self._model_files)
+        else:
+            params = cv2.TrackerVit_Params()
+            params.net = str(self._model_files[0])
+        return params
+
     def _new(self):
-        if self._nano is None:
+        if not self._model_files:
             return self._create()
         import cv2
 
-        params = cv2.TrackerNano_Params()
-        params.backbone = str(self._nano[0])
-        params.neckhead = str(self._nano[1])
         try:
             # OpenCV 5 logs a harmless "targets not supported" warning per network; keep stderr clean
-            return _quietly(lambda: self._create(params))
+            return _quietly(lambda: self._create(self._params()))
         except cv2.error as error:
-            raise InputError(f"nano: OpenCV cannot load {self._nano[0]} / {self._nano[1]} "
-                             f"({str(error).strip().splitlines()[-1]})") from None
+            raise InputError(f"{self.name}: OpenCV cannot load {' / '.join(map(str, self._model_files))} "
+                             f"({_cv_reason(error)})") from None
 
     def init(self, frame: np.ndarray, box: Sequence[float]) -> None:
         """Start on ``box`` (x, y, w, h); a fresh OpenCV tracker each time (they do not re-init cleanly)."""
@@ -147,7 +225,7 @@ class OpenCVTracker:
         else:
             start = (x, y, w, h)
         try:
-            if self._nano is not None:
+            if self._model_files:
                 _quietly(lambda: self._tracker.init(frame, start))
             else:
                 self._tracker.init(frame, start)
@@ -165,18 +243,21 @@ class OpenCVTracker:
             ok, box = self._tracker.update(frame)
         except cv2.error as error:
             raise HiftError(f"{self.name}: OpenCV failed in update ({_cv_reason(error)})") from None
+        score = self._tracking_score()
         if not ok:
-            return self._box, 0.0
+            return self._box, 0.0 if score is None else score
         self._box = tuple(float(v) for v in box)  # type: ignore[assignment]
-        score = 1.0
-        if hasattr(self._tracker, "getTrackingScore"):
-            try:
-                score = float(self._tracker.getTrackingScore())
-            except Exception:  # some builds raise "not implemented" for some trackers
-                score = 1.0
-            if score < 0:  # -1: this tracker computes no score
-                score = 1.0
-        return self._box, score
+        return self._box, 1.0 if score is None else score
+
+    def _tracking_score(self) -> Optional[float]:
+        """OpenCV's tracking score of the last update, None where the tracker computes none."""
+        if not hasattr(self._tracker, "getTrackingScore"):
+            return None
+        try:
+            score = float(self._tracker.getTrackingScore())
+        except Exception:  # some builds raise "not implemented" for some trackers
+            return None
+        return None if score < 0 else score  # -1: this tracker computes no score
 
 
 def available_peers() -> Dict[str, bool]:
@@ -191,7 +272,13 @@ def available_peers() -> Dict[str, bool]:
     return found
 
 
-def create_peer(name: str, nano_backbone: Union[None, str, Path] = None,
-                nano_neckhead: Union[None, str, Path] = None) -> OpenCVTracker:
-    """The peer tracker ``name`` (one of :data:`PEERS`)."""
-    return OpenCVTracker(name, nano_backbone, nano_neckhead)
+def create_peer(name: str, files: PeerFiles = PeerFiles(), threads: Optional[int] = None):
+    """The peer tracker ``name`` (one of :data:`PEER_NAMES`) with its model files from ``files``;
+    ``threads`` is for the nano3 onnxruntime backend (default: PyTorch's thread count)."""
+    if name == "nano3":
+        from hift.tracking.nanotrack_v3 import NanoTrackV3Tracker
+
+        return NanoTrackV3Tracker(files.nano3_dir, files.nano3_backend, threads=threads)
+    if name not in PEERS:
+        raise InputError(f"unknown peer tracker {name!r} (known: {', '.join(PEER_NAMES)})")
+    return OpenCVTracker(name, files)

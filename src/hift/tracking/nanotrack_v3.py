@@ -1,0 +1,205 @@
+"""NanoTrack v3 as a peer tracker: its authors' network behind ``init`` / ``update -> (box, score)``.
+
+The tracker follows the authors' published settings (``configv3.yaml`` of HonglinChu/SiamTrackers,
+a pysot-style NanoTracker): a 127 x 127 template with context 0.5 and a 255 x 255 search crop
+(padded with the first frame's channel average), a 15 x 15 output whose cell j sits at crop pixel
+16 j + 15, a Hanning window of influence 0.455, the scale/ratio penalty with k = 0.138, the size
+smoothed by lr x penalty x score with lr = 0.348, and the box clipped to the image with sides of at
+least 10 pixels. The reported score is the chosen cell's foreground probability.
+
+The network is :func:`hift.models.nanotrack.nanotrack_v3_from_state` on the weights file
+``nanotrackv3_state_dict.pt``. With ``backend="onnxruntime"`` the search crop runs through the
+authors' fixed-size ONNX graphs (``nanotrack_backbone.onnx`` 1x3x255x255 and
+``nanotrack_head.onnx``) beside the weights file; the 127 template, which the backbone graph does
+not take, goes through the PyTorch trunk once per ``init``. As in the authors' tracker and their
+ONNX pair, the trunk's output feeds the head directly; the file's neck is left out (it was never
+trained: its BatchNorm has seen no batch).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from hift.errors import InputError
+from hift.tracking.base import Box
+from hift.tracking.peers import NANO3_BACKENDS as BACKENDS
+from hift.tracking.peers import NANO3_ENV, NANO3_WEIGHTS, model_file
+from hift.tracking.crop import context_size, crop_patch, patch_to_tensor_layout
+from hift.tracking.scoring import cosine_window, scale_ratio_penalty, softmax_foreground, windowed_score
+
+EXEMPLAR_SIZE = 127
+INSTANCE_SIZE = 255
+OUTPUT_SIZE = 15
+STRIDE = 16
+CONTEXT_AMOUNT = 0.5
+WINDOW_INFLUENCE = 0.455
+PENALTY_K = 0.138
+LR = 0.348
+MIN_SIZE = 10
+
+BACKBONE_ONNX = "nanotrack_backbone.onnx"
+HEAD_ONNX = "nanotrack_head.onnx"
+
+
+def cell_offsets(size: int = OUTPUT_SIZE) -> np.ndarray:
+    """Offset of each output cell from the search crop's centre, in crop pixels, along one axis.
+
+    Cell j sits at crop pixel 16 j + 15; the crop's centre is pixel (255 - 1) / 2 = 127 = 16 x 7 + 15.
+    """
+    return STRIDE * (np.arange(size, dtype=np.float64) - (size // 2))
+
+
+def decode_boxes(distances: np.ndarray) -> np.ndarray:
+    """(4, H, W) distances (left, top, right, bottom) -> (4, H*W) boxes (cx, cy, w, h), the centre
+    as an offset from the crop's centre, all in crop pixels; cells row by row."""
+    height, width = distances.shape[-2:]
+    ys, xs = np.meshgrid(cell_offsets(height), cell_offsets(width), indexing="ij")
+    left, top, right, bottom = np.asarray(distances, dtype=np.float64).reshape(4, -1)
+    x1, y1 = xs.reshape(-1) - left, ys.reshape(-1) - top
+    x2, y2 = xs.reshape(-1) + right, ys.reshape(-1) + bottom
+    return np.stack([(x1 + x2) / 2, (y1 + y2) / 2, x2 - x1, y2 - y1])
+
+
+class TorchNetwork:
+    """The network in PyTorch: template features once, then (logits, distances) per search crop."""
+
+    name = "torch"
+
+    def __init__(self, model, device: str = "cpu"):
+        import torch
+
+        from hift.tracking.tracker import resolve_device
+
+        self.torch = torch
+        self.device = resolve_device(device)
+        self.model = model.to(self.device).eval()
+        self.template_features = None
+
+    def _tensor(self, patch: np.ndarray):
+        return self.torch.from_numpy(patch_to_tensor_layout(patch)).to(self.device)
+
+    def _features(self, patch: np.ndarray):
+        # the trunk's output feeds the head directly: the authors' tracker never runs the neck, whose
+        # weights in the file are untrained (BatchNorm at its initial statistics, no batch seen)
+        return self.model.backbone.features(self._tensor(patch))
+
+    def set_template(self, patch: np.ndarray) -> None:
+        with self.torch.inference_mode():
+            self.template_features = self._features(patch)
+
+    def predict(self, patch: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """(class logits (2, 15, 15), distances (4, 15, 15)) of a 255 x 255 search crop."""
+        with self.torch.inference_mode():
+            logits, distances = self.model.head(self.template_features, self._features(patch))
+        return logits[0].float().cpu().numpy(), distances[0].float().cpu().numpy()
+
+
+class OnnxNetwork(TorchNetwork):
+    """The authors' fixed-size ONNX graphs in onnxruntime for the search crop; the template's
+    features from the PyTorch trunk (the backbone graph takes 255 x 255 crops only)."""
+
+    name = "onnxruntime"
+
+    def __init__(self, model, folder: Path, threads: Optional[int] = None):
+        super().__init__(model, "cpu")
+        try:
+            import onnxruntime as ort
+        except ImportError:
+            raise InputError("nano3 --nano3-backend onnxruntime needs the onnxruntime package") from None
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads or self.torch.get_num_threads()
+        options.log_severity_level = 3  # keep onnxruntime's warnings off the terminal
+        sessions = []
+        for file in (BACKBONE_ONNX, HEAD_ONNX):
+            path = folder / file
+            if not path.is_file():
+                raise InputError(f"nano3: no ONNX file {path} (the onnxruntime backend needs {BACKBONE_ONNX} "
+                                 f"and {HEAD_ONNX} beside the weights)")
+            try:
+                sessions.append(ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"]))
+            except Exception as error:
+                raise InputError(f"nano3: onnxruntime cannot load {path} ({type(error).__name__})") from None
+        self.backbone, self.head = sessions
+        self.template_array = None
+
+    def set_template(self, patch: np.ndarray) -> None:
+        super().set_template(patch)
+        self.template_array = self.template_features.cpu().numpy()
+
+    def predict(self, patch: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        (search,) = self.backbone.run(None, {self.backbone.get_inputs()[0].name: patch_to_tensor_layout(patch)})
+        names = [i.name for i in self.head.get_inputs()]
+        logits, distances = self.head.run(None, {names[0]: self.template_array, names[1]: search})
+        return logits[0], distances[0]
+
+
+class NanoTrackV3Tracker:
+    """NanoTrack v3 with its authors' tracker; ``init(frame, box)``, ``update(frame) -> (box, score)``.
+
+    Frames are BGR uint8 (H, W, 3) (others are converted); boxes (x, y, w, h), 0-based.
+    """
+
+    name = "nano3"
+
+    def __init__(self, weights: Union[None, str, Path] = None, backend: str = "torch", device: str = "cpu",
+                 threads: Optional[int] = None):
+        from hift.models.backbones.mobilenetv3 import default_weights_path, read_nanotrack_v3_state
+        from hift.models.nanotrack import nanotrack_v3_from_state
+
+        if backend not in BACKENDS:
+            raise InputError(f"nano3: unknown backend {backend!r} (use {' or '.join(BACKENDS)})")
+        path = model_file(weights, default_weights_path(), NANO3_WEIGHTS, "nano3", "--nano3-dir", NANO3_ENV,
+                          "NanoTrack v3 weights")
+        model = nanotrack_v3_from_state(read_nanotrack_v3_state(path), str(path))
+        self.network = TorchNetwork(model, device) if backend == "torch" else OnnxNetwork(model, path.parent, threads)
+        self.window = cosine_window(OUTPUT_SIZE)
+        self.center = None
+        self.size = None
+
+    @staticmethod
+    def _as_bgr(frame: np.ndarray) -> np.ndarray:
+        if frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8:
+            return frame
+        from hift.io.frames import to_bgr_uint8
+
+        return to_bgr_uint8(frame)
+
+    def init(self, frame: np.ndarray, box: Sequence[float]) -> None:
+        frame = self._as_bgr(frame)
+        x, y, w, h = (float(v) for v in box)
+        if not (w > 0 and h > 0):
+            raise InputError(f"nano3: cannot start on a box of size {w}x{h}")
+        self.center = np.array([x + (w - 1) / 2, y + (h - 1) / 2])
+        self.size = np.array([w, h])
+        self.channel_average = np.mean(frame, axis=(0, 1))
+        side = round(context_size(w, h, CONTEXT_AMOUNT))
+        self.network.set_template(crop_patch(frame, self.center, EXEMPLAR_SIZE, side, self.channel_average))
+
+    def update(self, frame: np.ndarray) -> Tuple[Box, float]:
+        if self.center is None:
+            raise InputError("nano3: update() before init()")
+        frame = self._as_bgr(frame)
+        frame_height, frame_width = frame.shape[:2]
+        side = context_size(self.size[0], self.size[1], CONTEXT_AMOUNT)
+        scale = EXEMPLAR_SIZE / side
+        search = crop_patch(frame, self.center, INSTANCE_SIZE, round(side * INSTANCE_SIZE / EXEMPLAR_SIZE),
+                            self.channel_average)
+        logits, distances = self.network.predict(search)
+        score = softmax_foreground(logits)
+        boxes = decode_boxes(distances)
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            penalty = scale_ratio_penalty(boxes[2], boxes[3], self.size[0] * scale, self.size[1] * scale, PENALTY_K)
+            ranked = windowed_score(score, penalty, self.window, WINDOW_INFLUENCE)
+        best = int(np.argmax(np.where(np.isnan(ranked), -np.inf, ranked)))
+        box = boxes[:, best] / scale
+        lr = penalty[best] * score[best] * LR
+        cx = min(max(box[0] + self.center[0], 0.0), frame_width)
+        cy = min(max(box[1] + self.center[1], 0.0), frame_height)
+        width = max(MIN_SIZE, min(self.size[0] * (1 - lr) + box[2] * lr, frame_width))
+        height = max(MIN_SIZE, min(self.size[1] * (1 - lr) + box[3] * lr, frame_height))
+        self.center = np.array([cx, cy])
+        self.size = np.array([width, height])
+        return (float(cx - width / 2), float(cy - height / 2), float(width), float(height)), float(score[best])
