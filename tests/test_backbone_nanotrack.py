@@ -102,6 +102,11 @@ def test_nanotrack_v3_network_matches_the_authors_onnx_head(v3_dir, v3_state):
         search_features = net.features(torch.from_numpy(search))
         template_features = net.features(torch.from_numpy(template))
         logits, distances = net.head(template_features, search_features)
+    # the file's neck is untrained (initial BatchNorm statistics) and not part of the network's path
+    assert torch.equal(v3_state["neck.downsample.1.running_var"], torch.ones(96))
+    assert int(v3_state["neck.downsample.1.num_batches_tracked"]) == 0
+    expected_trunk = ort.InferenceSession(str(v3_dir / "nanotrack_backbone.onnx")).run(None, {"input": search})[0]
+    np.testing.assert_allclose(search_features.numpy(), expected_trunk, rtol=1e-4, atol=1e-4 * np.abs(expected_trunk).max())
     head = ort.InferenceSession(str(v3_dir / "nanotrack_head.onnx"))
     expected_logits, expected_distances = head.run(None, {"input1": template_features.numpy(),
                                                           "input2": search_features.numpy()})

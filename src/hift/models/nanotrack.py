@@ -1,9 +1,12 @@
 """NanoTrack v3 (HonglinChu/SiamTrackers, Apache-2.0): the network, for the peer tracker and as a
 distillation teacher.
 
-Trunk: :class:`~hift.models.backbones.mobilenetv3.MobileNetV3Trunk` (block 9's 96 channels); neck:
-1 x 1 convolution + BatchNorm 96 -> 96; head: a SiamBAN-style head that runs two correlations per
-branch (classification, box) and merges them:
+Trunk: :class:`~hift.models.backbones.mobilenetv3.MobileNetV3Trunk` (block 9's 96 channels), whose
+output goes straight into the head: the weights file also holds a neck (1 x 1 convolution +
+BatchNorm 96 -> 96), but it was never trained (its BatchNorm still has its initial statistics,
+mean 0, variance 1, no batches tracked), the authors' tracker does not call it and their backbone
+ONNX export ends at the trunk; it is loaded, for a strict check of the file, and not used. Head: a
+SiamBAN-style head that runs two correlations per branch (classification, box) and merges them:
 
 - point-wise: every template cell (8 x 8 = 64) against every search cell, a channel attention over
   the 64 maps, then a 2 x 2 depth-wise and a 1 x 1 convolution;
@@ -139,7 +142,8 @@ class _Backbone(nn.Module):
 
 
 class NanoTrackV3(nn.Module):
-    """The whole network: ``features(crop)`` -> neck output (B, 96, n, n);
+    """The whole network: ``features(crop)`` -> trunk output (B, 96, n, n) (the untrained neck is
+    skipped, see the module docstring);
     ``head(template_features, search_features)`` -> (logits (B, 2, m, m), distances (B, 4, m, m))."""
 
     def __init__(self):
@@ -149,7 +153,7 @@ class NanoTrackV3(nn.Module):
         self.ban_head = BANHead()
 
     def features(self, image: torch.Tensor) -> torch.Tensor:
-        return self.neck(self.backbone.features(image))
+        return self.backbone.features(image)
 
     def head(self, template_features: torch.Tensor, search_features: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         return self.ban_head(template_features, search_features)
