@@ -53,28 +53,34 @@ def _free_port():
         return s.getsockname()[1]
 
 
+def run_two_ranks(arguments, timeout):
+    """Run ``python ARGUMENTS`` as ranks 0 and 1 of a 2-process gloo group (torchrun's environment);
+    fails the test when a rank fails or runs past ``timeout`` seconds."""
+    port = _free_port()
+    procs = []
+    for rank in range(2):
+        env = dict(os.environ, RANK=str(rank), WORLD_SIZE="2", LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
+                   MASTER_PORT=str(port), OMP_NUM_THREADS="1")
+        procs.append(subprocess.Popen([sys.executable, *arguments], env=env,
+                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+    logs = []
+    for proc in procs:
+        try:
+            logs.append(proc.communicate(timeout=timeout)[0])
+        except subprocess.TimeoutExpired:
+            for p in procs:
+                p.kill()
+            pytest.fail(f"DDP workers did not finish in {timeout} s")
+    assert all(p.returncode == 0 for p in procs), "\n".join(logs)[-3000:]
+
+
 def test_two_process_gloo_step_matches_single_process(tmp_path):
     torch.set_num_threads(1)
     script = tmp_path / "worker.py"
     script.write_text(WORKER)
     out = tmp_path / "ddp"
     out.mkdir()
-    port = _free_port()
-    procs = []
-    for rank in range(2):
-        env = dict(os.environ, RANK=str(rank), WORLD_SIZE="2", LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
-                   MASTER_PORT=str(port), OMP_NUM_THREADS="1")
-        procs.append(subprocess.Popen([sys.executable, str(script), str(out), *SETS], env=env,
-                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
-    logs = []
-    for proc in procs:
-        try:
-            logs.append(proc.communicate(timeout=180)[0])
-        except subprocess.TimeoutExpired:
-            for p in procs:
-                p.kill()
-            pytest.fail("DDP workers did not finish in 180 s")
-    assert all(p.returncode == 0 for p in procs), "\n".join(logs)[-3000:]
+    run_two_ranks([str(script), str(out), *SETS], timeout=180)
 
     config = load_train_config("cpu_smoke", SETS + [f"out_dir={tmp_path / 'single'}", "accumulation_steps=2"])
     single = Trainer(config)

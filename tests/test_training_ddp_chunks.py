@@ -9,10 +9,6 @@ equals (a)'s (1e-6 absolute on every parameter), and its BatchNorm running stati
 of the first chunk, as DataParallel kept the first GPU's.
 """
 
-import os
-import socket
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
 
@@ -24,6 +20,7 @@ from hift.training.config import load_train_config
 from hift.training.loop import Trainer
 
 from conftest import shared_path
+from test_training_ddp import run_two_ranks
 
 TESTS = Path(__file__).resolve().parent
 
@@ -75,34 +72,13 @@ def reference_trainer(weights, out, sets, indices=range(4), context=None):
     return trainer
 
 
-def _free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_ddp_split_2_plus_2_equals_two_chunks_of_the_published_step(tmp_path, one_torch_thread):
     weights = shared_path("reference", "official_layout_weights.pth")
     script = tmp_path / "worker.py"
     script.write_text(WORKER)
     out = tmp_path / "ddp"
     out.mkdir()
-    port = _free_port()
-    procs = []
-    for rank in range(2):
-        env = dict(os.environ, RANK=str(rank), WORLD_SIZE="2", LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
-                   MASTER_PORT=str(port), OMP_NUM_THREADS="1")
-        procs.append(subprocess.Popen([sys.executable, str(script), str(out), str(weights), str(TESTS)], env=env,
-                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
-    logs = []
-    for proc in procs:
-        try:
-            logs.append(proc.communicate(timeout=240)[0])
-        except subprocess.TimeoutExpired:
-            for p in procs:
-                p.kill()
-            pytest.fail("DDP workers did not finish in 240 s")
-    assert all(p.returncode == 0 for p in procs), "\n".join(logs)[-3000:]
+    run_two_ranks([str(script), str(out), str(weights), str(TESTS)], timeout=240)
     ddp = torch.load(out / "result.pt")
 
     chunked = reference_trainer(weights, tmp_path / "chunks", ["chunk_pairs=2"])
