@@ -13,7 +13,8 @@ EPILOG = """\
 examples:
   hift train --config cpu_smoke --out runs/smoke            # tiny offline run on the CPU
   hift train --config hift_alexnet_paper --set data.sources.0.root=/data/vid/crop511 ...
-  hift train --config my_run.yaml --resume                  # continue from OUT/checkpoints/latest.pt
+  hift train --out runs/smoke --resume                      # continue from OUT/checkpoints/latest.pt
+  hift train --out runs/smoke --resume --set epochs=40      # ... and train for more epochs
   torchrun --nproc_per_node 2 -m hift.cli.main train --config hift_alexnet_paper   # DDP, 2 GPUs
 
 presets: hift_alexnet_paper (published schedule), hift_effnet_lite0_shared, cpu_smoke.
@@ -27,13 +28,17 @@ def add_parser(subparsers):
         description="Train HiFT. Writes OUT/config.yaml, OUT/train_log.csv, OUT/validation.csv, "
                     "OUT/checkpoints/{latest,best,epoch_NNN}.pt and OUT/tensorboard/.",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", required=True, metavar="PRESET_OR_YAML",
-                        help="a preset name (hift_alexnet_paper, hift_effnet_lite0_shared, cpu_smoke) or a YAML file")
+    parser.add_argument("--config", metavar="PRESET_OR_YAML",
+                        help="a preset name (hift_alexnet_paper, hift_effnet_lite0_shared, cpu_smoke) or a YAML file; "
+                             "with --resume the run's own OUT/config.yaml is used (this only gives its out_dir)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override one config value, e.g. --set batch_size=32 --set data.sources.0.root=/data "
                              "(values are YAML; repeatable)")
     parser.add_argument("--resume", nargs="?", const="", default=None, metavar="CKPT",
-                        help="continue a run: from CKPT, or without a value from OUT/checkpoints/latest.pt")
+                        help="continue the run in OUT with its own OUT/config.yaml (--set on top: epochs, max_steps, "
+                             "logging, device and workers may change), from CKPT or OUT/checkpoints/latest.pt")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="start a new run in an OUT that holds one (its log, checkpoints and config are removed)")
     parser.add_argument("--out", help="output folder (default: out_dir of the config)")
     parser.add_argument("--device", help="auto (this process's GPU when CUDA is present), cpu or cuda")
     parser.add_argument("--threads", type=int, help="CPU threads for PyTorch and OpenCV (per process)")
@@ -42,8 +47,78 @@ def add_parser(subparsers):
     return parser
 
 
+# what --set may change when a run is resumed: how long it runs and how it reports, not what it learns
+RESUMABLE_CHANGES = ("epochs", "max_steps", "device", "num_workers", "out_dir", "log.", "checkpoint.",
+                     "validation.every_epochs", "validation.enabled")
+RUN_FILES = ("config.yaml", "train_log.csv", "validation.csv", "checkpoints", "tensorboard")
+
+
+def _differences(old, new, prefix=""):
+    """Dotted keys whose values differ between two config mappings, with both values."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        out = []
+        for key in list(old) + [k for k in new if k not in old]:
+            out += _differences(old.get(key), new.get(key), f"{prefix}{key}.")
+        return out
+    return [] if old == new else [(prefix.rstrip("."), old, new)]
+
+
+def _resumed_config(args, overrides):
+    """The run's own OUT/config.yaml with ``--set`` on top; refuses changes a resume cannot make."""
+    import yaml
+
+    from hift.config import to_dict
+    from hift.errors import ConfigError
+    from hift.training.config import apply_overrides, load_train_config, train_config_from_dict
+
+    if args.out:
+        out_dir = Path(args.out)
+    elif args.config:
+        out_dir = Path(load_train_config(args.config, args.overrides).out_dir)
+    else:
+        raise InputError("--resume needs --out RUN_FOLDER (or --config, whose out_dir names the run)")
+    stored_path = out_dir / "config.yaml"
+    if not stored_path.is_file():
+        if not args.config:
+            raise InputError(f"{stored_path}: no such file, so {out_dir} holds no run to resume (give --config too "
+                             "for a run written without one)")
+        return load_train_config(args.config, overrides), out_dir, ""
+    try:
+        stored = yaml.safe_load(stored_path.read_text()) or {}
+    except (OSError, yaml.YAMLError) as error:
+        raise ConfigError(f"{stored_path}: cannot be read as the run's config ({str(error).splitlines()[0]})") from None
+    stored_config = train_config_from_dict(stored, where=str(stored_path))
+    config = train_config_from_dict(apply_overrides(stored, overrides), where=f"{stored_path} with --set")
+    changes = [(key, old, new) for key, old, new in _differences(to_dict(stored_config), to_dict(config))
+               if key != "out_dir"]
+    refused = [c for c in changes if not any(c[0] == k or (k.endswith(".") and c[0].startswith(k))
+                                             for k in RESUMABLE_CHANGES)]
+    if refused:
+        key, old, new = refused[0]
+        raise ConfigError(f"--resume: {key} cannot change in a resumed run ({stored_path} has {old!r}, asked "
+                          f"{new!r}); train a new run with another --out (or --overwrite)")
+    named = ", ".join(f"{key} {old!r} -> {new!r}" for key, old, new in changes) or "no changes"
+    return config, out_dir, named
+
+
+def _refuse_existing_run(out_dir: Path, overwrite: bool) -> None:
+    """A new run into a folder that holds one would mix their logs and overwrite its checkpoints."""
+    import shutil
+
+    present = [name for name in RUN_FILES if (out_dir / name).exists()]
+    if not present:
+        return
+    if not overwrite:
+        raise InputError(f"{out_dir}: holds a training run ({', '.join(present)}); continue it with --resume, "
+                         "or train into a fresh --out (--overwrite replaces it)")
+    for name in present:
+        path = out_dir / name
+        shutil.rmtree(path) if path.is_dir() and not path.is_symlink() else path.unlink()
+
+
 def run(args) -> int:
     from hift.cli.common import set_threads
+    from hift.io.signals import StopRequest
     from hift.training.config import load_train_config, resolve_config_path
     from hift.training.distributed import cleanup, init_distributed
     from hift.training.loop import Trainer, format_summary
@@ -60,30 +135,58 @@ def run(args) -> int:
         overrides.append(f"max_steps={args.max_steps}")
     if args.no_progress:
         overrides.append("log.progress=false")
-    config_path = resolve_config_path(args.config)
-    config = load_train_config(args.config, overrides)
-    # Relative data paths: from the folder of a user's YAML file, from the current directory for presets.
+    if args.resume is not None and args.overwrite:
+        raise InputError("--resume continues the run in OUT, --overwrite replaces it: give one")
     from hift.config import preset_path
 
-    is_preset = config_path.resolve().parent == preset_path("cpu_smoke").resolve().parent
+    if args.resume is not None:
+        config, out_dir, changes = _resumed_config(args, overrides)
+    else:
+        if not args.config:
+            raise InputError("--config PRESET_OR_YAML is required (or --resume to continue the run in --out)")
+        config = load_train_config(args.config, overrides)
+        out_dir = Path(config.out_dir)
+    # Relative data paths: from the folder of a user's YAML file, from the current directory for presets
+    # and for a resumed run's own config.yaml.
+    config_path = resolve_config_path(args.config) if args.config else None
+    is_preset = config_path is None or config_path.resolve().parent == preset_path("cpu_smoke").resolve().parent
     base_dir = Path.cwd() if is_preset else config_path.resolve().parent
 
     context = init_distributed(config.device)
     logging.basicConfig(level=logging.INFO if context.is_main else logging.WARNING,
                         format=f"%(levelname)s [rank {context.rank}] %(name)s: %(message)s", stream=sys.stderr)
     try:
+        if args.resume is None and context.is_main:
+            _refuse_existing_run(out_dir, args.overwrite)
         trainer = Trainer(config, base_dir=base_dir, context=context)
         if args.resume is not None:
             checkpoint = Path(args.resume) if args.resume else trainer.checkpoint_dir / "latest.pt"
             if not checkpoint.is_file():
                 raise InputError(f"{checkpoint}: no checkpoint to resume from")
             trainer.resume(checkpoint)
+            goal = config.epochs * trainer.steps_per_epoch
+            if config.max_steps:
+                goal = min(goal, config.max_steps)
+            if trainer.step >= goal:
+                if context.is_main:
+                    print(f"hift train: {out_dir} is finished: step {trainer.step} of {goal}, epoch {trainer.epoch} "
+                          f"of {config.epochs}; to train on, --resume --set epochs=N with N > {config.epochs}",
+                          file=sys.stderr)
+                return 0
             if context.is_main:
                 print(f"hift train: resuming {checkpoint} at step {trainer.step} (epoch {trainer.epoch}, "
-                      f"batch {trainer.batch_in_epoch})", file=sys.stderr)
-        summary = trainer.train()
+                      f"batch {trainer.batch_in_epoch}) with {out_dir / 'config.yaml'}; {changes or 'no changes'}",
+                      file=sys.stderr)
+        trainer.stop = StopRequest()
+        with trainer.stop:
+            summary = trainer.train()
     finally:
         cleanup(context)
+    if summary.get("stopped_by"):
+        if context.is_main:
+            print(f"hift train: interrupted by {summary['stopped_by']} at step {summary['steps']}; "
+                  f"{summary['checkpoint']} holds it: the same command with --resume continues", file=sys.stderr)
+        return trainer.stop.exit_code if trainer.stop.requested else 130
     if context.is_main:
         print(format_summary(summary))
     return 0

@@ -214,6 +214,48 @@ class CsvLog:
         self._file.close()
 
 
+def drop_rows_after(path: Path, step: int) -> int:
+    """Remove the rows of a CSV log whose ``step`` is past ``step`` (a resumed run redoes those
+    steps and logs them again); rewritten atomically. Returns how many rows were dropped."""
+    path = Path(path)
+    if not path.is_file():
+        return 0
+    with open(path, newline="") as stream:
+        reader = csv.DictReader(stream)
+        fields, rows = reader.fieldnames, list(reader)
+    if not fields or "step" not in fields:
+        return 0
+
+    def keep(row):
+        try:
+            return int(row["step"]) <= step
+        except (TypeError, ValueError):
+            return False  # a row cut off by a kill
+
+    kept = [row for row in rows if keep(row)]
+    if len(kept) == len(rows):
+        return 0
+    import io
+
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=fields, extrasaction="ignore")
+    writer.writeheader()
+    writer.writerows(kept)
+    write_text_atomic(path, text.getvalue())
+    return len(rows) - len(kept)
+
+
+def remove_stale_temporaries(folder: Path) -> List[Path]:
+    """Remove the temporary files an atomic write killed mid-way left in ``folder``
+    (``.<name>.<random>.tmp<suffix>``); only one process writes a run's checkpoints."""
+    removed = []
+    for path in Path(folder).glob(".*.tmp*"):
+        if path.is_file():
+            path.unlink()
+            removed.append(path)
+    return removed
+
+
 def _tensorboard_writer(folder: Path):
     try:
         from torch.utils.tensorboard import SummaryWriter
@@ -356,6 +398,9 @@ class Trainer:
         self.skipped_images = 0
         self.skipped_steps = 0
         self._restored_rng: Optional[Dict] = None
+        self._resumed_step: Optional[int] = None
+        self.stop = None  # a hift.io.signals.StopRequest: stop after the current step, resumable
+        self.stopped_by = ""
         self._trainable: Optional[List[int]] = None
         self.net = self.model
         self._csv = None
@@ -408,7 +453,12 @@ class Trainer:
         if {**to_dict(model_config), **ignore} != {**to_dict(self.config.model), **ignore}:
             raise CheckpointError(f"{path}: the checkpoint's model config differs from this run's model section")
         load_state_strict(self.model, state, path)
-        self.schedule.load_state_dict(data["scheduler"])
+        scheduler = data["scheduler"]
+        if scheduler.get("epochs") == self.config.epochs:
+            self.schedule.load_state_dict(scheduler)
+        elif scheduler.get("config") != to_dict(self.config.schedule):
+            raise CheckpointError(f"{path}: the checkpoint's schedule section differs from this run's")
+        # else: more (or fewer) epochs than planned: the schedule of the new count applies from here on
         try:
             self.optimizer.load_state_dict(data["optimizer"])
         except (ValueError, KeyError) as error:
@@ -429,6 +479,7 @@ class Trainer:
                            len(rng), self.context.world_size)
             seed_everything(self.config.seed + 7919 * self.step, self.context.rank)
         self._trainable = None  # re-derive the trainable set and the DDP wrapper for this epoch
+        self._resumed_step = self.step
 
     # -- one step --------------------------------------------------------------------------
 
@@ -492,6 +543,11 @@ class Trainer:
         if not self.context.is_main or self._csv is not None:
             return
         self.out_dir.mkdir(parents=True, exist_ok=True)
+        for stale in remove_stale_temporaries(self.checkpoint_dir) if self.checkpoint_dir.is_dir() else ():
+            logger.info("removed %s, left by a write that was killed", stale)
+        if self._resumed_step is not None:
+            for name in ("train_log.csv", "validation.csv"):
+                drop_rows_after(self.out_dir / name, self._resumed_step)
         write_text_atomic(self.out_dir / "config.yaml", config_to_yaml(self.config))
         self._csv = CsvLog(self.out_dir / "train_log.csv",
                            ["step", "epoch", "batch", "lr", *self.loss_keys, "grad_norm", "pairs_per_s",
@@ -551,6 +607,8 @@ class Trainer:
         self._open_logs()
         if ctx.is_main:
             logger.info("%s", format_schedule(cfg.schedule, cfg.epochs))
+        if self._resumed_step is not None:
+            self._complete_interrupted_epoch_end()
         progress = None
         if ctx.is_main and cfg.log.progress and goal > self.step:
             from tqdm import tqdm
@@ -606,6 +664,9 @@ class Trainer:
                     if max_steps and self.step >= max_steps:
                         stopped = True
                         break
+                    if self._stop_requested():
+                        stopped = True
+                        break
                 if self.batch_in_epoch >= self.steps_per_epoch:
                     self.epoch, self.batch_in_epoch = epoch + 1, 0
                     self._end_of_epoch(epoch)
@@ -622,8 +683,38 @@ class Trainer:
             "pairs_per_s": steps_run * cfg.batch_size / elapsed if elapsed > 0 and steps_run else float("nan"),
             "loss": last.get("total", float("nan")), "best_auc": self.best_auc if math.isfinite(self.best_auc) else None,
             "last_auc": self.last_auc, "skipped_images": self.skipped_images, "skipped_steps": self.skipped_steps,
-            "checkpoint": str(self.checkpoint_dir / "latest.pt"),
+            "checkpoint": str(self.checkpoint_dir / "latest.pt"), "stopped_by": self.stopped_by,
         }
+
+    def _stop_requested(self) -> bool:
+        """Whether a stop signal reached any process (collective: every rank stops at the same step)."""
+        local = bool(self.stop is not None and self.stop.requested)
+        if self.context.is_distributed:
+            flag = torch.tensor(float(local), device=self.device)
+            local = all_reduce_sum(flag, self.context).item() > 0
+        if local and not self.stopped_by:
+            self.stopped_by = self.stop.name if self.stop is not None and self.stop.requested else "a signal"
+        return local
+
+    def _complete_interrupted_epoch_end(self) -> None:
+        """A resumed run whose last epoch end was cut off after ``latest.pt`` (the first checkpoint
+        written there): write the ``epoch_NNN.pt`` and ``best.pt`` it did not get to."""
+        if self.batch_in_epoch != 0 or self.epoch == 0:
+            return
+        if self.config.checkpoint.keep_epochs:
+            epoch_path = self.checkpoint_dir / f"epoch_{self.epoch:03d}.pt"
+            if not epoch_path.is_file():
+                self.save_checkpoint(epoch_path)
+        if math.isfinite(self.best_auc):
+            best = self.checkpoint_dir / "best.pt"
+            stored = None
+            if best.is_file():
+                try:
+                    stored = read_checkpoint(best).get("best_auc")
+                except CheckpointError:
+                    stored = None
+            if stored is None or float(stored) < self.best_auc:
+                self.save_checkpoint(best)
 
     def _log_step(self, epoch: int, values: Dict[str, float], progress) -> None:
         if not self.context.is_main:
