@@ -52,6 +52,15 @@ def _init_from_ground_truth(ground_truth, where):
     return tuple(float(v) for v in first)
 
 
+def short_name(source: str) -> str:
+    """What plots and their files call a source: the sequence folder's name for ``.../Gull2/img``
+    (or ``.../Gull2``), a video's name without its suffix; never the whole path."""
+    path = Path(source)
+    if path.name.lower() in ("img", "imgs", "images", "frames") and path.parent.name:
+        return path.parent.name
+    return path.stem if path.suffix else (path.name or str(source))
+
+
 def run(args) -> int:
     import numpy as np
     from tqdm import tqdm
@@ -82,7 +91,7 @@ def run(args) -> int:
         if source.kind == "folder":
             with warnings_to_stderr():
                 ground_truth, ground_truth_path = _ground_truth_beside(Path(args.source))
-        stream, total, fps, name_of, label = source, len(source), source.fps, source.name, str(args.source)
+        stream, total, fps, name_of, label = source, len(source), source.fps, source.name, short_name(args.source)
     if args.init:
         init_box = parse_box(args.init)
     elif ground_truth is not None:
@@ -101,7 +110,9 @@ def run(args) -> int:
         with AnnotatedVideoWriter(out / "tracked.mp4", fps) as writer:
             def on_frame(index, frame, box):
                 progress.update(1)
-                writer.write(frame, box, None if ground_truth is None else ground_truth[index])
+                seen = tracker.last_score_map()
+                writer.write(frame, box, None if ground_truth is None else ground_truth[index],
+                             score=None if seen is None else seen.score)
 
             result = run_tracker(tracker, stream, init_box, frame_name=name_of, on_frame=on_frame)
     finally:
@@ -111,6 +122,8 @@ def run(args) -> int:
     if result.error is not None:
         kept = f"; the {result.frames} frames before it are in {out / 'boxes.txt'}" if result.boxes else ""
         raise type(result.error)(f"{result.error}{kept}")
+    if writer.codec_note:
+        print(f"hift demo: note: {writer.codec_note}", file=sys.stderr)
     lines = [f"hift demo: {label}: {result.frames} frames at {result.fps:.1f} FPS (tracker only)",
              f"  video: {out / 'tracked.mp4'}", f"  boxes: {out / 'boxes.txt'}"]
     if ground_truth is not None:

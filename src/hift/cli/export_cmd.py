@@ -25,6 +25,7 @@ def add_parser(subparsers):
     parser.add_argument("--calibration-data", metavar="DIR",
                         help="data root with train/sequences for int8 calibration (default <repo>/../shared/data)")
     parser.add_argument("--calibration-frames", type=int, default=48, help="calibration crops (default 48)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
     return parser
 
 
@@ -41,15 +42,27 @@ def run(args) -> int:
         raise InputError(f"--{'param' if args.param else 'half'} is for --format checkpoint")
     if args.calibration_frames < 1:
         raise InputError(f"--calibration-frames must be at least 1, got {args.calibration_frames}")
-    model = load_model(resolve_weights(args.weights))
-    paths = export_onnx(model, args.out_dir)
-    written = [paths["template"], paths["search"]]
-    if args.int8:
-        from hift.deploy.quantize import quantize_search_graph
+    from tqdm import tqdm
 
-        written.append(quantize_search_graph(model, paths["search"], Path(args.out_dir) / "search_int8.onnx",
-                                             template_path=paths["template"], frames=args.calibration_frames,
-                                             data_root=args.calibration_data))
+    steps = tqdm(total=2 + args.int8, desc="hift export", unit="step", disable=args.quiet, dynamic_ncols=True)
+    try:
+        steps.set_postfix_str("loading the model")
+        model = load_model(resolve_weights(args.weights))
+        steps.update(1)
+        steps.set_postfix_str("ONNX graphs")
+        paths = export_onnx(model, args.out_dir)
+        steps.update(1)
+        written = [paths["template"], paths["search"]]
+        if args.int8:
+            from hift.deploy.quantize import quantize_search_graph
+
+            steps.set_postfix_str("int8 calibration")
+            written.append(quantize_search_graph(model, paths["search"], Path(args.out_dir) / "search_int8.onnx",
+                                                 template_path=paths["template"], frames=args.calibration_frames,
+                                                 data_root=args.calibration_data, progress=not args.quiet))
+            steps.update(1)
+    finally:
+        steps.close()  # before any error line, which would otherwise share the bar's line
     print(f"hift export: wrote {', '.join(str(p) for p in written)}")
     return 0
 

@@ -20,7 +20,7 @@ def add_parser(subparsers):
     parser.add_argument("--splits", nargs="+", help="splits to include (vid: train; coco: train2017; "
                         "ytbb: yt_bb_detection_train)")
     parser.add_argument("--limit", type=int, default=0, help="only the first N videos (for a quick check)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--quiet", "--no-progress", dest="quiet", action="store_true", help="no progress bar")
     return parser
 
 
@@ -30,6 +30,6 @@ def run(args) -> int:
     if not 1 <= args.quality <= 100:
         raise InputError(f"--quality {args.quality}: must be 1..100")
     summary = prepare(args.dataset, args.root, args.out, workers=args.workers, instance_size=args.instance_size,
-                      quality=args.quality, splits=args.splits, limit=args.limit, progress=not args.no_progress)
+                      quality=args.quality, splits=args.splits, limit=args.limit, progress=not args.quiet)
     print(summary.line(args.dataset))
     return 0

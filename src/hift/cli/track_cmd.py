@@ -13,6 +13,7 @@ SOURCE_HELP = ("video file, folder of frames (sorted by name; a folder holding i
 
 def add_parser(subparsers):
     from hift.cli.common import add_tracker_param_argument
+    from hift.io.overlay import OVERLAYS
 
     parser = subparsers.add_parser(
         "track", help="track an object in a video, frame folder, camera or stream",
@@ -26,7 +27,11 @@ def add_parser(subparsers):
     parser.add_argument("--weights", help="checkpoint (released HiFT file or one hift wrote); default: the shipped model")
     parser.add_argument("--out", help="result file: one x,y,w,h line per frame, the first being the init box; "
                         "'-' or none: standard output")
-    parser.add_argument("--save-video", metavar="FILE", help="write the frames with the box drawn (e.g. out.mp4)")
+    parser.add_argument("--save-video", metavar="FILE", help="write the frames with the box drawn (e.g. out.mp4; "
+                        "H.264 where the OpenCV build has an encoder, else mp4v, said when written)")
+    parser.add_argument("--overlay", choices=OVERLAYS, default="box",
+                        help="what --save-video draws beside the frame number and score: none, box (default) or "
+                             "score (the box and HiFT's classification score map over the search region)")
     parser.add_argument("--show", action="store_true", help="show the frames with the box in a window while "
                         "tracking (needs a display and an OpenCV build with a GUI: the gui extra); q or Esc stops")
     parser.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
@@ -76,6 +81,7 @@ def run(args) -> int:
     from hift.io.atomic import is_standard_output, write_text_atomic
     from hift.io.frames import FrameSource
     from hift.io.signals import Interrupted, StopRequest
+    from hift.io.overlay import write_overlaid
     from hift.io.video import AnnotatedVideoWriter
     from hift.tracking.boxes import parse_box
     from hift.tracking.run import format_boxes, run_tracker
@@ -109,7 +115,7 @@ def run(args) -> int:
 
     def on_frame(index, frame, box):
         if writer is not None and frame is not None:
-            writer.write(frame, box)
+            write_overlaid(writer, args.overlay, tracker, frame, box)
         done.append(tuple(box))
         drawn.append(frame is not None)
         if boxes_to_stdout and not reader_gone:
@@ -156,6 +162,8 @@ def run(args) -> int:
         if writer.frames == sum(drawn) and writer.frames:
             writer.close()
             video_note = f"; video of those frames in {args.save_video}"
+            if writer.codec_note:
+                print(f"hift track: note: {writer.codec_note}", file=sys.stderr)
         else:  # stopped between drawing a frame and keeping its box
             writer.discard()
             video_note = "; no video written (it would not match the boxes)" if writer.frames else ""

@@ -92,8 +92,9 @@ def _patch_input(patch: np.ndarray) -> np.ndarray:
 class _CalibrationReader:
     """onnxruntime CalibrationDataReader: search crops + template features from the fp32 graph."""
 
-    def __init__(self, template_path: Path, pairs):
+    def __init__(self, template_path: Path, pairs, progress: bool = False):
         import onnxruntime as ort
+        from tqdm import tqdm
 
         session = ort.InferenceSession(str(template_path), providers=["CPUExecutionProvider"])
         names = [o.name for o in session.get_outputs()]
@@ -106,9 +107,14 @@ class _CalibrationReader:
                 cache[key] = dict(zip(names, session.run(names, {input_name: _patch_input(template)})))
             self.samples.append({"search": _patch_input(search), **cache[key]})
         self._iterator: Iterator = iter(self.samples)
+        self.bar = tqdm(total=len(self.samples), desc="int8 calibration", unit="crop", disable=not progress,
+                        leave=False, dynamic_ncols=True)
 
     def get_next(self):
-        return next(self._iterator, None)
+        sample = next(self._iterator, None)
+        if sample is not None:
+            self.bar.update(1)
+        return sample
 
     def rewind(self):
         self._iterator = iter(self.samples)
@@ -126,8 +132,9 @@ def _nodes_with_dynamic_weights(model_path: Path) -> List[str]:
 
 def quantize_search_graph(model, search_path: Union[str, Path], out_path: Union[str, Path],
                           template_path: Union[str, Path], frames: Optional[int] = None,
-                          data_root: Optional[Union[str, Path]] = None) -> Path:
-    """Write the int8 search graph to ``out_path`` (calibrated on real frames) and return its path."""
+                          data_root: Optional[Union[str, Path]] = None, progress: bool = False) -> Path:
+    """Write the int8 search graph to ``out_path`` (calibrated on real frames) and return its path;
+    ``progress``: a bar over the calibration crops."""
     try:
         from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
         from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -145,7 +152,7 @@ def quantize_search_graph(model, search_path: Union[str, Path], out_path: Union[
         source = prepared
     except Exception:  # pre-processing only improves the graph; quantize the original without it
         source = search_path
-    reader = _CalibrationReader(template_path, pairs)
+    reader = _CalibrationReader(template_path, pairs, progress)
     try:
         with atomic_path(out_path) as tmp:
             quantize_static(
@@ -163,6 +170,7 @@ def quantize_search_graph(model, search_path: Union[str, Path], out_path: Union[
     except (RuntimeError, ValueError) as error:
         raise HiftError(f"{search_path}: int8 quantization failed ({str(error).strip().splitlines()[0][:160]})") from None
     finally:
+        reader.bar.close()
         if prepared.exists():
             prepared.unlink()
     return out_path

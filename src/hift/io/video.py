@@ -21,8 +21,12 @@ from hift.io.atomic import atomic_path, check_writable, is_special_file
 
 GREEN = (0, 255, 0)
 WHITE = (255, 255, 255)
-FOURCC = "mp4v"
+FOURCC = "mp4v"  # MPEG-4 Part 2: every OpenCV build with FFmpeg writes it, browsers do not play it
+H264 = "avc1"  # preferred where the build has an H.264 encoder (the pip wheels have none)
+H264_CONTAINERS = (".mp4", ".mov", ".mkv")
 CONTAINERS_HINT = ".mp4, .avi, .mkv or .mov"
+NO_H264_NOTE = ("this OpenCV build has no H.264 encoder, so the video is MPEG-4 Part 2 (mp4v), which most browsers "
+                "do not play (VLC and ffmpeg do; `ffmpeg -i IN -c:v libx264 OUT.mp4` converts it)")
 
 
 def draw_box(frame: np.ndarray, box: Sequence[float], colour=GREEN, thickness: int = 2) -> None:
@@ -53,6 +57,26 @@ def _opens(folder: Path, suffix: str) -> bool:
     finally:
         if os.path.exists(probe):
             os.unlink(probe)
+
+
+def _without_stderr(call):
+    """Run ``call`` with the process's standard error closed: FFmpeg names every encoder it
+    tried and failed on there, which is noise when the fallback works."""
+    import sys
+
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):
+        return call()
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        return call()
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
 
 
 def _declared_frames(path: Path) -> int:
@@ -107,10 +131,13 @@ class AnnotatedVideoWriter:
     an exception inside the block discards the video instead); ``frames`` counts the frames written.
     """
 
-    def __init__(self, path: Union[str, Path], fps: float = 30.0):
+    def __init__(self, path: Union[str, Path], fps: float = 30.0, tracker_label: str = "hift"):
         self.path = Path(path)
         self.fps = fps
         self.frames = 0
+        self.tracker_label = tracker_label
+        self.codec: Optional[str] = None  # the FOURCC written, once the first frame is
+        self.codec_note = ""  # why it is not H.264, where it is not
         self._context = None
         self._tmp: Optional[Path] = None
         self._writer: Optional[cv2.VideoWriter] = None
@@ -118,22 +145,40 @@ class AnnotatedVideoWriter:
     def _open(self, frame: np.ndarray) -> None:
         self._context = atomic_path(self.path)
         self._tmp = self._context.__enter__()
-        self._writer = cv2.VideoWriter(str(self._tmp), cv2.VideoWriter_fourcc(*FOURCC), self.fps,
-                                       (frame.shape[1], frame.shape[0]))
+        size = (frame.shape[1], frame.shape[0])
+        self._writer = None
+        if self.path.suffix.lower() in H264_CONTAINERS:
+            h264 = _without_stderr(lambda: cv2.VideoWriter(str(self._tmp), cv2.VideoWriter_fourcc(*H264), self.fps, size))
+            if h264.isOpened():
+                self._writer, self.codec = h264, H264
+            else:
+                h264.release()
+                self.codec_note = NO_H264_NOTE
+        if self._writer is None:
+            self._writer = cv2.VideoWriter(str(self._tmp), cv2.VideoWriter_fourcc(*FOURCC), self.fps, size)
+            self.codec = FOURCC
         if not self._writer.isOpened():
             self._writer = None
             self._abandon()
             raise InputError(f"{self.path}: cannot write a video there ({video_failure_reason(self.path)})")
 
     def write(self, frame: np.ndarray, box: Optional[Sequence[float]] = None,
-              ground_truth: Optional[Sequence[float]] = None) -> None:
+              ground_truth: Optional[Sequence[float]] = None, score: Optional[float] = None) -> None:
+        """Add ``frame`` with the box and ground truth drawn (each where given), the frame number,
+        the score and a legend of the boxes."""
+        from hift.io.overlay import draw_caption
+
         if self._writer is None:
             self._open(frame)
         canvas = frame.copy()
+        legend = []
         if ground_truth is not None:
             draw_box(canvas, ground_truth, WHITE, 1)
+            legend.append(("ground truth", WHITE))
         if box is not None:
             draw_box(canvas, box, GREEN, 2)
+            legend.insert(0, (self.tracker_label, GREEN))
+        draw_caption(canvas, self.frames + 1, score, legend)
         self._writer.write(canvas)
         self.frames += 1
 

@@ -7,7 +7,7 @@ release), as pinned down by ``shared/reference``; see ``TrackerParams`` for the 
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping, Optional, Sequence, Tuple
+from typing import Any, Mapping, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -24,6 +24,15 @@ from hift.tracking.scoring import combined_score, cosine_window, scale_ratio_pen
 FEATURE_STRIDE = 8
 # Below this response (relative to the first frame's peak) the online filter has found nothing.
 MIN_ONLINE_PEAK = 0.1
+
+
+class ScoreMap(NamedTuple):
+    """What one ``update`` saw: HiFT's classification score per grid cell (rows, cols), the frame
+    region the cells cover (x, y, w, h in pixels; it may reach past the frame), and the score returned."""
+
+    scores: np.ndarray
+    region: Tuple[float, float, float, float]
+    score: float
 
 
 def tracker_params_from_checkpoint(data: Mapping[str, Any], where: str = "<checkpoint>") -> TrackerParams:
@@ -159,6 +168,7 @@ class HiFTTracker:
         self.window = None
         self.frames_tracked = 0
         self.online = None
+        self._score_map: Optional[ScoreMap] = None
         if p.online_filter:
             self.online = CorrelationFilter(p.online_lambda, p.online_lr, p.online_mask)
             search, scale = self._search_crop(frame)
@@ -213,6 +223,11 @@ class HiFTTracker:
         box[:2] = offset / scale
         return best, box
 
+    def last_score_map(self) -> Optional[ScoreMap]:
+        """The classification score map of the last ``update`` and where it lies in the frame
+        (None before the first update), whatever the backend: for drawing confidence maps."""
+        return getattr(self, "_score_map", None)
+
     def update(self, frame: np.ndarray) -> Tuple[Tuple[float, float, float, float], float]:
         if self.center is None:
             raise RuntimeError("call init() before update()")
@@ -257,6 +272,11 @@ class HiFTTracker:
         cy = max(0.0, min(cy, frame_height))
         width = max(p.min_size, min(width, frame_width))
         height = max(p.min_size, min(height, frame_height))
+        grid = int(math.isqrt(score.size))
+        side = grid * GRID_STRIDE / scale  # the cells, GRID_STRIDE crop pixels each, about the crop centre
+        left = (GRID_OFFSET - GRID_STRIDE / 2 - (p.instance_size - 1) / 2) / scale
+        self._score_map = ScoreMap(score.reshape(grid, grid), (float(crop_center[0] + left),
+                                   float(crop_center[1] + left), float(side), float(side)), float(confidence))
         self.center = np.array([cx, cy])
         self.size = np.array([width, height])
         self.frames_tracked += 1
