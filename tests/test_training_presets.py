@@ -163,7 +163,37 @@ def test_ablation_preset_trains_one_step(variant, tmp_path, one_torch_thread):
 
 
 def test_training_logs_the_schedule_first(tmp_path, caplog):
+    """The trainer logs the applied rates before it opens the data: the paper preset without its
+    datasets still shows them before it stops."""
+    from hift.errors import HiftError
+
     with caplog.at_level(logging.INFO, logger="hift.training.loop"):
-        _trainer(tmp_path, ["epochs=12"]).train(max_steps=1)
+        with pytest.raises(HiftError):
+            Trainer(load_train_config("hift_alexnet_paper", [f"out_dir={tmp_path}", "device=cpu"]), base_dir=tmp_path)
     text = caplog.text
-    assert "learning rate per epoch (lr_scale 0.5" in text and "epoch  11: head" in text
+    assert "learning rate per epoch (lr_scale 0.5" in text
+    assert "epoch   0: head 0.0025  backbone -  (table 0.005)" in text and "epoch  69: head 5e-05" in text
+
+
+def test_hift_train_dry_run_prints_the_published_applied_rates():
+    import os
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    official = json.loads(shared_path("reference", "train_step.json").read_text())["official_lr_schedule_per_epoch"]
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1] / "src"))
+    proc = subprocess.run([sys.executable, "-m", "hift", "train", "--config", "hift_alexnet_paper", "--dry-run"],
+                          capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    printed = {int(m.group(1)): (float(m.group(2)), m.group(3))
+               for m in re.finditer(r"epoch +(\d+): head (\S+)  backbone (\S+)", proc.stdout)}
+    assert sorted(printed) == list(range(70))
+    for entry in official:
+        head, backbone = printed[entry["epoch"]]
+        assert head == pytest.approx(entry["grader_lr"], rel=1e-9)
+        if entry["epoch"] >= 10:
+            assert float(backbone) == pytest.approx(entry["backbone_lr"], rel=1e-9)
+        else:
+            assert backbone == "-"  # frozen: the published group is empty

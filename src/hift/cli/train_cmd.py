@@ -44,6 +44,9 @@ def add_parser(subparsers):
     parser.add_argument("--threads", type=int, help="CPU threads for PyTorch and OpenCV (per process)")
     parser.add_argument("--max-steps", type=int, help="stop after this many steps in total (smoke tests, benchmarks)")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm bar (logs only)")
+    parser.add_argument("--dry-run", action="store_true",
+                        help="print the resolved config and the learning rate applied in every epoch, then exit "
+                             "(reads no data, builds no model)")
     return parser
 
 
@@ -146,6 +149,12 @@ def run(args) -> int:
             raise InputError("--config PRESET_OR_YAML is required (or --resume to continue the run in --out)")
         config = load_train_config(args.config, overrides)
         out_dir = Path(config.out_dir)
+    if args.dry_run:
+        from hift.training.config import config_to_yaml
+        from hift.training.schedule import format_schedule
+
+        print(config_to_yaml(config) + format_schedule(config.schedule, config.epochs))
+        return 0
     # Relative data paths: from the folder of a user's YAML file, from the current directory for presets
     # and for a resumed run's own config.yaml.
     config_path = resolve_config_path(args.config) if args.config else None

@@ -353,6 +353,8 @@ class Trainer:
         if config.sync_batchnorm and ctx.is_distributed and self.device.type == "cuda":
             self.model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(self.model)
         self.schedule = EpochSchedule(config.schedule, config.epochs)
+        if ctx.is_main:  # before the data are opened, so that a run that cannot start still shows it
+            logger.info("%s", format_schedule(config.schedule, config.epochs))
         self.optimizer = build_optimizer(self.model, config.optimizer, config.schedule)
         self.use_amp = bool(config.amp and self.device.type == "cuda")
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp)
@@ -605,8 +607,6 @@ class Trainer:
         total_steps = cfg.epochs * self.steps_per_epoch
         goal = min(total_steps, max_steps) if max_steps else total_steps
         self._open_logs()
-        if ctx.is_main:
-            logger.info("%s", format_schedule(cfg.schedule, cfg.epochs))
         if self._resumed_step is not None:
             self._complete_interrupted_epoch_end()
         progress = None
