@@ -10,6 +10,7 @@ import numpy as np
 from conftest import shared_path
 from hift.cli.demo_cmd import short_name
 from hift.cli.main import main
+from test_eval_overlay import video_frames
 
 
 def test_short_names():
@@ -34,13 +35,7 @@ def test_demo_on_an_absolute_frame_folder(tmp_path, capsys):
     assert main(["demo", "--source", str((clip / "img").resolve()), "--out", str(out), "--threads", "1"]) == 0
     plots = sorted(p.name for p in out.iterdir() if p.suffix in (".png", ".pdf"))
     assert plots == ["Gull2_precision.pdf", "Gull2_precision.png", "Gull2_success.pdf", "Gull2_success.png"]
-    capture = cv2.VideoCapture(str(out / "tracked.mp4"))
-    frames = []
-    while True:
-        ok, frame = capture.read()
-        if not ok:
-            break
-        frames.append(frame.astype(int))
+    frames = video_frames(out / "tracked.mp4")
     assert len(frames) == 6
     original = cv2.imread(str(images[2])).astype(int)
     corner = np.s_[:70, :260]  # frame number, score and legend lie at the top left

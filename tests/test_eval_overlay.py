@@ -64,7 +64,8 @@ def test_heat_map_lies_over_the_region_hot_where_the_score_is():
     assert edge.shape == frame.shape and (edge[30:] == 128).all()
 
 
-def _video_frames(path):
+def video_frames(path):
+    """Every frame of a video file, decoded, as int arrays."""
     import cv2
 
     capture = cv2.VideoCapture(str(path))
@@ -96,7 +97,7 @@ def test_track_writes_the_score_overlay(tmp_path, capsys):
     probe.close()
     assert probe.codec in (H264, FOURCC) and (probe.codec == FOURCC) == bool(probe.codec_note)
     assert (NO_H264_NOTE in err) == (probe.codec == FOURCC)  # the user is told when it is not H.264
-    decoded = {k: _video_frames(v) for k, v in videos.items()}
+    decoded = {k: video_frames(v) for k, v in videos.items()}
     assert all(len(frames) == FRAMES for frames in decoded.values())
     x, y = int(init[0]), int(init[1])
     # beyond the captions (top left), the box and the map: the same picture in all three

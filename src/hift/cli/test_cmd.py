@@ -107,11 +107,14 @@ def _terminate_as_interrupt():
 def run(args) -> int:
     from hift.cli.common import load_benchmark_for, set_threads
     from hift.evaluation.experiment import run_benchmark
-    from hift.evaluation.parallel import parse_shard, shard_benchmark, threads_per_worker
+    from hift.evaluation.parallel import parse_shard, shard_benchmark, threads_per_worker, usable_cores
     from hift.evaluation.results import warnings_to_stderr
 
     with warnings_to_stderr():
-        threads_per_worker(args.workers, args.threads)  # a bad --workers or --threads fails before any work
+        threads = threads_per_worker(args.workers, args.threads)  # a bad --workers or --threads fails now
+        if args.workers > 1 and args.workers * threads > usable_cores():
+            print(f"hift test: warning: {args.workers} workers x {threads} threads on {usable_cores()} cores: "
+                  "they will slow each other down", file=sys.stderr)
         shard = parse_shard(args.shard) if args.shard else None
         if args.workers == 1:
             set_threads(args.threads)
@@ -122,8 +125,7 @@ def run(args) -> int:
                 print(f"hift test: shard {args.shard} of {benchmark.name} holds no sequences", file=sys.stdout)
                 return 0
         make_tracker = TrackerMaker(args)
-        if args.workers == 1 or args.tracker != "hift":
-            make_tracker()  # a missing model or peer fails now, in this process
+        make_tracker()  # a missing model or peer fails now, in this process
         name = args.name or args.tracker
         try:
             with _terminate_as_interrupt():
