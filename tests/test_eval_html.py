@@ -204,3 +204,22 @@ def test_one_tracker_keeps_one_colour_in_every_plot():
     assert set(seen) == set(SHIPPED)
     assert all(len(colours) == 1 for colours in seen.values()), seen
     assert len({next(iter(c)) for c in seen.values()}) == len(SHIPPED)  # and no two share one
+
+
+def test_report_of_two_datasets_and_their_mean(tmp_path, capsys):
+    results = shared_path("data", "benchmarks", "results")
+    page = tmp_path / "two.html"
+    assert main(["eval", "--dataset", "DTB70", "--dataset", "UAV20L", "--root",
+                 str(shared_path("data", "benchmarks", "DTB70")), "--root",
+                 str(shared_path("data", "benchmarks", "annotations", "UAV20L")), "--results", str(results),
+                 "--json", str(tmp_path / "two.json"), "--html", str(page), "--quiet"]) == 0
+    assert "UAV20L: no first-frame thumbnails" in capsys.readouterr().err  # annotations only: said, not fatal
+    scores = json.loads((tmp_path / "two.json").read_text())
+    tables = _Tables()
+    tables.feed(page.read_text())
+    for index, data in enumerate(scores["datasets"] + [scores["mean"]]):
+        rows = tables.tables[f"d{index}-overall"]
+        assert {r[0][0].strip(): float(r[1][1]) for r in rows} == {n: t["success_auc"] for n, t in data["trackers"].items()}
+    uav20l = tables.tables["d1-sequences"]
+    assert len(uav20l) == 20 and all(len(r) == 2 + len(scores["datasets"][1]["trackers"]) for r in uav20l)
+    assert "d2-sequences" not in tables.tables  # the mean has no sequences of its own

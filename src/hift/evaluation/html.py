@@ -92,6 +92,8 @@ def _section(index: int, report: Report, benchmark: Optional[Benchmark], palette
     } for t in ranked]
     section["sequences"] = _sequence_rows(report, benchmark, [t.name for t in ranked])
     section["sequence_trackers"] = [t.name for t in ranked] if section["sequences"] else []
+    section["thumbnails"] = any(r["thumbnail"] for r in section["sequences"])
+    section["sequence_attributes"] = any(r["attributes"] for r in section["sequences"])
     return section
 
 
