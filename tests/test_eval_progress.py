@@ -20,24 +20,17 @@ def test_eval_shows_progress_unless_quiet(tmp_path, capsys):
     assert "scoring" not in capsys.readouterr().err
 
 
-def test_export_shows_progress_unless_quiet(tmp_path, capsys):
-    pytest.importorskip("onnx")
+def test_export_and_calibration_show_progress_unless_quiet(tmp_path, capsys):
+    pytest.importorskip("onnxruntime")
+    from hift.deploy.quantize import quantize_search_graph
+    from hift.io.checkpoint import default_weights_path, load_model
+
     assert main(["export", "--format", "onnx", str(tmp_path / "a")]) == 0
     captured = capsys.readouterr()
     assert "hift export: " in captured.err and "step" in captured.err and "wrote" in captured.out
     assert main(["export", "--format", "onnx", str(tmp_path / "b"), "--quiet"]) == 0
     assert capsys.readouterr().err == ""
-
-
-def test_calibration_shows_progress(tmp_path, capsys):
-    pytest.importorskip("onnxruntime")
-    shared_path("data", "train", "sequences")
-    from hift.deploy.onnx_export import export_onnx
-    from hift.deploy.quantize import quantize_search_graph
-    from hift.io.checkpoint import default_weights_path, load_model
-
-    model = load_model(default_weights_path())
-    paths = export_onnx(model, tmp_path)
-    capsys.readouterr()
-    quantize_search_graph(model, paths["search"], tmp_path / "int8.onnx", paths["template"], frames=2, progress=True)
+    shared_path("data", "train", "sequences")  # the calibration frames
+    quantize_search_graph(load_model(default_weights_path()), tmp_path / "a" / "search.onnx", tmp_path / "int8.onnx",
+                          tmp_path / "a" / "template.onnx", frames=2, progress=True)
     assert "int8 calibration" in capsys.readouterr().err
