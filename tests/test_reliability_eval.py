@@ -494,9 +494,12 @@ def test_interrupted_hift_test_leaves_no_partial_file_and_resume_finishes(interr
     if sig == signal.SIGKILL:
         assert process.returncode == -signal.SIGKILL
         # kill -9 can stop the atomic writer between creating its temporary file and renaming it;
-        # plant such a leftover (half a result) for an unfinished sequence: --resume must not take it
+        # plant such a leftover (half a result, named after the killed writer) for an unfinished
+        # sequence: --resume must not take it, and removes it
+        from hift.io.atomic import _HOST
+
         last = f"seq{N_SEQUENCES - 1}"
-        stale = folder / f".{last}.abcd_123.tmp.txt"
+        stale = folder / f".{last}.{_HOST}-{process.pid}-abcd_123.tmp.txt"
         stale.write_text(reference[last][: len(reference[last]) // 2])
     else:
         assert process.returncode == (130 if sig == signal.SIGINT else 143)

@@ -122,7 +122,7 @@ def _refuse_existing_run(out_dir: Path, overwrite: bool) -> None:
 def run(args) -> int:
     from hift.cli.common import set_threads
     from hift.io.signals import StopRequest
-    from hift.training.config import load_train_config, resolve_config_path
+    from hift.training.config import check_train_config, load_train_config, resolve_config_path
     from hift.training.distributed import cleanup, init_distributed
     from hift.training.loop import Trainer, format_summary
 
@@ -144,11 +144,13 @@ def run(args) -> int:
 
     if args.resume is not None:
         config, out_dir, changes = _resumed_config(args, overrides)
+        where = f"{out_dir / 'config.yaml'} with --set"
     else:
         if not args.config:
             raise InputError("--config PRESET_OR_YAML is required (or --resume to continue the run in --out)")
         config = load_train_config(args.config, overrides)
-        out_dir = Path(config.out_dir)
+        out_dir, where = Path(config.out_dir), f"{args.config} with --set"
+    check_train_config(config, where if args.overrides else where[: -len(" with --set")])
     if args.dry_run:
         from hift.training.config import config_to_yaml
         from hift.training.schedule import format_schedule

@@ -442,6 +442,9 @@ def _read_folder(dataset: str, root: Path, select, frames: bool) -> Benchmark:
         if frames:
             folder = path.parent / "img" if (path.parent / "img").is_dir() else path.parent
             paths = _first_frames(folder, len(gt), name)
+            if len(_images(folder)) != len(gt):  # a folder of one's own: every frame is meant to be tracked
+                raise InputError(f"{name}: {folder} holds {len(_images(folder))} frames, the ground truth "
+                                 f"{path} has {len(gt)} rows")
         sequences.append(Sequence(name, paths, gt, (), None, path))
     return Benchmark(dataset, root, sequences, "folder", {}, complete)
 

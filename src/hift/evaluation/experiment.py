@@ -14,7 +14,6 @@ script: the clock covers ``init``/``update`` only, not reading the frame.
 
 from __future__ import annotations
 
-import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +24,7 @@ import numpy as np
 from hift.errors import FrameError, HiftError, InputError
 from hift.evaluation.benchmarks import Benchmark, Sequence
 from hift.evaluation.results import parse_boxes, result_path, time_path, write_boxes, write_times
+from hift.io.atomic import remove_stale_temporaries as remove_stale_files
 from hift.io.frames import read_image
 from hift.tracking.base import Box, Tracker
 
@@ -76,19 +76,13 @@ def is_finished(result_file: Path, n_frames: int) -> bool:
 def remove_stale_temporaries(result_file: Path) -> List[Path]:
     """Delete the temporary files that a killed run left for this result and its time file.
 
-    :mod:`hift.io.atomic` writes ``.<name>.<8 random characters>.tmp.txt`` beside the target; a
-    SIGKILL during that write leaves one behind. It is never read as a result, but is clutter.
+    :mod:`hift.io.atomic` writes a temporary file beside the target; a SIGKILL during that write
+    leaves one behind. Only those whose writer is gone are removed: another ``hift test`` writing
+    into the same folder keeps its own (:func:`hift.io.atomic.stale_temporaries`).
     """
     removed = []
-    folder = result_file.parent
-    if not folder.is_dir():
-        return removed
     for stem in (result_file.stem, time_path(result_file).stem):
-        pattern = re.compile(rf"^\.{re.escape(stem)}\.[A-Za-z0-9_]{{8}}\.tmp\.txt$")
-        for path in folder.iterdir():
-            if pattern.match(path.name) and path.is_file():
-                path.unlink(missing_ok=True)
-                removed.append(path)
+        removed += remove_stale_files(result_file.parent, stem)
     return removed
 
 

@@ -16,15 +16,22 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import re
+import socket
 import stat
 import sys
 import tempfile
+import time
 from pathlib import Path
-from typing import Iterator, Optional
+from typing import Iterator, List, Optional
 
 from hift.errors import HiftError, InputError
 
 STDOUT = "-"
+# a temporary file names its writer (host and process) so that a cleanup by another process
+# removes only what a dead writer left; one of another host, or unnamed, only once this old
+STALE_AFTER_S = 3600.0
+_HOST = re.sub(r"[^A-Za-z0-9_.]", "_", socket.gethostname()) or "host"
 _UMASK = os.umask(0)
 os.umask(_UMASK)
 
@@ -124,7 +131,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     ensure_folder(target.parent)
     # keep the real suffix last: writers such as cv2.VideoWriter choose the format by it
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.stem}.", suffix=f".tmp{target.suffix}", dir=target.parent)
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.stem}.{_HOST}-{os.getpid()}-", suffix=f".tmp{target.suffix}",
+                                   dir=target.parent)
     except OSError as error:
         raise InputError(f"{path}: cannot write there ({_reason(error)})") from None
     os.close(fd)
@@ -139,6 +147,54 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     finally:
         with contextlib.suppress(OSError):
             tmp_path.unlink()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # EPERM: it exists, owned by someone else
+        return True
+    return True
+
+
+def stale_temporaries(folder: str | Path, stem: Optional[str] = None, now: Optional[float] = None) -> List[Path]:
+    """Temporary files of :func:`atomic_path` in ``folder`` (for targets named ``stem``.*, or all)
+    that no write is still using: their process is gone (same host), or they are older than
+    :data:`STALE_AFTER_S` (another host, or a name without a writer)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    stems = re.escape(stem) if stem is not None else r".+?"
+    pattern = re.compile(rf"^\.(?:{stems})\.(?:(?P<host>[A-Za-z0-9_.]+)-(?P<pid>\d+)-)?[A-Za-z0-9_]{{8}}\.tmp(?:\.[^.]*)?$")
+    now = time.time() if now is None else now
+    stale = []
+    for path in folder.iterdir():
+        match = pattern.match(path.name)
+        if not match or not path.is_file():
+            continue
+        if match.group("pid") and match.group("host") == _HOST:
+            if not _alive(int(match.group("pid"))):
+                stale.append(path)
+            continue
+        try:
+            age = now - path.stat().st_mtime
+        except OSError:
+            continue
+        if age > STALE_AFTER_S:
+            stale.append(path)
+    return sorted(stale)
+
+
+def remove_stale_temporaries(folder: str | Path, stem: Optional[str] = None) -> List[Path]:
+    """Remove :func:`stale_temporaries`; returns what was removed."""
+    removed = []
+    for path in stale_temporaries(folder, stem):
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+            removed.append(path)
+    return removed
 
 
 def _write_in_place(path: Path, data: bytes) -> None:

@@ -10,6 +10,7 @@ Half-precision weights (used to keep the shipped model small) are cast to float3
 
 from __future__ import annotations
 
+import pickle
 import zipfile
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Tuple, Union
@@ -42,6 +43,12 @@ def read_checkpoint(path: Union[str, Path]) -> Dict[str, Any]:
         raise CheckpointError(f"{path}: is not a file")
     try:
         data = torch.load(str(path), map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as error:
+        if "weights only" in str(error).lower():  # torch's allow-list stopped an object that is not data
+            raise CheckpointError(f"{path}: holds Python objects besides tensors and plain data (a pickle that "
+                                  "could run code when loaded); refused, nothing in it was run") from None
+        raise CheckpointError(f"{path}: not a PyTorch checkpoint (the pickle does not read: "
+                              f"{str(error).splitlines()[0][:80]})") from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError) as error:
         first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
         raise CheckpointError(f"{path}: not a readable PyTorch checkpoint (truncated or corrupt? {first[:120]})") from None
@@ -76,6 +83,12 @@ def split_checkpoint(data: Mapping[str, Any], path: Union[str, Path] = "<checkpo
             raise CheckpointError(f"{path}: not a HiFT checkpoint (no 'grader.*' keys; first key {next(iter(state))!r})")
         state = released_to_ours(state)
     state = {k: (v.float() if v.is_floating_point() else v) for k, v in state.items()}
+    for key, value in state.items():
+        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            bad = int((~torch.isfinite(value)).sum())
+            shown = released_name(key) if released else key
+            raise CheckpointError(f"{path}: weight {shown!r} holds {bad} non-finite value(s) (NaN or inf); "
+                                  "the checkpoint is damaged or from a diverged run")
     return state, config, released
 
 

@@ -34,6 +34,8 @@ def check_box(box: Sequence[float], what: str = "box") -> None:
 def check_init_box(box: Sequence[float], frame_shape: Sequence[int], what: str = "--init") -> None:
     """The initial box may lie partly outside the frame (the published tracker pads), not wholly."""
     check_box(box, what)
+    if box[2] < 1 or box[3] < 1:  # the template crop of a sub-pixel box is empty
+        raise InputError(f"{what}: the box must be at least 1x1 pixel, got w={box[2]:g}, h={box[3]:g}")
     height, width = frame_shape[:2]
     x, y, w, h = box
     if x >= width or y >= height or x + w <= 0 or y + h <= 0:

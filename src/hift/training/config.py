@@ -17,6 +17,7 @@ BatchNorm statistics are those of one micro-batch (see :mod:`hift.training.distr
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Literal, Sequence
@@ -381,3 +382,55 @@ __all__ = [
     "TrainConfig", "apply_overrides", "load_train_config", "train_config_from_dict", "config_to_yaml",
     "resolve_config_path",
 ]
+
+
+# values a run cannot train with, found before any work starts (one line each, exit code 2)
+_POSITIVE = ("schedule.warmup_start_lr", "schedule.warmup_end_lr", "schedule.start_lr", "schedule.end_lr",
+             "schedule.lr_scale")
+_AT_LEAST = {"validation.every_epochs": 1, "validation.frame_height": 16, "validation.frame_width": 16}
+_UNIT_INTERVAL = ("optimizer.momentum",)
+_SIGNED = ("seed", "validation.seed")  # ints that may be negative
+
+
+def check_train_config(config: TrainConfig, where: str = "config") -> None:
+    """ConfigError for a value no run can use: a NaN or infinite number anywhere, a learning rate
+    that is not positive, a negative count (workers, steps, clip), a validation of no frames."""
+    from dataclasses import fields, is_dataclass
+
+    def walk(node, prefix):
+        for item in fields(node):
+            value = getattr(node, item.name)
+            key = f"{prefix}{item.name}"
+            if is_dataclass(value):
+                yield from walk(value, f"{key}.")
+            elif isinstance(value, (list, tuple)):
+                for index, entry in enumerate(value):
+                    if is_dataclass(entry):
+                        yield from walk(entry, f"{key}.{index}.")
+                    else:
+                        yield f"{key}.{index}", entry
+            else:
+                yield key, value
+
+    for key, value in walk(config, ""):
+        if isinstance(value, bool):
+            continue
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"{where}: {key} is {value}; it must be a finite number")
+        if not isinstance(value, (int, float)):
+            continue
+        if key in _POSITIVE and value <= 0:
+            raise ConfigError(f"{where}: {key} must be positive, got {value:g}")
+        if key in _AT_LEAST and value < _AT_LEAST[key] and (not key.startswith("validation.") or config.validation.enabled):
+            raise ConfigError(f"{where}: {key} must be at least {_AT_LEAST[key]}, got {value:g}")
+        if key in _UNIT_INTERVAL and not 0 <= value <= 1:
+            raise ConfigError(f"{where}: {key} must lie in 0..1, got {value:g}")
+        if key in ("validation.frames", "validation.sequences") and config.validation.enabled:
+            # 0 = all of a validation root's; the synthetic set (no root) has to be given a size
+            smallest = 2 if key == "validation.frames" else 1
+            if value < smallest and (value != 0 or not config.validation.root):
+                raise ConfigError(f"{where}: {key} must be at least {smallest}"
+                                  f"{' (or 0 = all, with validation.root)' if value <= 0 else ''}, got {value:g}")
+        top = key.split(".")[0]
+        if value < 0 and top not in ("model", "data") and key not in _SIGNED:
+            raise ConfigError(f"{where}: {key} must not be negative, got {value:g}")

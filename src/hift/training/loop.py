@@ -42,7 +42,7 @@ import torch
 
 from hift.config import to_dict
 from hift.errors import CheckpointError, ConfigError
-from hift.io.atomic import write_text_atomic
+from hift.io.atomic import remove_stale_temporaries, write_text_atomic
 from hift.io.checkpoint import read_checkpoint, save_checkpoint, split_checkpoint, load_state_strict
 from hift.models.hift import build_model
 from hift.training.config import TrainConfig, config_to_yaml
@@ -243,17 +243,6 @@ def drop_rows_after(path: Path, step: int) -> int:
     writer.writerows(kept)
     write_text_atomic(path, text.getvalue())
     return len(rows) - len(kept)
-
-
-def remove_stale_temporaries(folder: Path) -> List[Path]:
-    """Remove the temporary files an atomic write killed mid-way left in ``folder``
-    (``.<name>.<random>.tmp<suffix>``); only one process writes a run's checkpoints."""
-    removed = []
-    for path in Path(folder).glob(".*.tmp*"):
-        if path.is_file():
-            path.unlink()
-            removed.append(path)
-    return removed
 
 
 def _tensorboard_writer(folder: Path):
@@ -545,7 +534,7 @@ class Trainer:
         if not self.context.is_main or self._csv is not None:
             return
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        for stale in remove_stale_temporaries(self.checkpoint_dir) if self.checkpoint_dir.is_dir() else ():
+        for stale in remove_stale_temporaries(self.checkpoint_dir):
             logger.info("removed %s, left by a write that was killed", stale)
         if self._resumed_step is not None:
             for name in ("train_log.csv", "validation.csv"):
