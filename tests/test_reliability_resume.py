@@ -100,7 +100,11 @@ def test_resume_drops_log_rows_of_steps_it_redoes_and_writes_an_interrupted_epoc
     with open(out / "train_log.csv", "a") as stream:
         stream.write(rows[-1].replace("2,", "3,", 1) + "\n" + rows[-1].replace("2,", "4,", 1)[:10] + "\n")
     (out / "checkpoints" / "epoch_001.pt").unlink()
-    stale = out / "checkpoints" / ".latest.x1y2z3.tmp.pt"
+    from hift.io.atomic import _HOST
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
+    stale = out / "checkpoints" / f".latest.{_HOST}-{dead}-x1y2z3ab.tmp.pt"
     stale.write_bytes(b"")
     resumed = train("--out", out, "--resume", "--set", "max_steps=0")
     assert resumed.returncode == 0, resumed.stderr
