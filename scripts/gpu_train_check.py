@@ -1,14 +1,16 @@
 """Train the paper preset for a fixed number of steps on the shared data, AMP off and on.
 
-    python scripts/gpu_train_check.py --steps 200                 # on a GPU (device auto)
+    python scripts/gpu_train_check.py --steps 300                 # on a GPU (device auto)
     python scripts/gpu_train_check.py --steps 2 --batch-size 2 --device cpu   # the CPU smoke test
 
 The training is ``hift_alexnet_paper`` (its schedule, loss and published semantics) with the data
 sources replaced by the real photos and sequences under ``--data`` (``shared/data``; nothing is
 downloaded) and no validation. Each run starts from the same seed. For each run it prints the
 pairs/s of the steps after the first ``--warmup`` (the data loader included), and the loss of a
-fixed probe batch before and after training (same dropout masks, BatchNorm statistics restored),
-which must fall; the AMP run's speed is also given as a ratio to the float32 run. Exit status 1
+fixed probe batch (the first global batch) before and after training, term by term (same dropout
+masks, BatchNorm statistics restored); its total must fall. From a random backbone (no ImageNet
+weights in shared/data) the classification terms fall first while the IoU term is noisy, so use
+at least a few hundred steps of the published batch; the AMP run's speed is also given as a ratio to the float32 run. Exit status 1
 when the probe loss does not fall in some run. ``--json`` writes the numbers.
 """
 
@@ -35,8 +37,8 @@ def shared_sources(data: Path) -> str:
             f"{{kind: sequences, name: sequences, root: {sequences}, frame_range: 30}}]")
 
 
-def probe_loss(trainer, batch) -> float:
-    """Total loss of ``batch`` in training mode with fixed dropout draws; BatchNorm buffers kept."""
+def probe_loss(trainer, batch) -> dict:
+    """Loss terms of ``batch`` in training mode with fixed dropout draws; BatchNorm buffers kept."""
     from hift.training.loss import hift_loss
 
     buffers = {k: v.clone() for k, v in trainer.model.named_buffers()}
@@ -44,8 +46,8 @@ def probe_loss(trainer, batch) -> float:
         torch.manual_seed(0)
         with torch.autocast(device_type=trainer.device.type, dtype=torch.float16, enabled=trainer.use_amp):
             outputs = trainer.model(batch["template"], batch["search"])
-        loss = float(hift_loss(outputs, batch, trainer.loss_weights, trainer.config.loss.box_loss,
-                               trainer.loss_semantics)["total"])
+        terms = hift_loss(outputs, batch, trainer.loss_weights, trainer.config.loss.box_loss, trainer.loss_semantics)
+        loss = {k: float(v) for k, v in terms.items()}
     with torch.no_grad():
         for name, value in trainer.model.named_buffers():
             value.copy_(buffers[name])
@@ -83,13 +85,14 @@ def run_once(args, amp: bool, out: Path) -> dict:
     first = times[warm - 1] if warm > 0 else start
     rate = len(timed) * args.batch_size / max(timed[-1] - first, 1e-9) if timed else float("nan")
     return {"amp": trainer.use_amp, "device": str(trainer.device), "steps": trainer.step, "pairs_per_s": rate,
-            "probe_loss_before": before, "probe_loss_after": after, "loss_fell": after < before,
+            "probe_loss_before": before["total"], "probe_loss_after": after["total"], "loss_fell": after["total"] < before["total"],
+            "probe_terms_before": before, "probe_terms_after": after,
             "first_step_loss": trainer.history[0]["total"], "last_step_loss": trainer.history[-1]["total"]}
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--batch-size", type=int, default=220, help="global batch (published 220)")
     parser.add_argument("--warmup", type=int, default=5, help="steps left out of the timing")
     parser.add_argument("--device", default="auto")
@@ -109,7 +112,9 @@ def main(argv=None) -> int:
             results.append(run_once(args, amp, Path(tmp) / f"amp_{amp}"))
     for r in results:
         print(f"amp {'on ' if r['amp'] else 'off'} ({r['device']}): {r['steps']} steps, {r['pairs_per_s']:.1f} pairs/s, "
-              f"probe loss {r['probe_loss_before']:.4f} -> {r['probe_loss_after']:.4f}"
+              f"probe loss {r['probe_loss_before']:.4f} -> {r['probe_loss_after']:.4f} ("
+              + ", ".join(f"{k} {r['probe_terms_before'][k]:.3f} -> {r['probe_terms_after'][k]:.3f}"
+                          for k in ("cls1", "cls2", "iou")) + ")"
               f"{'' if r['loss_fell'] else '  (DID NOT FALL)'}")
     ratio = results[1]["pairs_per_s"] / results[0]["pairs_per_s"]
     print(f"AMP on / off speed ratio: {ratio:.2f}" + ("" if results[1]["amp"] else " (AMP needs CUDA: both runs float32)"))

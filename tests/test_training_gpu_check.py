@@ -1,7 +1,7 @@
 """scripts/gpu_train_check.py (the GPU run of the paper preset on shared/data) on the CPU with 2
 steps: both runs train, report pairs/s and the probe loss, and the exit status says whether the
 probe loss fell (whether it falls in 2 steps from a random start is not asserted; on a GPU the
-script runs 200)."""
+script runs 300)."""
 
 import json
 import os
