@@ -54,3 +54,35 @@ def test_only_the_leftovers_of_dead_writers_or_old_ones_are_stale(tmp_path):
     removed = remove_stale_temporaries(tmp_path / "seq0.txt")
     assert sorted(removed) == sorted([gone, other_host_old, unnamed_old])
     assert live.exists() and other_host_fresh.exists()
+
+
+def test_resume_refuses_a_folder_made_with_other_weights_or_params(tmp_path, capsys):
+    import cv2
+    import numpy as np
+    import torch
+
+    from hift.cli.main import main
+    from hift.io.checkpoint import save_checkpoint
+    from hift.models.hift import build_model
+
+    root = tmp_path / "bench"
+    rng = np.random.default_rng(0)
+    (root / "seq0" / "img").mkdir(parents=True)
+    for index in range(3):
+        cv2.imwrite(str(root / "seq0" / "img" / f"{index:04d}.png"), rng.integers(0, 255, (48, 64, 3)).astype(np.uint8))
+    (root / "seq0" / "groundtruth.txt").write_text("10,10,20,16\n" * 3)
+    weights = []
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        weights.append(save_checkpoint(tmp_path / f"w{seed}.pt", build_model().eval()))
+    base = ["test", "--dataset", "folder", "--root", str(root), "--tracker", "hift", "--results",
+            str(tmp_path / "res"), "--device", "cpu", "--quiet"]
+    assert main([*base, "--weights", str(weights[0])]) == 0
+    capsys.readouterr()
+    for extra, needle in (([str(weights[1])], "weights"), ([str(weights[0]), "--param", "penalty_k=0.1"], "param"),
+                          ([str(weights[0]), "--backend", "eager"], "backend")):
+        code = main([*base, "--resume", "--weights", *extra])
+        lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("hift: error:")]
+        assert code == 2 and len(lines) == 1 and needle in lines[0] and "--resume" in lines[0], lines
+    assert main([*base, "--resume", "--weights", str(weights[0])]) == 0
+    assert "1 skipped" in capsys.readouterr().out

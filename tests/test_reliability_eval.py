@@ -463,7 +463,7 @@ def _check_results(folder: Path, gts):
         if (folder / f"{name}.txt").exists():
             assert (folder / f"{name}_time.txt").exists()  # the time file is written first
             finished.append(name)
-    expected = {f"{n}.txt" for n in gts} | {f"{n}_time.txt" for n in gts}
+    expected = {f"{n}.txt" for n in gts} | {f"{n}_time.txt" for n in gts} | {".hift_run.json"}
     others = [p.name for p in folder.iterdir() if p.name not in expected] if folder.is_dir() else []
     assert all(name.startswith(".") and ".tmp" in name for name in others), others
     return finished, others

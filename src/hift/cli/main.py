@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import re
 import sys
 
@@ -62,6 +63,10 @@ def main(argv=None) -> int:
     # before torch is imported: OpenMP threads that spin between parallel regions make every
     # PyTorch path several times slower when the cores are shared (see hift.deploy)
     prefer_passive_threads()
+    # before cv2 is imported: OpenCV's own WARN lines (camera probing, DNN targets) and FFmpeg's
+    # decoder chatter are not for the user; hift says what went wrong in its own line
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
     parser = build_parser()
     argv = _join_negative_values(list(sys.argv[1:] if argv is None else argv))
     args = parser.parse_args(argv)

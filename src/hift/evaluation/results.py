@@ -36,15 +36,19 @@ def parse_boxes(text: str, source: str = "<text>", values_per_line: int = 4,
                 allow_nan: bool = True, warn_nan: bool = True) -> np.ndarray:
     """Parse box lines of ``text`` into an (N, values_per_line) float array.
 
-    ``source`` names the file in messages (``source:line``).
+    ``source`` names the file in messages (``source:line``). A UTF-8 byte order mark is skipped;
+    values beyond +-1e12 (no image is that large: they overflow the scores' arithmetic) are
+    taken as NaN, with one warning.
     """
+    if text.startswith("\ufeff"):  # written by some Windows editors
+        text = text[1:]
     fast = _parse_fast(text, values_per_line)
     if fast is not None and (allow_nan or not np.isnan(fast).any()):
         if warn_nan and np.isnan(fast).any():
             rows = np.flatnonzero(np.isnan(fast).any(axis=1))
             warnings.warn(ResultWarning(
                 f"{source}:{rows[0] + 1}: {len(rows)} line(s) with NaN values, scored as failed frames"))
-        return fast
+        return _absurd_as_nan(fast, source)
     lines = text.splitlines()
     while lines and not lines[-1].strip():
         lines.pop()
@@ -75,7 +79,22 @@ def parse_boxes(text: str, source: str = "<text>", values_per_line: int = 4,
     if nan_lines and warn_nan:
         warnings.warn(ResultWarning(
             f"{source}:{nan_lines[0]}: {len(nan_lines)} line(s) with NaN values, scored as failed frames"))
-    return np.asarray(rows, dtype=np.float64)
+    return _absurd_as_nan(np.asarray(rows, dtype=np.float64), source)
+
+
+ABSURD = 1e12
+
+
+def _absurd_as_nan(boxes: np.ndarray, source: str) -> np.ndarray:
+    with np.errstate(invalid="ignore"):
+        absurd = np.flatnonzero((np.abs(boxes) > ABSURD).any(axis=1))
+    if not len(absurd):
+        return boxes
+    warnings.warn(ResultWarning(f"{source}:{absurd[0] + 1}: {len(absurd)} line(s) with values beyond +-{ABSURD:g}, "
+                                "scored as failed frames"))
+    boxes = boxes.copy()
+    boxes[absurd] = np.nan
+    return boxes
 
 
 def _parse_fast(text: str, values_per_line: int) -> Optional[np.ndarray]:

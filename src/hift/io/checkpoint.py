@@ -44,7 +44,7 @@ def read_checkpoint(path: Union[str, Path]) -> Dict[str, Any]:
     try:
         data = torch.load(str(path), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as error:
-        if "weights only" in str(error).lower():  # torch's allow-list stopped an object that is not data
+        if "GLOBAL" in str(error):  # torch's allow-list stopped a global (a class, a function) of the pickle
             raise CheckpointError(f"{path}: holds Python objects besides tensors and plain data (a pickle that "
                                   "could run code when loaded); refused, nothing in it was run") from None
         raise CheckpointError(f"{path}: not a PyTorch checkpoint (the pickle does not read: "
