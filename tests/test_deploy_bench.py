@@ -1,4 +1,5 @@
-"""``hift bench --frames 5 --json`` writes the issue's schema; the FLOP count and the stage split."""
+"""``hift bench``: the JSON schema, medians with min-max, the ratio to a second backend timed in
+the same run, the machine, the FLOP count against an independent count, and the stage split."""
 
 import json
 import subprocess
@@ -7,28 +8,65 @@ import sys
 import numpy as np
 import pytest
 
-from hift.deploy.bench import bench_sequence, time_tracker
+from hift.deploy.bench import STAGES, bench_sequence, count_gflop_per_frame, load_bench_model, time_tracker
 
-SCHEMA = {"backend", "threads", "fps", "stages_ms", "gflop_per_frame", "achieved_gflops", "peak_gflops"}
+SCHEMA = {"backend", "threads", "fps", "fps_spread", "stages_ms", "gflop_per_frame", "nominal_gflops", "peak_gflops",
+          "roofline_ratio", "machine", "tracker_params"}
 
 
-def test_bench_json_has_the_schema(tmp_path):
+def test_bench_json_has_the_schema_and_compares_in_the_same_run(tmp_path):
     out = tmp_path / "bench.json"
-    proc = subprocess.run([sys.executable, "-m", "hift", "bench", "--backbone", "alexnet", "--frames", "5", "--repeats", "1", "--threads", "2",
-                           "--json", str(out)], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run([sys.executable, "-m", "hift", "bench", "--backbone", "alexnet", "--frames", "4",
+                           "--repeats", "2", "--threads", "2", "--compare", "eager", "--published", "--quiet",
+                           "--json", str(out)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
-    assert "FPS end to end" in proc.stdout.strip().splitlines()[-1]
+    assert "FPS median (min" in proc.stdout.strip().splitlines()[-1]
+    assert "fused / eager =" in proc.stdout and "the published tracker" in proc.stdout
     result = json.loads(out.read_text())
     assert SCHEMA <= set(result)
-    assert result["backend"] == "fused" and result["threads"] == 2
-    assert set(result["stages_ms"]) == {"crop", "backbone", "head", "post"}
-    assert all(v >= 0 for v in result["stages_ms"].values()) and result["stages_ms"]["backbone"] > 0
-    assert result["fps"] > 0 and result["peak_gflops"] > 0
-    # the published AlexNet HiFT at search 287: 11.4 GFLOP backbone + 1.8 head
-    assert abs(result["gflop_per_frame"] - 13.2) < 0.1
-    assert result["achieved_gflops"] == pytest.approx(result["gflop_per_frame"] * result["fps"])
-    if "random weights" not in result["weights"]:
-        assert "default" in result["weights"]
+    assert result["backend"] == "fused" and result["threads"] == 2 and result["tracker_params"] == "published"
+    assert set(result["stages_ms"]) == set(STAGES)
+    assert result["stages_ms"]["backbone"] > 0 and result["stages_ms"]["head"] > 0
+    spread = result["fps_spread"]
+    assert spread["min"] <= spread["median"] == result["fps"] <= spread["max"] and len(result["fps_runs"]) == 2
+    compare = result["compare"]
+    assert compare["backend"] == "eager" and compare["ratio"] == pytest.approx(result["fps"] / compare["fps"]["median"])
+    assert result["machine"]["cpu"] and result["machine"]["torch"] and isinstance(result["machine"]["isa"], list)
+    assert result["nominal_gflops"] == pytest.approx(result["gflop_per_frame"] * result["fps"])
+    assert result["roofline_ratio"] == pytest.approx(result["nominal_gflops"] / result["peak_gflops"])
+    assert {e["algorithm"] for e in result["conv_algorithms"]} <= {"direct", "direct_channels_last", "nnpack",
+                                                                   "nnpack_space_to_depth"}
+
+
+def test_gflop_count_matches_a_hand_count_of_alexnet_hift():
+    from hift.models.hift import build_model
+
+    def conv(c_in, c_out, k, side):  # 2 FLOP per multiply-add
+        return 2 * c_in * c_out * k * k * side * side
+
+    backbone = (conv(3, 96, 11, 139) + conv(96, 256, 5, 65) + conv(256, 384, 3, 30) + conv(384, 384, 3, 28)
+                + conv(384, 256, 3, 26))
+    correlation = 2 * (384 * 21 * 21 * 10 * 10 + 384 * 21 * 21 * 8 * 8 + 256 * 21 * 21 * 6 * 6)
+    down = conv(384, 192, 3, 11) * 2 + conv(256, 192, 3, 11)
+    heads = conv(192, 192, 3, 11) * 6 + conv(192, 4, 3, 11) + conv(192, 2, 3, 11) + conv(192, 1, 3, 11)
+    cells, d, ff = 121, 192, 2048
+    attention = 2 * (4 * cells * d * d + 2 * cells * cells * d)
+    ffn = 2 * 2 * cells * d * ff
+    modulation = 2 * (cells * 2 * d * d + d * 32 * 2)
+    transformer = attention * 3 + ffn * 3 + modulation
+    hand = (backbone + correlation + down + heads + transformer) / 1e9
+    assert count_gflop_per_frame(build_model().eval()) == pytest.approx(hand, rel=0.01)
+
+
+def test_bench_backbone_option_finds_the_shipped_model():
+    from hift.io.checkpoint import default_weights_path
+
+    if default_weights_path() is None:
+        pytest.skip("this build ships no default model")
+    model, data, description = load_bench_model(None, "efficientnet_lite0")
+    assert data is not None and "shipped default model" in description
+    model, data, description = load_bench_model(None, "alexnet")
+    assert data is None and "random weights" in description and "the shipped model is efficientnet_lite0" in description
 
 
 def test_bench_rejects_bad_arguments():
@@ -44,10 +82,9 @@ def test_stage_times_add_up_to_the_update_time():
 
     model = build_model().eval()
     frames, boxes, _ = bench_sequence(4, size=(240, 320))
-    backend = make_backend("eager", model, "cpu")
-    run = time_tracker(lambda: HiFTTracker(backend=backend), frames, boxes[0], split_stages=True)
-    assert set(run.stages_ms) == {"crop", "backbone", "head", "post"}
-    assert run.stages_ms["crop"] > 0 and run.stages_ms["backbone"] > run.stages_ms["crop"]
-    total_ms = 1e3 / run.fps
-    assert sum(run.stages_ms.values()) == pytest.approx(total_ms, rel=1e-6)
-    assert len(run.boxes) == 3 and np.all(np.isfinite(run.boxes))
+    tracker = HiFTTracker(backend=make_backend("eager", model, "cpu"))
+    fps, stages, track = time_tracker(tracker, frames, boxes[0])
+    assert set(stages) == set(STAGES)
+    assert stages["crop"] > 0 and stages["backbone"] > stages["crop"]
+    assert sum(stages.values()) == pytest.approx(1e3 / fps, rel=1e-6)
+    assert len(track) == 3 and np.all(np.isfinite(track))

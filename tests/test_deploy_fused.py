@@ -1,8 +1,10 @@
-"""The fused fast path reproduces the published HiFT: network outputs (1e-4) and tracker boxes
-(1e-3 px) and scores (1e-4) on ../shared/reference, as tests/test_reference_model.py does for the
-eager model."""
+"""The fused fast path is the models/ network itself, prepared for speed: it reproduces the
+published HiFT (network outputs 1e-4, tracker boxes within 5e-4 px, scores 1e-4 on
+../shared/reference) and runs any network models/ builds, every backbone and variant, with the
+same outputs as eager PyTorch."""
 
 import json
+import typing
 
 import numpy as np
 import pytest
@@ -10,13 +12,22 @@ import torch
 from torch import nn
 
 from conftest import shared_path, track_reference_sequence
-from hift.deploy.backends import FusedBackend, make_backend
-from hift.deploy.fuse import FusedHiFT, fold_batchnorm, fold_conv_bn
+from hift.deploy.backends import EagerBackend, FusedBackend, make_backend
+from hift.deploy.fuse import (StridedMaxPool2d, TunedConv, choose_algorithm, fold_batchnorm,
+                              fold_conv_bn, inference_copy, strided_max_pool, tune_convolutions)
 from hift.errors import InputError
 from hift.io.checkpoint import load_model
 from hift.models.config import ModelConfig
 from hift.models.hift import build_model
 from hift.tracking.tracker import HiFTTracker
+
+BACKBONES = typing.get_args(typing.get_type_hints(ModelConfig)["backbone"])
+VARIANTS = typing.get_args(typing.get_type_hints(ModelConfig)["variant"])
+
+
+@pytest.fixture(autouse=True)
+def private_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("HIFT_CACHE_DIR", str(tmp_path / "cache"))
 
 
 @pytest.fixture(scope="module")
@@ -52,13 +63,27 @@ def test_folded_conv_bn_equals_the_pair():
         assert torch.allclose(folded(x), expected, atol=1e-5)
 
 
+def test_strided_max_pool_is_max_pool():
+    x = torch.randn(1, 4, 29, 30)
+    for kernel, stride in ((3, 2), (2, 2), (3, 1)):
+        assert torch.equal(strided_max_pool(x, kernel, stride), nn.functional.max_pool2d(x, kernel, stride))
+
+
+def _reference_outputs_of(fast, vectors, tag):
+    with torch.inference_mode():
+        template = fast.extract(torch.from_numpy(vectors[f"{tag}_z"]))
+        search = torch.from_numpy(vectors[f"{tag}_x"])
+        tune_convolutions(fast, lambda: fast.head_forward(fast.extract(search), template))
+        return fast.head_forward(fast.extract(search), template)
+
+
 @pytest.mark.parametrize("tag", ["noise", "texture"])
 def test_fused_network_outputs_match_reference(model, tag):
     vectors = np.load(shared_path("reference", "model_io.npz"))
-    fused = FusedHiFT(model)
-    with torch.inference_mode():
-        fused.set_template_features(fused.extract(torch.from_numpy(vectors[f"{tag}_z"]), template=True))
-        outputs = fused.head_forward(fused.extract(torch.from_numpy(vectors[f"{tag}_x"])))
+    fast = inference_copy(model)
+    assert not any(isinstance(m, nn.BatchNorm2d) for m in fast.modules())
+    assert any(isinstance(m, StridedMaxPool2d) for m in fast.modules())
+    outputs = _reference_outputs_of(fast, vectors, tag)
     for key in ("cls1", "cls2", "loc"):
         reference = vectors[f"{tag}_{key}"]
         got = outputs[key].numpy()
@@ -66,76 +91,108 @@ def test_fused_network_outputs_match_reference(model, tag):
         assert _close(got, reference), (key, np.abs(got - reference).max())
 
 
+def _reference_distance(backend, frames, outputs):
+    boxes, scores = track_reference_sequence(HiFTTracker(backend=backend), frames, outputs)
+    distance = float(np.abs(np.array(boxes) - np.array(outputs["boxes_xywh"][:len(boxes)])).max())
+    score_error = max(abs(got - expected) for got, expected in zip(scores[1:], outputs["best_scores"][1:]))
+    return distance, score_error
 
 
-def test_fused_tracker_reproduces_reference_boxes_and_scores(model, reference_run):
+@pytest.mark.parametrize("name, bound", [("eager", 1e-3), ("fused", 5e-4), ("fused_direct", 5e-4)])
+def test_backends_reproduce_reference_boxes_and_scores(model, reference_run, name, bound):
     frames, outputs = reference_run
-    boxes, scores = track_reference_sequence(HiFTTracker(backend=FusedBackend(model)), frames, outputs)
-    np.testing.assert_allclose(np.array(boxes), np.array(outputs["boxes_xywh"]), atol=1e-3, rtol=0)
-    for got, expected in zip(scores[1:], outputs["best_scores"][1:]):
-        assert abs(got - expected) <= 1e-4
+    backend = FusedBackend(model, tune=False) if name == "fused_direct" else make_backend(name, model, "cpu")
+    distance, score_error = _reference_distance(backend, frames, outputs)
+    print(f"{name}: boxes within {distance:.2e} px of the reference, scores within {score_error:.1e}")
+    assert distance <= bound and score_error <= 1e-4
 
 
-def test_fused_without_nnpack_tracks_like_the_reference(model, reference_run):
-    # The oneDNN-only path (machines without NNPACK): the first 6 frames, to keep the suite short.
+def test_the_measured_choice_is_cached_per_machine_and_reused(model, reference_run, tmp_path):
     frames, outputs = reference_run
     backend = FusedBackend(model)
-    backend.network = FusedHiFT(model, use_nnpack=False)
-    assert not backend.network.use_nnpack
-    boxes, scores = track_reference_sequence(HiFTTracker(backend=backend), frames[:6], outputs)
-    np.testing.assert_allclose(np.array(boxes), np.array(outputs["boxes_xywh"][:6]), atol=1e-3, rtol=0)
-    for got, expected in zip(scores[1:], outputs["best_scores"][1:6]):
-        assert abs(got - expected) <= 1e-4
+    track_reference_sequence(HiFTTracker(backend=backend), frames[:2], outputs)
+    assert any("measured" in entry for entry in backend.conv_algorithms)
+    cached = json.loads((tmp_path / "cache" / "conv_algorithms.json").read_text())
+    (machine, choices), = cached.items()
+    assert "torch" in machine and len(choices) >= 5
+    again = FusedBackend(model)
+    track_reference_sequence(HiFTTracker(backend=again), frames[:2], outputs)
+    assert [e["algorithm"] for e in again.conv_algorithms] == [e["algorithm"] for e in backend.conv_algorithms]
+    assert not any("measured" in entry for entry in again.conv_algorithms)  # read, not measured again
+
+
+def test_an_inaccurate_or_slower_algorithm_is_not_chosen():
+    assert choose_algorithm({"direct": {"seconds": 1.0, "error_ratio": 1.0},
+                             "nnpack": {"seconds": 0.5, "error_ratio": 50.0}}) == "direct"
+    assert choose_algorithm({"direct": {"seconds": 1.0, "error_ratio": 1.0},
+                             "nnpack": {"seconds": 0.98, "error_ratio": 2.0}}) == "direct"
+    assert choose_algorithm({"direct": {"seconds": 1.0, "error_ratio": 1.0},
+                             "nnpack": {"seconds": 0.5, "error_ratio": 2.0}}) == "nnpack"
 
 
 def test_fused_backend_returns_float32_numpy_of_the_protocol_shapes(model, reference_run):
     frames, outputs = reference_run
     backend = make_backend("fused", model, "cpu")
-    patch = np.ascontiguousarray(frames[0][:127, :127])
-    backend.set_template(patch)
+    assert backend.offers_template_update and backend.offers_search_features
+    backend.set_template(np.ascontiguousarray(frames[0][:127, :127]))
     cls1, cls2, loc = backend.predict(np.ascontiguousarray(np.resize(frames[1], (287, 287, 3))))
     assert (cls1.shape, cls2.shape, loc.shape) == ((2, 11, 11), (1, 11, 11), (4, 11, 11))
     assert cls1.dtype == cls2.dtype == loc.dtype == np.float32
 
 
-def test_fused_fixed_layout_matches_eager_model():
-    # The "fixed" modulation layout (new training runs) takes the other branch of the reshape.
-    torch.manual_seed(1)
-    model = build_model(ModelConfig(modulation_layout="fixed")).eval()
-    for layer in model.transformer.encoder_layers:
-        layer.modulation.gamma.data.fill_(0.7)  # make the modulation layer matter
-    _assert_fused_matches_eager(model, FusedHiFT(model))
-
-
-def _assert_fused_matches_eager(model, fused):
-    template, search = torch.rand(1, 3, 127, 127) * 255, torch.rand(1, 3, 287, 287) * 255
-    with torch.inference_mode():
-        expected = model(template, search)
-        fused.set_template_features(fused.extract(template, template=True))
-        got = fused.head_forward(fused.extract(search))
-    for key in ("cls1", "cls2", "loc"):
-        assert _close(got[key].numpy(), expected[key].numpy()), key
-
-
-def test_unknown_backend_is_an_input_error_and_unsupported_variants_run_eagerly():
-    from hift.tracking.tracker import TorchBackend
-
-    with pytest.raises(InputError, match="unknown backend"):
-        make_backend("tensorrt", build_model(), "cpu")
-    with pytest.warns(UserWarning, match="eager"):
-        backend = make_backend("fused", build_model(ModelConfig(variant="baseline")), "cpu")
-    assert isinstance(backend, TorchBackend)
-
-
-def test_fused_generic_backbone_efficientnet_matches_eager():
-    # Backbones without a hand-written path get BatchNorm folded generically (checked at build).
-    torch.manual_seed(2)
-    model = build_model(ModelConfig(backbone="efficientnet_lite0")).eval()
+def _randomise_batchnorm(model):
     for module in model.modules():
         if isinstance(module, nn.BatchNorm2d):  # non-trivial statistics, so that folding matters
             module.running_mean.uniform_(-0.5, 0.5)
             module.running_var.uniform_(0.5, 2.0)
             module.weight.data.uniform_(0.5, 1.5)
-    fused = FusedHiFT(model)
-    assert not any(isinstance(m, nn.BatchNorm2d) for m in fused.generic_backbone.modules())
-    _assert_fused_matches_eager(model, fused)
+    for layer in getattr(model.transformer, "encoder_layers", []):
+        if getattr(layer, "modulation", None) is not None:
+            layer.modulation.gamma.data.fill_(0.7)  # make the modulation layer matter
+    return model.eval()
+
+
+def _assert_fused_matches_eager(model):
+    rng = np.random.default_rng(0)
+    template = rng.integers(0, 256, (127, 127, 3), dtype=np.uint8)
+    search = rng.integers(0, 256, (287, 287, 3), dtype=np.uint8)
+    expected, eager_features = EagerBackend(model), None
+    fused = FusedBackend(model)
+    for backend in (expected, fused):
+        backend.set_template(template)
+    want, want_features = expected.predict_with_features(search)
+    got, got_features = fused.predict_with_features(search)
+    for a, b in zip(got, want):
+        assert _close(a, b, 1e-3), np.abs(a - b).max()
+    for a, b in zip(got_features, want_features):
+        assert torch.allclose(a, b, rtol=1e-3, atol=1e-3 * float(b.abs().max()))
+    return fused
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_every_backbone_runs_fused_like_eager(backbone):
+    # no code of its own in deploy/: the network that models/ builds, folded and tuned
+    torch.manual_seed(2)
+    model = _randomise_batchnorm(build_model(ModelConfig(backbone=backbone, modulation_layout="fixed")))
+    fused = _assert_fused_matches_eager(model)
+    assert not any(isinstance(m, nn.BatchNorm2d) for m in fused.model.modules())
+    assert any(isinstance(m, TunedConv) for m in fused.model.backbone.modules())
+
+
+@pytest.mark.parametrize("variant", [v for v in VARIANTS if v != "hift"])
+def test_every_variant_runs_fused_like_eager(variant):
+    torch.manual_seed(3)
+    _assert_fused_matches_eager(_randomise_batchnorm(build_model(ModelConfig(variant=variant))))
+
+
+def test_unknown_backend_is_an_input_error():
+    with pytest.raises(InputError, match="unknown backend"):
+        make_backend("tensorrt", build_model(), "cpu")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (none here)")
+def test_fused_on_cuda_matches_eager_on_cpu(model, reference_run):
+    frames, outputs = reference_run
+    distance, score_error = _reference_distance(make_backend("fused", model, "cuda"), frames, outputs)
+    print(f"fused on cuda: boxes within {distance:.2e} px of the reference")
+    assert distance <= 1e-3 and score_error <= 1e-4

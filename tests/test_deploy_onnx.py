@@ -103,3 +103,41 @@ def test_hift_export_cli_writes_both_graphs(tmp_path, capsys):
     assert main(["export", "--format", "onnx", str(tmp_path / "out"), "--weights", str(weights)]) == 0
     assert (tmp_path / "out" / "template.onnx").is_file() and (tmp_path / "out" / "search.onnx").is_file()
     assert "wrote" in capsys.readouterr().out
+
+
+def test_standalone_example_tracks_like_the_reference(exported, tmp_path):
+    # examples/onnx_track.py: onnxruntime and numpy only, pre- and post-processing written out
+    import subprocess
+    import sys
+
+    out, _ = exported
+    sequence = np.load(shared_path("reference", "sequence.npz"))
+    outputs = json.loads(shared_path("reference", "tracker_outputs.json").read_text())
+    np.save(tmp_path / "frames.npy", sequence["frames"])
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parents[1] / "examples" / "onnx_track.py"
+    init = ",".join(str(v) for v in outputs["init_box_xywh"])
+    proc = subprocess.run([sys.executable, str(example), str(out), str(tmp_path / "frames.npy"), init],
+                          capture_output=True, text=True, timeout=300, env={"PYTHONPATH": "", "PATH": ""})
+    assert proc.returncode == 0, proc.stderr
+    boxes = np.array([[float(v) for v in line.split(",")] for line in proc.stdout.split()])
+    # numpy's resize rounds where OpenCV's fixed-point one does not: crops differ by a grey level
+    np.testing.assert_allclose(boxes, np.array(outputs["boxes_xywh"]), atol=0.5, rtol=0)
+
+
+def test_track_runs_an_exported_folder_with_its_manifest(exported, tmp_path, capsys):
+    import cv2
+
+    from hift.cli.main import main
+
+    out, _ = exported
+    frames = np.load(shared_path("reference", "sequence.npz"))["frames"][:5]
+    for index, frame in enumerate(frames):
+        cv2.imwrite(str(tmp_path / f"{index:04d}.png"), frame)
+    args = ["track", str(tmp_path), "--init", "100,80,40,30", "--weights", str(out), "--device", "cpu"]
+    assert main(args + ["--backend", "onnxruntime", "--out", str(tmp_path / "boxes.txt")]) == 0
+    assert len((tmp_path / "boxes.txt").read_text().splitlines()) == 5
+    capsys.readouterr()
+    assert main(args + ["--backend", "fused"]) == 2
+    assert "runs with --backend onnxruntime or int8" in capsys.readouterr().err

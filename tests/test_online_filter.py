@@ -112,10 +112,10 @@ def test_online_filter_runs_on_the_published_alexnet_model():
     for image in images[1:]:
         box, confidence = tracker.update(image)
         assert all(np.isfinite(box)) and np.isfinite(confidence)
-    assert tracker.online.numerator.shape[-2:] == (26, 14)  # AlexNet's smallest level, 26 x 26
+    assert tracker.locator.filter.numerator.shape[-2:] == (26, 14)  # AlexNet's smallest level, 26 x 26
     # no origin declared: the map is taken as centred on the crop
     assert tracker.backend.feature_origin is None
-    np.testing.assert_array_equal(tracker._crop_centre_cell((26, 26)), [12.5, 12.5])
+    np.testing.assert_array_equal(tracker.locator.crop_centre_cell((26, 26)), [12.5, 12.5])
 
 
 def _moving_patch_clip(frames=12, step=(5, 3)):
@@ -173,7 +173,7 @@ def test_a_blank_frame_neither_moves_the_filter_nor_teaches_it(shipped_model):
     tracker = HiFTTracker(shipped_model, TrackerParams(online_filter=1), device="cpu")
     tracker.init(images[0], boxes[0])
     tracker.update(images[1])
-    numerator = tracker.online.numerator.clone()
+    numerator = tracker.locator.filter.numerator.clone()
     box, confidence = tracker.update(np.zeros_like(images[0]))
     assert confidence == 0.0 and all(np.isfinite(box))
-    assert torch.equal(tracker.online.numerator, numerator)
+    assert torch.equal(tracker.locator.filter.numerator, numerator)

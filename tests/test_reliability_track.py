@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from hift.cli.main import main
 from hift.io.checkpoint import save_checkpoint
 from hift.models.hift import build_model
+from hift.tracking.backend import TrackerBackend
 from hift.tracking.tracker import HiFTTracker
 
 
@@ -148,9 +149,11 @@ def test_debug_shows_the_traceback(tmp_path, checkpoint):
         main(["track", str(tmp_path / "nope"), "--init", "1,1,4,4", "--weights", str(checkpoint), "--debug"])
 
 
-class RandomOutputBackend:
+class RandomOutputBackend(TrackerBackend):
     """Arbitrary network outputs (extreme logits, loc beyond +-1): fuzzes the tracker's crop and
     post-processing far beyond what a trained network produces; the real network runs below."""
+
+    name = "random"
 
     def __init__(self, seed):
         self.rng = np.random.default_rng(seed)
@@ -158,11 +161,11 @@ class RandomOutputBackend:
     def set_template(self, patch):
         assert patch.shape == (127, 127, 3) and patch.dtype == np.uint8
 
-    def predict(self, patch):
+    def predict_with_features(self, patch):
         assert patch.shape == (287, 287, 3) and patch.dtype == np.uint8
         scale = self.rng.choice([0.1, 1.0, 30.0])
         return tuple((self.rng.standard_normal(shape) * scale).astype(np.float32)
-                     for shape in ((2, 11, 11), (1, 11, 11), (4, 11, 11)))
+                     for shape in ((2, 11, 11), (1, 11, 11), (4, 11, 11))), None
 
 
 def _check_updates(tracker, rng, height, width, box, updates=3):

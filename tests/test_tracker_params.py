@@ -12,6 +12,7 @@ from hift.errors import InputError
 from hift.io.checkpoint import read_checkpoint, save_checkpoint
 from hift.models.hift import build_model
 from hift.tracking.tracker import HiFTTracker, TrackerParams, tracker_params_from_checkpoint
+from hift.tracking.backend import TrackerBackend
 
 
 @pytest.fixture(scope="module")
@@ -113,8 +114,11 @@ def test_param_is_refused_for_peer_trackers(tmp_path, capsys):
     assert code == 2 and "--param is for --tracker hift" in capsys.readouterr().err
 
 
-class _Spy:
+class _Spy(TrackerBackend):
     """A backend wrapper that records the template crops it is asked to blend."""
+
+    name = "spy"
+    offers_template_update = True
 
     def __init__(self, inner):
         self.inner, self.blends = inner, []
@@ -122,8 +126,8 @@ class _Spy:
     def set_template(self, patch):
         self.inner.set_template(patch)
 
-    def predict(self, patch):
-        return self.inner.predict(patch)
+    def predict_with_features(self, patch):
+        return self.inner.predict_with_features(patch)
 
     def blend_template(self, patch, weight):
         self.blends.append((patch.copy(), weight))
@@ -181,13 +185,13 @@ def test_backends_blend_templates_alike(checkpoint, tmp_path):
     ("online_filter=1", "online_filter needs a backend that gives its backbone features; the plain backend cannot"),
 ])
 def test_tracker_extensions_need_a_backend_that_can_do_them(parameter, needle, frames):
-    class PlainBackend:
+    class PlainBackend(TrackerBackend):
         name = "plain"
 
         def set_template(self, patch):
             pass
 
-        def predict(self, patch):
+        def predict_with_features(self, patch):
             raise AssertionError("not reached")
 
     name, value = parameter.split("=")

@@ -8,25 +8,41 @@ from hift.errors import InputError
 BACKENDS = ("eager", "fused", "onnxruntime", "int8")
 
 
+def _backbones():
+    import typing
+
+    from hift.models.config import ModelConfig
+
+    return typing.get_args(typing.get_type_hints(ModelConfig)["backbone"])
+
+
 def add_parser(subparsers):
     from hift.cli.peer_options import PEER_NAMES, add_peer_arguments, tracker_lines
 
     parser = subparsers.add_parser(
         "bench", help="measure tracker speed (per stage, end to end) on a fixed generated sequence",
         description="Time the tracker on a fixed generated sequence: per-stage latency (crop, backbone, "
-                    "correlation + transformer + heads, post-processing), end-to-end FPS, GFLOP per frame "
-                    "and achieved GFLOP/s against an fp32 GEMM peak measured in the same run.")
+                    "correlation + transformer + heads, online filter, template update, post-processing), "
+                    "end-to-end FPS (medians with min-max), GFLOP per frame and the nominal GFLOP/s against "
+                    "an fp32 GEMM peak measured in the same run, and the machine.")
     parser.add_argument("--weights", help="checkpoint; default: the shipped model, else random weights "
                         "of the published architecture (said in the output)")
-    parser.add_argument("--backbone", choices=("alexnet", "efficientnet_lite0"),
-                        help="time random weights of this architecture instead of the shipped model "
-                             "(without --weights; random AlexNet HiFT when no model is shipped)")
+    parser.add_argument("--backbone", choices=_backbones(),
+                        help="without --weights: the shipped model when it has this backbone, else random "
+                             "weights of the published architecture on it (said in the output)")
     parser.add_argument("--backend", default="fused", choices=BACKENDS, help="default: fused")
+    parser.add_argument("--compare", choices=BACKENDS, metavar="BACKEND",
+                        help="also time this backend in the same run (interleaved) and give the ratio of the medians, "
+                             "e.g. --compare eager")
+    parser.add_argument("--published", action="store_true",
+                        help="time the published tracker (no online filter, no template update) instead of the "
+                             "model's own tracker parameters, which is what hift track runs")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--device", default="cpu", help="cpu (default) or cuda (eager and fused backends)")
     parser.add_argument("--threads", type=int, help="CPU threads for PyTorch, OpenCV and onnxruntime")
     parser.add_argument("--frames", type=int, default=100, help="updates per timed run (default 100)")
     parser.add_argument("--repeats", type=int, default=3,
-                        help="timed runs; the best and the median are reported (default 3)")
+                        help="timed runs; the median, minimum and maximum are reported (default 3)")
     parser.add_argument("--json", metavar="FILE", help="write the results as JSON")
     parser.add_argument("--peer", choices=PEER_NAMES, metavar="NAME",
                         help="also time a peer tracker on the same sequence: " + tracker_lines(PEER_NAMES))
@@ -57,7 +73,8 @@ def run(args) -> int:
         label = f"{args.peer}: {TRACKERS[args.peer]}" + (f", {files.nano3_backend}" if args.peer == "nano3" else "")
         peer = (label, lambda: create_peer(args.peer, files, args.threads))
     result = run_bench(weights=args.weights, backend=args.backend, device=args.device, frames=args.frames,
-                       repeats=args.repeats, backbone=args.backbone, peer=peer, threads=args.threads)
+                       repeats=args.repeats, backbone=args.backbone, peer=peer, threads=args.threads,
+                       compare=args.compare, published=args.published, progress=not args.quiet)
     print(format_report(result))
     if args.json:
         write_json(args.json, result)

@@ -74,15 +74,31 @@ def parse_params(items) -> dict:
     return overrides
 
 
-def build_hift_tracker(weights: Optional[str], device: str = "auto", backend: str = "eager", params=None):
+def build_hift_tracker(weights: Optional[str], device: str = "auto", backend: str = "fused", params=None):
     """A HiFTTracker for a checkpoint path (or the shipped default) on ``device``, with the
-    checkpoint's tracker parameters and the ``--param`` overrides ``params``."""
+    checkpoint's tracker parameters and the ``--param`` overrides ``params``, run by ``backend``
+    (the commands' default: fused)."""
+    from hift.deploy.backends import is_exported_folder, make_backend
     from hift.tracking.tracker import HiFTTracker, load_for_tracking
 
+    if weights and is_exported_folder(weights):
+        return _exported_tracker(weights, device, backend, params)
     model, tracker_params, torch_device = load_for_tracking(resolve_weights(weights), device,
                                                             parse_params(params), "--param")
-    if backend == "eager":
-        return HiFTTracker(model, tracker_params, device=str(torch_device))
-    from hift.deploy.backends import make_backend  # optional fast paths (fused, onnxruntime, int8)
-
     return HiFTTracker(params=tracker_params, backend=make_backend(backend, model, torch_device))
+
+
+def _exported_tracker(folder: str, device: str, backend: str, params):
+    """The tracker of a folder ``hift export --format onnx`` wrote: its graphs by onnxruntime, with
+    the tracker parameters its manifest records, then ``--param``."""
+    from hift.deploy.backends import load_exported
+    from hift.tracking.params import TrackerParams
+    from hift.tracking.tracker import HiFTTracker
+
+    if backend not in ("onnxruntime", "int8"):
+        raise InputError(f"{folder}: an exported ONNX folder runs with --backend onnxruntime or int8, not {backend}")
+    if device not in ("auto", "cpu"):
+        raise InputError(f"the {backend} backend runs on the CPU only here (use --device cpu)")
+    runtime, stored = load_exported(folder, int8=backend == "int8")
+    tracker_params = TrackerParams().with_overrides(stored or {}, f"{folder} manifest")
+    return HiFTTracker(params=tracker_params.with_overrides(parse_params(params), "--param"), backend=runtime)

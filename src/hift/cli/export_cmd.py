@@ -44,13 +44,18 @@ def run(args) -> int:
         raise InputError(f"--calibration-frames must be at least 1, got {args.calibration_frames}")
     from tqdm import tqdm
 
+    from hift.io.checkpoint import read_checkpoint
+    from hift.tracking.tracker import tracker_params_from_checkpoint
+
     steps = tqdm(total=2 + args.int8, desc="hift export", unit="step", disable=args.quiet, dynamic_ncols=True)
     try:
         steps.set_postfix_str("loading the model")
-        model = load_model(resolve_weights(args.weights))
+        source = resolve_weights(args.weights)
+        model = load_model(source)
+        params = tracker_params_from_checkpoint(read_checkpoint(source), source)
         steps.update(1)
         steps.set_postfix_str("ONNX graphs")
-        paths = export_onnx(model, args.out_dir)
+        paths = export_onnx(model, args.out_dir, tracker_params=params.to_dict())
         steps.update(1)
         written = [paths["template"], paths["search"]]
         if args.int8:

@@ -1,6 +1,8 @@
-"""Tracker backends: objects with ``set_template(patch)`` and ``predict(patch) -> (cls1, cls2, loc)``.
+"""The tracker backends (:class:`hift.tracking.backend.TrackerBackend`), all running the network
+that ``hift.models`` defines:
 
-- ``fused``: :class:`hift.deploy.fuse.FusedHiFT`, the exact fast path (the default of ``hift``);
+- ``eager``: the model in plain PyTorch;
+- ``fused``: the same model prepared for speed (:mod:`hift.deploy.fuse`), the default of ``hift``;
 - ``onnxruntime``: the two exported ONNX graphs (template branch; search branch + head) run by
   onnxruntime in float32 (needs the ``onnx`` extra);
 - ``int8``: the same graphs after post-training static int8 quantization (opt-in: it changes the
@@ -11,54 +13,121 @@ Patches are uint8 (H, W, 3) BGR; outputs are float32 numpy arrays (2, h, w), (1,
 
 from __future__ import annotations
 
-import os
 import tempfile
 from pathlib import Path
-from typing import Optional, Tuple, Union
+from typing import Dict, List, Optional, Tuple, Union
 
 import numpy as np
 import torch
 
 from hift.deploy.onnx_export import LAYOUT_VERSION, SEARCH_FEATURE_NAMES
 from hift.errors import HiftError, InputError
+from hift.tracking.backend import TrackerBackend
+from hift.tracking.crop import patch_to_tensor_layout
 
 BACKENDS = ("eager", "fused", "onnxruntime", "int8")
 DEFAULT_BACKEND = "fused"
 
 
-class FusedBackend:
-    """Exact fast path: BN folded, NNPACK/oneDNN convolutions, template kernels kept per target."""
+class EagerBackend(TrackerBackend):
+    """The network in plain PyTorch; the template features are computed once per ``set_template``."""
+
+    name = "eager"
+    offers_template_update = True
+    offers_search_features = True
+
+    def __init__(self, model: torch.nn.Module, device: Union[str, torch.device] = "cpu"):
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.feature_origin = model.search_feature_origin
+        self.feature_stride = model.feature_stride
+        self.template_features = self.first_template_features = None
+
+    def _tensor(self, patch: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(patch_to_tensor_layout(patch)).to(self.device)
+
+    def _template_features(self, patch: np.ndarray):
+        return self.model.extract(self._tensor(patch))
+
+    @torch.inference_mode()
+    def set_template(self, template_patch: np.ndarray) -> None:
+        self.template_features = self.first_template_features = self._template_features(template_patch)
+
+    @torch.inference_mode()
+    def blend_template(self, template_patch: np.ndarray, weight: float) -> None:
+        latest = self._template_features(template_patch)
+        self.template_features = [(1 - weight) * first + weight * new
+                                  for first, new in zip(self.first_template_features, latest)]
+
+    @torch.inference_mode()
+    def features(self, search_patch: np.ndarray):
+        return self.model.extract(self._tensor(search_patch))
+
+    @torch.inference_mode()
+    def predict_with_features(self, search_patch: np.ndarray):
+        if self.template_features is None:
+            raise RuntimeError("set_template() before predict()")
+        with self.timer.stage("backbone"):
+            features = self.features(search_patch)
+        with self.timer.stage("head"):
+            outputs = self.model.head_forward(features, self.template_features)
+            return tuple(outputs[k][0].float().cpu().numpy() for k in ("cls1", "cls2", "loc")), features
+
+
+class FusedBackend(EagerBackend):
+    """The same network prepared for speed by :func:`hift.deploy.fuse.inference_copy`: BatchNorm
+    folded, fast pooling, each convolution's algorithm measured at the first search crop of each
+    size (``tune=False``: direct kernels only); crops converted into a reused float buffer."""
 
     name = "fused"
 
-    def __init__(self, model: torch.nn.Module, device: Union[str, torch.device] = "cpu"):
-        from hift.deploy.fuse import FusedHiFT
+    def __init__(self, model: torch.nn.Module, device: Union[str, torch.device] = "cpu", tune: bool = True):
+        from hift.deploy.fuse import inference_copy
 
-        self.network = FusedHiFT(model, torch.device(device))
-        self.feature_origin = model.search_feature_origin  # crop pixel of search feature cell 0
+        super().__init__(inference_copy(model, device), device)
+        self.template_model = model.to(self.device).eval()
+        self.feature_origin = model.search_feature_origin
+        self.tune = tune
+        self.conv_algorithms: List[dict] = []  # what tuning chose, one entry per layer and input size
+        self._tuned_sizes = set()
+        self._input_buffers: Dict[Tuple[int, int], torch.Tensor] = {}
 
-    def set_template(self, template_patch: np.ndarray) -> None:
-        self.first_template_features = self.network.template_features(template_patch)
-        self.network.set_template_features(self.first_template_features)
+    def _tensor(self, patch: np.ndarray) -> torch.Tensor:
+        """uint8 (H, W, 3) BGR -> (1, 3, H, W) float32 view of a reused channels_last buffer."""
+        height, width = patch.shape[:2]
+        buffer = self._input_buffers.get((height, width))
+        if buffer is None:
+            buffer = torch.empty((1, height, width, 3), dtype=torch.float32, device=self.device)
+            self._input_buffers[(height, width)] = buffer
+        buffer[0].copy_(torch.from_numpy(np.ascontiguousarray(patch)))  # uint8 -> float32, host -> device
+        return buffer.permute(0, 3, 1, 2)
 
-    def blend_template(self, template_patch: np.ndarray, weight: float) -> None:
-        """Template = (1 - weight) x the first template's features + weight x ``template_patch``'s."""
-        latest = self.network.template_features(template_patch)
-        self.network.set_template_features([(1 - weight) * first + weight * new
-                                            for first, new in zip(self.first_template_features, latest)])
+    def _template_features(self, patch: np.ndarray):
+        # once per target, by the network as it is (BatchNorm unfolded, direct kernels): an error
+        # there would be a bias shared by every frame, unlike the per-frame rounding of the search
+        return self.template_model.extract(super()._tensor(patch))
 
-    def features(self, patch: np.ndarray):
-        """Backbone features (high, middle, low) of a crop."""
-        with torch.inference_mode():
-            return self.network.extract(self.network.patch_tensor(patch))
+    def _tune_for(self, search_patch: np.ndarray) -> None:
+        size = search_patch.shape[:2]
+        if not self.tune or size in self._tuned_sizes or self.device.type != "cpu":
+            return
+        from hift.deploy.fuse import tune_convolutions
 
-    def predict(self, search_patch: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        self.search_features = self.features(search_patch)
-        with torch.inference_mode():
-            outputs = self.network.head_forward(self.search_features)
-        if outputs["loc"].device.type != "cpu":
-            outputs = {k: v.cpu() for k, v in outputs.items()}
-        return tuple(outputs[k][0].numpy() for k in ("cls1", "cls2", "loc"))
+        image = self._tensor(search_patch)
+        self.conv_algorithms = tune_convolutions(
+            self.model, lambda: self.model.head_forward(self.model.extract(image), self.template_features))
+        self._tuned_sizes.add(size)
+
+    def features(self, search_patch: np.ndarray):
+        self._tune_for(search_patch)
+        return super().features(search_patch)
+
+    def predict_with_features(self, search_patch: np.ndarray):
+        if self.template_features is None:
+            raise RuntimeError("set_template() before predict()")
+        with self.timer.stage("tuning"):
+            self._tune_for(search_patch)
+        return super().predict_with_features(search_patch)
 
 
 def _require_onnxruntime():
@@ -85,14 +154,14 @@ def session_options(threads: Optional[int] = None):
     return options
 
 
-class OnnxRuntimeBackend:
+class OnnxRuntimeBackend(TrackerBackend):
     """Runs the template graph once per target and the search graph per frame with onnxruntime.
 
     The template features stay as onnxruntime values between frames (no numpy round trip), bound
     with an IOBinding together with the reused search input buffer."""
 
     name = "onnxruntime"
-    feature_origin = None  # crop pixel of search feature cell 0; make_onnx_backend sets the model's
+    offers_template_update = True
 
     def __init__(self, template_path: Union[str, Path], search_path: Union[str, Path], threads: Optional[int] = None,
                  providers=None):
@@ -107,9 +176,8 @@ class OnnxRuntimeBackend:
         self.template_path, self.search_path = Path(template_path), Path(search_path)
         self.feature_names = [o.name for o in self.template_session.get_outputs()]
         self.output_names = [o.name for o in self.search_session.get_outputs()]
-        if all(name in self.output_names for name in SEARCH_FEATURE_NAMES):
-            # graphs of layout version 1 lack the search levels: no online filter with them
-            self.features = self._features
+        # graphs without the search levels (exported by other tools) cannot feed the online filter
+        self.offers_search_features = all(name in self.output_names for name in SEARCH_FEATURE_NAMES)
         self.search_input = self.search_session.get_inputs()[0].name
         self.template_input = self.template_session.get_inputs()[0].name
         self._buffers = {}
@@ -146,25 +214,21 @@ class OnnxRuntimeBackend:
         for name in self.output_names:
             self._binding.bind_output(name, "cpu")
 
-    def predict(self, search_patch: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def predict_with_features(self, search_patch: np.ndarray):
         if self._binding is None:
             raise RuntimeError("set_template() before predict()")
         buffer = self._input(search_patch)
         self._binding.bind_cpu_input(self.search_input, buffer)
         self.search_session.run_with_iobinding(self._binding)
         outputs = dict(zip(self.output_names, self._binding.copy_outputs_to_cpu()))
-        self.search_features = [outputs[name] for name in SEARCH_FEATURE_NAMES if name in outputs]
-        return tuple(outputs[k][0] for k in ("cls1", "cls2", "loc"))
-
-    def _features(self, patch: np.ndarray):
-        """Backbone levels of a search-sized crop (runs the search graph; the template must be set)."""
-        self.predict(patch)
-        return self.search_features
+        features = [outputs[name] for name in SEARCH_FEATURE_NAMES] if self.offers_search_features else None
+        return tuple(outputs[k][0] for k in ("cls1", "cls2", "loc")), features
 
 
 def _onnx_cache_dir() -> Path:
-    root = os.environ.get("HIFT_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "hift")
-    return Path(root) / "onnx"
+    from hift.deploy.fuse import cache_dir
+
+    return cache_dir() / "onnx"
 
 
 def model_fingerprint(model: torch.nn.Module) -> str:
@@ -183,7 +247,7 @@ def make_onnx_backend(model: torch.nn.Module, int8: bool = False, directory: Opt
                       threads: Optional[int] = None, calibration_frames: Optional[int] = None):
     """Export ``model`` to ONNX (and quantize it when ``int8``) in ``directory`` and load it into an
     :class:`OnnxRuntimeBackend`. Without ``directory`` the graphs are cached under
-    ``$HIFT_CACHE/onnx/<model fingerprint>`` (default ``~/.cache/hift``), so that quantization
+    ``$HIFT_CACHE_DIR/onnx/<model fingerprint>`` (default ``~/.cache/hift``), so that quantization
     (about half a minute) runs once per model."""
     from hift.deploy.onnx_export import export_onnx
 
@@ -215,30 +279,50 @@ def make_onnx_backend(model: torch.nn.Module, int8: bool = False, directory: Opt
     backend = OnnxRuntimeBackend(template_path, search_path, threads)
     backend.name = "int8" if int8 else "onnxruntime"
     backend.feature_origin = model.search_feature_origin
+    backend.feature_stride = model.feature_stride
     backend.directory = directory
     return backend
 
 
-def make_backend(name: str, model: torch.nn.Module, device: Union[str, torch.device] = "cpu"):
-    """The backend called ``name`` (fused, onnxruntime, int8; eager is the model itself in PyTorch)."""
+def is_exported_folder(path) -> bool:
+    """``path`` is a folder ``hift export --format onnx`` wrote (it holds the manifest)."""
+    from hift.deploy.onnx_export import MANIFEST
+
+    return Path(path).is_dir() and (Path(path) / MANIFEST).is_file()
+
+
+def load_exported(directory: Union[str, Path], int8: bool = False, threads: Optional[int] = None):
+    """(backend, the manifest's tracker parameters or None) of an exported folder: its graphs run by
+    onnxruntime (``search_int8.onnx`` when ``int8``), placed on the crop as the manifest says."""
+    import json
+
+    from hift.deploy.onnx_export import MANIFEST
+
+    directory = Path(directory)
+    try:
+        manifest = json.loads((directory / MANIFEST).read_text())
+    except (OSError, ValueError) as error:
+        raise InputError(f"{directory / MANIFEST}: cannot read the export manifest ({error})") from None
+    search = directory / ("search_int8.onnx" if int8 else manifest.get("search", {}).get("file", "search.onnx"))
+    template = directory / manifest.get("template", {}).get("file", "template.onnx")
+    for path in (template, search):
+        if not path.is_file():
+            hint = " (hift export --format onnx DIR --int8 writes it)" if int8 and path == search else ""
+            raise InputError(f"{path}: not found in the exported folder{hint}")
+    backend = OnnxRuntimeBackend(template, search, threads)
+    backend.name = "int8" if int8 else "onnxruntime"
+    backend.feature_origin = manifest.get("search_feature_origin")
+    backend.feature_stride = manifest.get("feature_stride", 8)
+    backend.directory = directory
+    return backend, manifest.get("tracker_params")
+
+
+def make_backend(name: str, model: torch.nn.Module, device: Union[str, torch.device] = "cpu") -> TrackerBackend:
+    """The backend called ``name`` (one of :data:`BACKENDS`) running ``model`` on ``device``."""
     device = torch.device(device)
     if name == "eager":
-        from hift.tracking.tracker import TorchBackend
-
-        return TorchBackend(model, str(device))
+        return EagerBackend(model, device)
     if name == "fused":
-        from hift.deploy.fuse import FusedHiFT
-
-        try:
-            FusedHiFT.check_supported(model)
-        except ValueError as error:
-            # fused is the default: a model it does not cover runs eagerly (same arithmetic)
-            import warnings
-
-            warnings.warn(f"{error}; running it in eager PyTorch", stacklevel=2)
-            from hift.tracking.tracker import TorchBackend
-
-            return TorchBackend(model, str(device))
         return FusedBackend(model, device)
     if name in ("onnxruntime", "int8"):
         if device.type != "cpu":

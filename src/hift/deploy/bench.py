@@ -1,38 +1,40 @@
 """``hift bench``: speed of the tracker end to end on a fixed generated sequence.
 
-Measured per frame (``update``), in milliseconds:
-- ``crop``: cutting and resizing the search patch (``hift.tracking.crop.crop_patch`` as the tracker
-  calls it);
+What is timed is what ``hift track`` runs: the model's own tracker parameters (the shipped model:
+online filter and template update), or the published tracker with ``published=True``. Stages,
+in milliseconds per update, as the tracker and the backends name them (``hift.tracking.timing``;
+nothing is patched):
+- ``crop``: cutting and resizing the search patch;
 - ``backbone``: the search branch's feature extraction;
-- ``head``: correlation with the template + transformer + heads (and, for the ONNX backends, whose
-  search graph runs both in one call, the part of that call that is not the backbone, see below);
-- ``post``: the rest of ``update``: conversion of the outputs, box decoding, scores, penalties,
-  window, size update.
+- ``head``: correlation with the template + transformer + heads (for the ONNX backends, whose
+  search graph runs both in one call, the call is split by onnxruntime's own profile);
+- ``locator``, ``template``: the online filter and the template update, where they run;
+- ``post``: the rest of ``update``: box decoding, scores, penalties, window, size update.
 
-The end-to-end ``fps`` is frames / total ``update`` time (init excluded: it runs once per target).
-``gflop_per_frame`` is counted with ``torch.utils.flop_counter.FlopCounterMode`` on the eager model
-(search branch + head; convolutions and matrix products, 2 FLOP per multiply-add);
-``achieved_gflops`` = GFLOP per frame x fps; ``peak_gflops`` is the best rate of a 2048^3 fp32
-matrix product timed in the same run with the same threads.
-
-Other engineers share the 2 cores of the development machines: every timing is repeated
-(``repeats``) and the best and the median are reported.
+Every figure is a median over ``repeats`` runs, with the minimum and maximum beside it (other
+work on the machine only adds time). ``compare`` times a second backend in the same run,
+interleaved run by run, and gives the ratio of the medians. ``gflop_per_frame`` is counted with
+``torch.utils.flop_counter.FlopCounterMode`` on the eager model (direct convolutions and matrix
+products, 2 FLOP per multiply-add); ``nominal_gflops`` = that count x fps, against
+``peak_gflops``, the best rate of a 2048^3 fp32 matrix product timed in the same run. FFT and
+Winograd convolutions do fewer operations than the count assumes, so the nominal rate may pass
+the peak. The machine (CPU model, cores, ISA flags, library versions) goes in the result.
 """
 
 from __future__ import annotations
 
-import contextlib
+import os
+import platform
 import statistics
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
 
-STAGES = ("crop", "backbone", "head", "post")
-
+STAGES = ("crop", "backbone", "head", "locator", "template", "post")
+ISA_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16", "amx_int8", "amx_tile")
 
 # ---------------------------------------------------------------------------------------------
 # The fixed sequence
@@ -101,166 +103,74 @@ def gemm_peak_gflops(size: int = 2048, repeats: int = 5) -> float:
 
 
 # ---------------------------------------------------------------------------------------------
-# Stage timing
+# The machine
 
 
-class _StageClock:
-    def __init__(self):
-        self.seconds = {name: 0.0 for name in STAGES}
-        self.frames = 0
+def machine_info() -> dict:
+    """CPU model, cores, ISA flags and library versions, so that figures from two machines can be told apart."""
+    from hift.deploy.fuse import cpu_model
 
-    def reset(self):
-        self.seconds = {name: 0.0 for name in STAGES}
-        self.frames = 0
-
-
-class _TimedBackend:
-    """Wraps a backend: times ``predict`` and, where the backend can be split, its backbone part."""
-
-    def __init__(self, backend, clock: _StageClock):
-        self.backend = backend
-        self.clock = clock
-        self.network_seconds = 0.0
-
-    def set_template(self, patch):
-        self.backend.set_template(patch)
-
-    def predict(self, patch):
-        start = time.perf_counter()
-        split = getattr(self.backend, "predict_stages", None)
-        if split is not None:
-            outputs, backbone_seconds = split(patch)
-        else:
-            outputs = self.backend.predict(patch)
-            backbone_seconds = None
-        elapsed = time.perf_counter() - start
-        self.network_seconds += elapsed
-        if backbone_seconds is None:
-            backbone_seconds = elapsed * getattr(self.backend, "backbone_share", 0.0)
-        self.clock.seconds["backbone"] += backbone_seconds
-        self.clock.seconds["head"] += elapsed - backbone_seconds
-        return outputs
-
-
-@contextlib.contextmanager
-def _timed_crop(clock: _StageClock):
-    """Time the tracker's own crop calls (the module attribute it looks up at call time)."""
-    import hift.tracking.tracker as tracker_module
-
-    original = tracker_module.crop_patch
-
-    def timed(*args, **kwargs):
-        start = time.perf_counter()
-        try:
-            return original(*args, **kwargs)
-        finally:
-            clock.seconds["crop"] += time.perf_counter() - start
-
-    tracker_module.crop_patch = timed
+    flags = set()
     try:
-        yield
-    finally:
-        tracker_module.crop_patch = original
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+                break
+    except OSError:
+        pass
+    info = {"cpu": cpu_model(), "logical_cores": os.cpu_count(), "isa": [f for f in ISA_FLAGS if f in flags],
+            "platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__,
+            "numpy": np.__version__}
+    for module in ("onnxruntime", "cv2"):
+        try:
+            info[module] = __import__(module).__version__
+        except ImportError:
+            info[module] = None
+    if torch.cuda.is_available():
+        info["cuda_device"] = torch.cuda.get_device_name(0)
+    return info
 
 
-# Split-capable wrappers for the two PyTorch backends -------------------------------------------
-
-
-class _EagerStages:
-    """The eager TorchBackend's predict, in two timed halves (same calls as TorchBackend.predict)."""
-
-    def __init__(self, torch_backend):
-        self.inner = torch_backend
-
-    def set_template(self, patch):
-        self.inner.set_template(patch)
-
-    def predict(self, patch):
-        return self.inner.predict(patch)
-
-    @torch.inference_mode()
-    def predict_stages(self, patch):
-        model = self.inner.model
-        start = time.perf_counter()
-        features = model.extract(self.inner._tensor(patch))
-        backbone = time.perf_counter() - start
-        outputs = model.head_forward(features, self.inner.template_features)
-        return tuple(outputs[k][0].float().cpu().numpy() for k in ("cls1", "cls2", "loc")), backbone
-
-
-class _FusedStages:
-    def __init__(self, fused_backend):
-        self.inner = fused_backend
-
-    def set_template(self, patch):
-        self.inner.set_template(patch)
-
-    def predict(self, patch):
-        return self.inner.predict(patch)
-
-    def predict_stages(self, patch):
-        network = self.inner.network
-        with torch.inference_mode():
-            start = time.perf_counter()
-            features = network.extract(network.patch_tensor(patch))
-            backbone = time.perf_counter() - start
-            outputs = network.head_forward(features)
-        if outputs["loc"].device.type != "cpu":
-            outputs = {k: v.cpu() for k, v in outputs.items()}
-        return tuple(outputs[k][0].numpy() for k in ("cls1", "cls2", "loc")), backbone
-
-
-def _stage_capable(backend):
-    from hift.deploy.backends import FusedBackend
-    from hift.tracking.tracker import TorchBackend
-
-    if isinstance(backend, TorchBackend):
-        return _EagerStages(backend)
-    if isinstance(backend, FusedBackend):
-        return _FusedStages(backend)
-    return backend
+def int8_support(isa: List[str]) -> str:
+    """What the CPU offers int8 matrix products (what makes int8 worth having)."""
+    fast = [flag for flag in ("amx_int8", "avx512_vnni", "avx_vnni") if flag in isa]
+    if fast:
+        return "int8 dot-product instructions: " + ", ".join(fast)
+    return "no VNNI/AMX on this CPU: int8 runs on 16-bit multiply-add kernels, little faster than fp32"
 
 
 # ---------------------------------------------------------------------------------------------
 # Runs
 
 
-@dataclass
-class RunTiming:
-    fps: float
-    stages_ms: Dict[str, float]
-    boxes: List[Tuple[float, float, float, float]] = field(default_factory=list)
-    cpu_ms_per_frame: float = float("nan")  # process CPU time (all threads) per update
+def time_tracker(tracker, frames: np.ndarray, init_box) -> Tuple[float, Dict[str, float], List]:
+    """Init on frame 0, update on the rest: (fps over the updates, ms per update of each stage, boxes)."""
+    from hift.tracking.timing import StageTimer
 
-
-def time_tracker(make_tracker, frames: np.ndarray, init_box, split_stages: bool = True) -> RunTiming:
-    """Init on frame 0, update on the rest; fps over the updates, per-stage means in ms.
-
-    ``split_stages=False`` times the plain tracker (no wrapper): the clean end-to-end number."""
-    from hift.tracking.tracker import HiFTTracker
-
-    clock = _StageClock()
-    tracker: HiFTTracker = make_tracker()
-    if split_stages:
-        tracker.backend = _TimedBackend(_stage_capable(tracker.backend), clock)
-    boxes = []
-    with (_timed_crop(clock) if split_stages else contextlib.nullcontext()):
+    timer = StageTimer()
+    tracker.timer = tracker.backend.timer = timer
+    try:
         tracker.init(frames[0], init_box)
-        clock.reset()
+        timer.reset()
+        boxes = []
         total = 0.0
-        cpu_start = time.process_time()
         for frame in frames[1:]:
             start = time.perf_counter()
             box, _ = tracker.update(frame)
             total += time.perf_counter() - start
             boxes.append(box)
-        cpu = time.process_time() - cpu_start
+    finally:
+        from hift.tracking.timing import NO_TIMING
+
+        tracker.timer = tracker.backend.timer = NO_TIMING
     updates = len(frames) - 1
-    stages = {}
-    if split_stages:
-        stages = {name: 1e3 * clock.seconds[name] / updates for name in ("crop", "backbone", "head")}
-        stages["post"] = max(0.0, 1e3 * total / updates - sum(stages.values()))
-    return RunTiming(updates / total, stages, boxes, 1e3 * cpu / updates)
+    seconds = dict(timer.seconds)
+    stages = {name: 1e3 * seconds.get(name, 0.0) / updates for name in STAGES if name != "post"}
+    network = 1e3 * seconds.get("network", 0.0) / updates
+    if "backbone" not in seconds:  # a backend that runs as one call: split below (ONNX) or all head
+        stages["head"] = network
+    stages["post"] = max(0.0, 1e3 * total / updates - sum(stages.values()))
+    return updates / total, stages, boxes
 
 
 def time_peer(frames: np.ndarray, init_box, make_peer) -> float:
@@ -273,8 +183,9 @@ def time_peer(frames: np.ndarray, init_box, make_peer) -> float:
     return (len(frames) - 1) / (time.perf_counter() - start)
 
 
-def summarize(values: List[float]) -> Dict[str, float]:
-    return {"best": max(values), "median": statistics.median(values), "runs": values}
+def spread(values: List[float]) -> Dict[str, float]:
+    """Median, minimum and maximum of a list of figures."""
+    return {"median": statistics.median(values), "min": min(values), "max": max(values)}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -317,147 +228,188 @@ def onnx_backbone_share(search_path: Path, feeds: Dict[str, np.ndarray], threads
     return backbone / total if total > 0 else 0.0
 
 
-class _Capture:
-    def __init__(self, inner):
-        self.inner = inner
-        self.template = self.search = None
-
-    def set_template(self, patch):
-        self.template = patch.copy()
-        self.inner.set_template(patch)
-
-    def predict(self, patch):
-        self.search = patch.copy()
-        return self.inner.predict(patch)
-
-
-class _OnnxStages:
-    """OnnxRuntimeBackend with the backbone share of each search call from a profile."""
-
-    def __init__(self, backend, share: float):
-        self.inner = backend
-        self.backbone_share = share
-
-    def set_template(self, patch):
-        self.inner.set_template(patch)
-
-    def predict(self, patch):
-        return self.inner.predict(patch)
-
-
 # ---------------------------------------------------------------------------------------------
 # The whole benchmark
 
 
 def load_bench_model(weights: Optional[str], backbone: Optional[str] = None):
-    """(model, description): --weights; else random weights of ``backbone`` when one is named;
-    else the shipped default model; else random weights of the published AlexNet HiFT."""
-    from hift.io.checkpoint import default_weights_path, load_model
+    """(model, checkpoint data or None, description): --weights; else the shipped default model
+    when its backbone is ``backbone`` (or none is named); else random weights of ``backbone``."""
+    from hift.io.checkpoint import default_weights_path, model_from_checkpoint, read_checkpoint
     from hift.models.config import ModelConfig
     from hift.models.hift import build_model
 
     if weights:
-        return load_model(weights), str(weights)
-    default = default_weights_path() if backbone is None else None
+        data = read_checkpoint(weights)
+        return model_from_checkpoint(data, weights, torch.device("cpu")), data, str(weights)
+    default = default_weights_path()
     if default is not None:
-        return load_model(default), f"shipped default model ({default.name})"
+        data = read_checkpoint(default)
+        model = model_from_checkpoint(data, default, torch.device("cpu"))
+        if backbone is None or model.config.backbone == backbone:
+            return model, data, f"shipped default model ({default.name}, {model.config.backbone})"
+        note = f"the shipped model is {model.config.backbone}"
+    else:
+        note = "this build ships no model"
     backbone = backbone or "alexnet"
     torch.manual_seed(0)
     model = build_model(ModelConfig(backbone=backbone)).eval()
-    return model, f"random weights of the published architecture ({backbone} backbone; no checkpoint given or shipped)"
+    return model, None, f"random weights of the published architecture on {backbone} ({note})"
+
+
+def _make_tracker(name: str, model, params, device):
+    from hift.deploy.backends import make_backend
+    from hift.tracking.tracker import HiFTTracker
+
+    return HiFTTracker(params=params, backend=make_backend(name, model, device))
+
+
+def _onnx_split(backend, params, sequence, init_box, threads) -> float:
+    """Backbone share of the ONNX search graph, profiled on the template and search crops of frames 0 and 1."""
+    from hift.tracking.crop import context_size, crop_patch
+
+    x, y, w, h = init_box
+    center = (x + (w - 1) / 2, y + (h - 1) / 2)
+    mean = np.mean(sequence[0], axis=(0, 1))
+    side = context_size(w, h, params.context_amount)
+    template = crop_patch(sequence[0], center, params.exemplar_size, round(side), mean)
+    search = crop_patch(sequence[1], center, params.instance_size,
+                        round(side * params.instance_size / params.exemplar_size), mean)
+    features = backend.template_session.run(backend.feature_names,
+                                            {backend.template_input: backend._input(template).copy()})
+    feeds = {backend.search_input: backend._input(search).copy(), **dict(zip(backend.feature_names, features))}
+    return onnx_backbone_share(backend.search_path, feeds, threads)
 
 
 def run_bench(weights: Optional[str] = None, backend: str = "fused", device: str = "cpu", frames: int = 100,
               repeats: int = 3, backbone: Optional[str] = None, peer: Optional[Tuple[str, Callable]] = None,
-              threads: Optional[int] = None) -> dict:
+              threads: Optional[int] = None, compare: Optional[str] = None, published: bool = False,
+              progress: bool = True) -> dict:
     """Run the benchmark; returns the result dict (the JSON schema plus details)."""
-    from hift.deploy.backends import make_backend
-    from hift.tracking.tracker import HiFTTracker, resolve_device
+    from tqdm import tqdm
+
+    from hift.tracking.params import TrackerParams
+    from hift.tracking.tracker import resolve_device, tracker_params_from_checkpoint
 
     threads = threads or torch.get_num_threads()
     torch_device = resolve_device(device)
-    model, weights_description = load_bench_model(weights, backbone)
+    model, data, weights_description = load_bench_model(weights, backbone)
     model = model.to(torch_device).eval()
+    params = TrackerParams() if published or data is None else tracker_params_from_checkpoint(data)
     sequence, ground_truth, generator = bench_sequence(frames + 1)
     init_box = tuple(float(v) for v in ground_truth[0])
+    machine = machine_info()
 
     peak = gemm_peak_gflops() if torch_device.type == "cpu" else float("nan")
     gflop = count_gflop_per_frame(model)
-    tracker_backend = make_backend(backend, model, torch_device)
-    if backend in ("onnxruntime", "int8"):
-        inner = tracker_backend
-        capture = _Capture(inner)  # the template and search patches of one real update, for the profile
-        tracker = HiFTTracker(backend=capture)
-        tracker.init(sequence[0], init_box)
-        tracker.update(sequence[1])
-        features = inner.template_session.run(inner.feature_names,
-                                              {inner.template_input: inner._input(capture.template).copy()})
-        feeds = {inner.search_input: inner._input(capture.search).copy(), **dict(zip(inner.feature_names, features))}
-        staged_backend = _OnnxStages(inner, onnx_backbone_share(inner.search_path, feeds, threads))
-    else:
-        staged_backend = tracker_backend
+    names = [backend] + ([compare] if compare and compare != backend else [])
+    trackers = {name: _make_tracker(name, model, params, torch_device) for name in names}
+    shares = {name: _onnx_split(tracker.backend, params, sequence, init_box, threads)
+              for name, tracker in trackers.items() if name in ("onnxruntime", "int8")}
+    warm = sequence[:min(len(sequence), 4)]
+    for tracker in trackers.values():  # first use: the fused backend measures its convolutions here
+        time_tracker(tracker, warm, init_box)
+    runs: Dict[str, list] = {name: [] for name in names}
+    peer_runs: List[float] = []
+    bar = tqdm(total=repeats * (len(names) + (peer is not None)), desc="hift bench", unit="run",
+               disable=not progress, leave=False)
+    for _ in range(repeats):  # interleaved, so that the load on the machine falls on every backend alike
+        for name, tracker in trackers.items():
+            runs[name].append(time_tracker(tracker, sequence, init_box))
+            bar.update()
+        if peer is not None:
+            peer_runs.append(time_peer(sequence, init_box, peer[1]))
+            bar.update()
+    bar.close()
 
-    def plain_tracker():
-        return HiFTTracker(backend=tracker_backend)
+    def summary(name):
+        fps_runs = [fps for fps, _, _ in runs[name]]
+        stages = {stage: spread([run[1][stage] for run in runs[name]]) for stage in STAGES}
+        if name in shares:
+            network = [run[1]["head"] for run in runs[name]]
+            stages["backbone"] = spread([shares[name] * v for v in network])
+            stages["head"] = spread([(1 - shares[name]) * v for v in network])
+        fps = spread(fps_runs)
+        entry = {"backend": name, "fps": fps, "fps_runs": fps_runs, "stages_ms": stages,
+                 "nominal_gflops": gflop * fps["median"], "roofline_ratio": gflop * fps["median"] / peak}
+        algorithms = getattr(trackers[name].backend, "conv_algorithms", None)
+        if algorithms:
+            entry["conv_algorithms"] = [{k: v for k, v in e.items() if k != "measured"} for e in algorithms]
+        return entry
 
-    def staged_tracker():
-        return HiFTTracker(backend=staged_backend)
-
-    warm = min(len(sequence), 4)
-    time_tracker(plain_tracker, sequence[:warm], init_box, split_stages=False)
-    clean, staged = [], []
-    for _ in range(repeats):
-        clean.append(time_tracker(plain_tracker, sequence, init_box, split_stages=False))
-        staged.append(time_tracker(staged_tracker, sequence, init_box, split_stages=True))
-    fps_runs = [run.fps for run in clean]
-    best_staged = min(staged, key=lambda run: sum(run.stages_ms.values()))
-    fps = max(fps_runs)
+    main = summary(backend)
     result = {
         "backend": backend,
         "threads": threads,
-        "fps": fps,
-        "stages_ms": best_staged.stages_ms,
+        "fps": main["fps"]["median"],
+        "fps_spread": main["fps"],
+        "fps_runs": main["fps_runs"],
+        "stages_ms": {stage: value["median"] for stage, value in main["stages_ms"].items()},
+        "stages_ms_spread": main["stages_ms"],
         "gflop_per_frame": gflop,
-        "achieved_gflops": gflop * fps,
+        "nominal_gflops": main["nominal_gflops"],
         "peak_gflops": peak,
-        "fps_median": statistics.median(fps_runs),
-        "fps_runs": fps_runs,
-        # CPU time of this process per update (all threads; with one thread, close to the latency
-        # on an idle core even when other work shares the machine)
-        "cpu_ms_per_frame": min(run.cpu_ms_per_frame for run in clean),
-        "stages_ms_runs": [run.stages_ms for run in staged],
+        "roofline_ratio": main["roofline_ratio"],
+        "tracker_params": "published" if params == TrackerParams() else params.__dict__.copy(),
         "frames": frames,
         "repeats": repeats,
         "device": str(torch_device),
         "weights": weights_description,
         "sequence": f"{generator}, {sequence.shape[2]}x{sequence.shape[1]}, {frames} updates",
+        "machine": machine,
     }
+    if "conv_algorithms" in main:
+        result["conv_algorithms"] = main["conv_algorithms"]
+    if backend == "int8":
+        result["int8_support"] = int8_support(machine["isa"])
+    if compare and compare != backend:
+        other = summary(compare)
+        result["compare"] = {**other, "ratio": main["fps"]["median"] / other["fps"]["median"]}
     if peer is not None:
-        name, make_peer = peer
-        peer_runs = [time_peer(sequence, init_box, make_peer) for _ in range(repeats)]
-        result["peer"] = {"name": name, "fps": max(peer_runs), "fps_median": statistics.median(peer_runs),
-                          "fps_runs": peer_runs}
+        result["peer"] = {"name": peer[0], "fps": spread(peer_runs), "fps_runs": peer_runs,
+                          "ratio": main["fps"]["median"] / statistics.median(peer_runs)}
     return result
+
+
+def _fps_text(fps: Dict[str, float]) -> str:
+    return f"{fps['median']:.1f} FPS median (min {fps['min']:.1f}, max {fps['max']:.1f})"
 
 
 def format_report(result: dict) -> str:
     stages = result["stages_ms"]
+    params = result["tracker_params"]
+    timed = ("the published tracker" if params == "published" else
+             "the model's tracker parameters (" + ", ".join(
+                 f"{k}={params[k]}" for k in ("online_filter", "template_update") if params.get(k)) + ")")
+    machine = result["machine"]
     lines = [
         f"hift bench: backend {result['backend']}, {result['threads']} threads, {result['device']}; "
         f"weights: {result['weights']}",
-        f"  sequence: {result['sequence']}; {result['repeats']} timed runs (best / median; other load on the "
-        f"machine inflates times)",
-        "  stage latency (ms/frame): " + ", ".join(f"{name} {stages[name]:.2f}" for name in STAGES)
+        f"  machine: {machine['cpu']}, {machine['logical_cores']} logical cores, {' '.join(machine['isa']) or 'no listed ISA flags'}; "
+        f"torch {machine['torch']}, onnxruntime {machine['onnxruntime']}",
+        f"  timed: {timed}; {result['sequence']}; medians of {result['repeats']} runs",
+        "  stage latency (ms/frame): " + ", ".join(f"{name} {stages[name]:.2f}" for name in STAGES if stages[name] >= 0.005)
         + f"  (sum {sum(stages.values()):.1f})",
-        f"  GFLOP per frame {result['gflop_per_frame']:.2f}; achieved {result['achieved_gflops']:.1f} GFLOP/s "
-        f"of a {result['peak_gflops']:.1f} GFLOP/s fp32 GEMM peak measured now",
-        f"  CPU time {result['cpu_ms_per_frame']:.1f} ms per frame (all threads of this process)",
+        f"  {result['gflop_per_frame']:.2f} GFLOP per frame (direct-convolution count): {result['nominal_gflops']:.1f} "
+        f"nominal GFLOP/s = {result['roofline_ratio']:.2f} x the {result['peak_gflops']:.1f} GFLOP/s fp32 GEMM peak "
+        f"measured now (FFT/Winograd convolutions do fewer operations, so this can pass 1)",
     ]
+    if "conv_algorithms" in result:
+        counts: Dict[str, int] = {}
+        for entry in result["conv_algorithms"]:
+            counts[entry["algorithm"]] = counts.get(entry["algorithm"], 0) + 1
+        lines.append("  convolution algorithms (measured on this CPU at first use, cached): "
+                     + ", ".join(f"{count} {name}" for name, count in sorted(counts.items())))
+    if "int8_support" in result:
+        lines.append(f"  int8: {result['int8_support']}")
+    if "compare" in result:
+        other = result["compare"]
+        lines.append(f"  {other['backend']}: {_fps_text(other['fps'])}; {result['backend']} / {other['backend']} = "
+                     f"{other['ratio']:.2f} (medians, same run)")
     if "peer" in result:
         peer = result["peer"]
-        lines.append(f"  peer {peer['name']}: {peer['fps']:.1f} FPS best, {peer['fps_median']:.1f} median")
-    lines.append(f"hift bench: {result['fps']:.1f} FPS end to end (best of {result['repeats']}; median "
-                 f"{result['fps_median']:.1f})")
+        lines.append(f"  peer {peer['name']}: {_fps_text(peer['fps'])}; {result['backend']} / peer = {peer['ratio']:.2f}")
+    lines.append(f"hift bench: {_fps_text(result['fps_spread'])} end to end over {result['repeats']} runs")
     return "\n".join(lines)
 
 

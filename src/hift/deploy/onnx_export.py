@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import warnings
 from pathlib import Path
-from typing import Dict, Union
+from typing import Dict, Optional, Union
 
 import torch
 from torch import nn
@@ -66,10 +66,14 @@ def _export(module: nn.Module, inputs, path: Path, input_names, output_names) ->
                           opset_version=OPSET, do_constant_folding=True, dynamo=False)
 
 
+MANIFEST = "hift_onnx.json"
+
+
 def export_onnx(model: nn.Module, out_dir: Union[str, Path], exemplar_size: int = 127,
-                instance_size: int = 287) -> Dict[str, Path]:
-    """Write ``template.onnx`` and ``search.onnx`` (and ``hift_onnx.json`` describing them) into
-    ``out_dir``; returns {"template": path, "search": path}."""
+                instance_size: int = 287, tracker_params: Optional[dict] = None) -> Dict[str, Path]:
+    """Write ``template.onnx`` and ``search.onnx`` (and the manifest ``hift_onnx.json`` describing
+    them, with the model's ``tracker_params`` when given) into ``out_dir``; returns
+    {"template": path, "search": path}."""
     try:
         import onnx
     except ImportError:
@@ -115,8 +119,12 @@ def export_onnx(model: nn.Module, out_dir: Union[str, Path], exemplar_size: int 
                    "outputs": list(OUTPUT_NAMES + SEARCH_FEATURE_NAMES)},
         "pixels": "BGR float32 0..255, no normalisation",
         "model_config": _config_dict(model),
+        # crop pixel of search feature cell 0 (cell u at 8 u + origin); null: maps centred on the crop
+        "search_feature_origin": model.search_feature_origin,
+        "feature_stride": model.feature_stride,
+        "tracker_params": tracker_params,
     }
-    write_text_atomic(out_dir / "hift_onnx.json", json.dumps(description, indent=2) + "\n")
+    write_text_atomic(out_dir / MANIFEST, json.dumps(description, indent=2) + "\n")
     return paths
 
 

@@ -65,8 +65,16 @@ def split_checkpoint(data: Mapping[str, Any], path: Union[str, Path] = "<checkpo
         architecture = data.get("architecture")
         if architecture not in ARCHITECTURES:
             raise CheckpointError(f"{path}: architecture {architecture!r} is not one hift can load ({', '.join(ARCHITECTURES)})")
+        stored = dict(data.get("model_config") or {})
+        # Configs may name the architecture (the top-level key says it) and the heads' width,
+        # which is d_model by construction (the heads read the transformer's output).
+        stored.pop("architecture", None)
+        d_model = stored.get("d_model", ModelConfig.d_model)
+        if stored.pop("head_channels", d_model) != d_model:
+            raise CheckpointError(f"{path}: model_config head_channels differs from d_model {d_model}; "
+                                  "the heads read the transformer's d_model channels")
         try:
-            config = from_dict(ModelConfig, data.get("model_config") or {}, where=f"{path}: model_config")
+            config = from_dict(ModelConfig, stored, where=f"{path}: model_config")
         except ConfigError as error:
             raise CheckpointError(str(error)) from None
         state = data.get("state_dict")
@@ -132,7 +140,7 @@ def model_from_checkpoint(data: Mapping[str, Any], path: Union[str, Path] = "<ch
 
 def checkpoint_dict(model: HiFT, **extra: Any) -> Dict[str, Any]:
     """The dict hift saves: format tag, architecture, model config, state dict, and ``extra``."""
-    return {"format": FORMAT, "architecture": model.config.architecture,
+    return {"format": FORMAT, "architecture": ARCHITECTURES[0],
             "model_config": to_dict(model.config), "state_dict": model.state_dict(), **extra}
 
 

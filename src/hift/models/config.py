@@ -17,7 +17,6 @@ class ModelConfig:
     and keeps samples independent, which is what new training runs should use.
     """
 
-    architecture: str = "hift"
     backbone: Literal["alexnet", "efficientnet_lite0", "nanotrack_v3_mobilenet"] = "alexnet"
     backbone_pretrained: bool = False
     # Pretrained file of a backbone that takes one from a path (nanotrack_v3_mobilenet:
@@ -32,8 +31,7 @@ class ModelConfig:
     feedforward_dim: int = 2048
     dropout: float = 0.1
     modulation_hidden: int = 32
-    head_groups: int = 32
-    head_channels: int = 192
+    head_groups: int = 32  # GroupNorm groups of the head towers (which have d_model channels)
     position_table_size: int = 50
     modulation_layout: Literal["published", "fixed"] = "published"
     # Ablation variants of the paper's Table (see hift.models.hift for what each changes).

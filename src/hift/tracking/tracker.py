@@ -13,17 +13,13 @@ import numpy as np
 import torch
 
 from hift.models.grid import OFFSET as GRID_OFFSET, STRIDE as GRID_STRIDE, decode_loc_to_center_boxes
-from hift.tracking.crop import context_size, crop_patch, patch_to_tensor_layout
-from hift.tracking.online import CorrelationFilter, peak_position, stack_levels
+from hift.tracking.backend import TrackerBackend
+from hift.tracking.crop import context_size, crop_patch
+from hift.tracking.locator import Choice, OnlineFilterLocator
 from hift.tracking.params import TrackerParams
 from hift.tracking.scoring import combined_score, cosine_window, scale_ratio_penalty, windowed_score
-
-# The online filter works on the backbone's stride-8 maps: cell u at crop pixel 8 u + origin, the
-# origin being the backbone's ``search_feature_origin`` where it has one, else that of a map
-# centred on the crop (exact for AlexNet's unpadded convolutions).
-FEATURE_STRIDE = 8
-# Below this response (relative to the first frame's peak) the online filter has found nothing.
-MIN_ONLINE_PEAK = 0.1
+from hift.tracking.template import BlendedTemplate, FixedTemplate
+from hift.tracking.timing import NO_TIMING
 
 
 class ScoreMap(NamedTuple):
@@ -70,63 +66,31 @@ def resolve_device(device: str = "auto") -> torch.device:
     return torch.device(device)
 
 
-class TorchBackend:
-    """Runs the network in PyTorch; the template features are computed once per ``init``."""
-
-    def __init__(self, model: torch.nn.Module, device: str = "auto"):
-        self.device = resolve_device(device)
-        self.model = model.to(self.device).eval()
-        self.feature_origin = model.search_feature_origin  # crop pixel of search feature cell 0
-        self.template_features = None
-
-    @torch.inference_mode()
-    def set_template(self, template_patch: np.ndarray) -> None:
-        self.template_features = self.first_template_features = self.model.extract(self._tensor(template_patch))
-
-    @torch.inference_mode()
-    def blend_template(self, template_patch: np.ndarray, weight: float) -> None:
-        """Template features = (1 - weight) x the first template's + weight x ``template_patch``'s."""
-        latest = self.model.extract(self._tensor(template_patch))
-        self.template_features = [(1 - weight) * first + weight * new
-                                  for first, new in zip(self.first_template_features, latest)]
-
-    @torch.inference_mode()
-    def features(self, patch: np.ndarray):
-        """Backbone features (high, middle, low) of a crop."""
-        return self.model.extract(self._tensor(patch))
-
-    @torch.inference_mode()
-    def predict(self, search_patch: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(cls1 (2,H,W), cls2 (1,H,W), loc (4,H,W)) as float32 numpy arrays; the search crop's
-        backbone features stay in ``search_features``."""
-        self.search_features = self.features(search_patch)
-        outputs = self.model.head_forward(self.search_features, self.template_features)
-        return tuple(outputs[k][0].float().cpu().numpy() for k in ("cls1", "cls2", "loc"))
-
-    def _tensor(self, patch: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(patch_to_tensor_layout(patch)).to(self.device)
-
-
 class HiFTTracker:
     """Two-method tracker: ``init(frame, box)`` then ``update(frame) -> (box, score)``.
 
     Frames are BGR uint8 (H, W, 3) (grayscale is converted); boxes are (x, y, w, h), 0-based.
-    ``backend`` is anything with ``set_template(patch)`` and ``predict(patch)``; by default the
-    network runs in PyTorch on ``device``. The template update also needs
-    ``blend_template(patch, weight)``; the online filter ``features(patch)``, the
-    ``search_features`` of the last ``predict`` and ``feature_origin`` (None: maps centred on the crop).
+    ``backend`` is a :class:`~hift.tracking.backend.TrackerBackend`; by default the model runs
+    in eager PyTorch on ``device``. The template update needs one that offers template updates,
+    the online filter one that offers its search features.
     """
 
     name = "hift"
 
     def __init__(self, model: Optional[torch.nn.Module] = None, params: Optional[TrackerParams] = None,
-                 device: str = "auto", backend=None):
+                 device: str = "auto", backend: Optional[TrackerBackend] = None):
         if backend is None:
             if model is None:
                 raise ValueError("HiFTTracker needs a model or a backend")
-            backend = TorchBackend(model, device)
+            from hift.deploy.backends import EagerBackend
+
+            backend = EagerBackend(model, resolve_device(device))
         self.backend = backend
         self.params = params or TrackerParams()
+        self.timer = NO_TIMING  # hift bench sets a StageTimer
+        self.locator: Optional[OnlineFilterLocator] = None
+        self.template_policy = FixedTemplate()
+        self._score_map: Optional[ScoreMap] = None
         self.window = None
         self.center = None
         self.size = None
@@ -156,30 +120,31 @@ class HiFTTracker:
         frame = self._as_bgr(frame)
         x, y, w, h = (float(v) for v in box)
         p = self.params
+        self._require(p.template_update > 0, "template_update", self.backend.offers_template_update,
+                      "can blend templates")
+        self._require(p.online_filter, "online_filter", self.backend.offers_search_features,
+                      "gives its backbone features")
         self.center = np.array([x + (w - 1) / 2, y + (h - 1) / 2])
         self.size = np.array([w, h])
         # The first frame's rounded template side is reused for the search crop of large targets.
         self.template_side = round(context_size(w, h, p.context_amount))
         self.channel_mean = np.mean(frame, axis=(0, 1))
-        template = crop_patch(frame, self.center, p.exemplar_size, self.template_side, self.channel_mean)
-        self._require(p.template_update > 0, "template_update", "blend_template", "can blend templates")
-        self._require(p.online_filter, "online_filter", "features", "gives its backbone features")
-        self.backend.set_template(template)
+        self.backend.set_template(crop_patch(frame, self.center, p.exemplar_size, self.template_side,
+                                             self.channel_mean))
         self.window = None
-        self.frames_tracked = 0
-        self.online = None
-        self._score_map: Optional[ScoreMap] = None
-        if p.online_filter:
-            self.online = CorrelationFilter(p.online_lambda, p.online_lr, p.online_mask)
+        self._score_map = None
+        self.template_policy = BlendedTemplate(p) if p.template_update > 0 else FixedTemplate()
+        self.template_policy.start()
+        self.locator = OnlineFilterLocator(p, self.backend.feature_origin, self.backend.feature_stride) if p.online_filter else None
+        if self.locator is not None:
             search, scale = self._search_crop(frame)
-            self._train_online(stack_levels(self.backend.features(search)), self.center, scale)
+            self.locator.start(self.backend.features(search), self.center, self.size, scale)
 
-    def _require(self, wanted, parameter: str, method: str, ability: str) -> None:
-        if wanted and not callable(getattr(self.backend, method, None)):
+    def _require(self, wanted, parameter: str, offered: bool, ability: str) -> None:
+        if wanted and not offered:
             from hift.errors import InputError
 
-            name = getattr(self.backend, "name", type(self.backend).__name__)
-            raise InputError(f"{parameter} needs a backend that {ability}; the {name} backend cannot")
+            raise InputError(f"{parameter} needs a backend that {ability}; the {self.backend.name} backend cannot")
 
     def _search_crop(self, frame: np.ndarray):
         """(search crop around the current center, crop pixels per frame pixel)."""
@@ -190,100 +155,77 @@ class HiFTTracker:
             side = self.template_side
         scale = p.exemplar_size / side
         search_side = round(side * (p.instance_size / p.exemplar_size))
-        return crop_patch(frame, self.center, p.instance_size, search_side, self.channel_mean), scale
-
-    def _train_online(self, features: np.ndarray, crop_center: np.ndarray, scale: float) -> None:
-        """Fit (first frame) or update the online filter on the features of the search crop taken
-        around ``crop_center``, the target now being at ``self.center`` with ``self.size``."""
-        p = self.params
-        x, y = (self.center - crop_center) * scale / FEATURE_STRIDE + self._crop_centre_cell(features.shape[-2:])
-        width, height = self.size * scale / FEATURE_STRIDE
-        sigma = max(p.online_sigma * math.sqrt(width * height), 0.5)
-        train = self.online.update if self.online.numerator is not None else self.online.fit
-        train(features, (y, x), (height, width), sigma)
-
-    def _crop_centre_cell(self, shape) -> np.ndarray:
-        """(x, y) feature coordinates of the search crop's centre on maps of ``shape`` (h, w)."""
-        origin = getattr(self.backend, "feature_origin", None)
-        if origin is None:
-            return (np.array([shape[1], shape[0]], dtype=np.float64) - 1) / 2
-        return np.full(2, ((self.params.instance_size - 1) / 2 - origin) / FEATURE_STRIDE)
-
-    def _locate(self, response: np.ndarray, boxes: np.ndarray, scale: float) -> Tuple[int, np.ndarray]:
-        """(grid cell nearest to the filter's peak, box: centre offset at the peak in frame pixels,
-        size of the network's box at that cell)."""
-        row, col = peak_position(response)
-        # (x, y) of the peak from the crop's centre, in crop pixels
-        offset = (np.array([col, row]) - self._crop_centre_cell(response.shape)) * FEATURE_STRIDE
-        grid = int(math.isqrt(boxes.shape[1]))
-        peak = offset + (self.params.instance_size - 1) / 2
-        j, i = (int(np.clip(round((v - GRID_OFFSET) / GRID_STRIDE), 0, grid - 1)) for v in peak)
-        best = i * grid + j
-        box = boxes[:, best] / scale
-        box[:2] = offset / scale
-        return best, box
+        with self.timer.stage("crop"):
+            return crop_patch(frame, self.center, p.instance_size, search_side, self.channel_mean), scale
 
     def last_score_map(self) -> Optional[ScoreMap]:
         """The classification score map of the last ``update`` and where it lies in the frame
         (None before the first update), whatever the backend: for drawing confidence maps."""
-        return getattr(self, "_score_map", None)
+        return self._score_map
 
     def update(self, frame: np.ndarray) -> Tuple[Tuple[float, float, float, float], float]:
+        """The published step (the network's best cell, a smoothed size), with the locator and the
+        template policy where the parameters ask for them."""
         if self.center is None:
             raise RuntimeError("call init() before update()")
         frame = self._as_bgr(frame)
         p = self.params
-        frame_height, frame_width = frame.shape[:2]
         search, scale = self._search_crop(frame)
+        with self.timer.stage("network"):
+            if self.locator is None:
+                (cls1, cls2, loc), levels = self.backend.predict(search), None
+            else:
+                (cls1, cls2, loc), levels = self.backend.predict_with_features(search)
+        with self.timer.stage("post"):
+            boxes = decode_loc_to_center_boxes(loc)  # (4, cells): cx, cy offsets, w, h in crop pixels
+            score, penalty, choice = self._network_choice(cls1, cls2, boxes, scale)
+        if self.locator is not None:
+            with self.timer.stage("locator"):
+                choice = self.locator.locate(levels, boxes, scale, choice)
+        with self.timer.stage("post"):
+            crop_center = self.center
+            rate = penalty[choice.cell] * score[choice.cell] * p.lr
+            self._move_to(choice.box, rate, frame.shape[:2])
+            self._score_map = self._map_of(score, crop_center, scale, choice.confidence)
+        if self.locator is not None:
+            with self.timer.stage("locator"):
+                self.locator.learn(crop_center, self.center, self.size, scale)
+        with self.timer.stage("template"):
+            self.template_policy.after_update(self.backend, frame, self.center, self.size, self.channel_mean)
+        width, height = self.size
+        return (float(self.center[0] - width / 2), float(self.center[1] - height / 2), float(width),
+                float(height)), float(choice.confidence)
 
-        cls1, cls2, loc = self.backend.predict(search)
-        boxes = decode_loc_to_center_boxes(loc)  # (4, cells): cx, cy offsets, w, h in crop pixels
+    def _network_choice(self, cls1, cls2, boxes, scale):
+        """(score, scale/ratio penalty, choice) of the published tracker: the cell of the best
+        penalised, windowed score."""
+        p = self.params
         score = combined_score(cls1, cls2, p.cls1_weight, p.cls2_weight)
         if self.window is None or self.window.size != score.size:
             self.window = cosine_window(int(math.isqrt(score.size)))
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-            penalty = scale_ratio_penalty(boxes[2], boxes[3], self.size[0] * scale, self.size[1] * scale,
-                                          p.penalty_k)
-        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            penalty = scale_ratio_penalty(boxes[2], boxes[3], self.size[0] * scale, self.size[1] * scale, p.penalty_k)
             ranked = windowed_score(score, penalty, self.window, p.window_influence)
         # A cell whose predicted box has negative extent gets a NaN penalty (sqrt of a negative);
         # the published argmax would pick it. Rank such cells last; finite cases are unchanged.
         best = int(np.argmax(np.where(np.isnan(ranked), -np.inf, ranked)))
+        return score, penalty, Choice(best, boxes[:, best] / scale, float(score[best]))
 
-        box = boxes[:, best] / scale
-        confidence = score[best]
-        located = False
-        if self.online is not None:
-            search_features = stack_levels(self.backend.search_features)
-            response = self.online.response(search_features)
-            # no peak worth the name (a blank frame; on real footage frames on the target peak at
-            # 0.4-0.9): keep the network's choice and learn nothing from this frame
-            located = bool(np.isfinite(response).all() and response.max() >= MIN_ONLINE_PEAK)
-            confidence = float(response.max()) if located else 0.0
-            if located:
-                best, box = self._locate(response, boxes, scale)
-        lr = penalty[best] * score[best] * p.lr
-        crop_center = self.center
-        cx = box[0] + self.center[0]
-        cy = box[1] + self.center[1]
-        width = self.size[0] * (1 - lr) + box[2] * lr
-        height = self.size[1] * (1 - lr) + box[3] * lr
-        cx = max(0.0, min(cx, frame_width))
-        cy = max(0.0, min(cy, frame_height))
-        width = max(p.min_size, min(width, frame_width))
-        height = max(p.min_size, min(height, frame_height))
+    def _map_of(self, score: np.ndarray, crop_center: np.ndarray, scale: float, confidence: float) -> ScoreMap:
         grid = int(math.isqrt(score.size))
         side = grid * GRID_STRIDE / scale  # the cells, GRID_STRIDE crop pixels each, about the crop centre
-        left = (GRID_OFFSET - GRID_STRIDE / 2 - (p.instance_size - 1) / 2) / scale
-        self._score_map = ScoreMap(score.reshape(grid, grid), (float(crop_center[0] + left),
-                                   float(crop_center[1] + left), float(side), float(side)), float(confidence))
+        left = (GRID_OFFSET - GRID_STRIDE / 2 - (self.params.instance_size - 1) / 2) / scale
+        return ScoreMap(score.reshape(grid, grid), (float(crop_center[0] + left), float(crop_center[1] + left),
+                                                    float(side), float(side)), float(confidence))
+
+    def _move_to(self, box: np.ndarray, rate: float, frame_shape) -> None:
+        """New centre at ``box``'s offset; size smoothed towards ``box``'s at ``rate``; both clipped
+        to the frame."""
+        frame_height, frame_width = frame_shape
+        p = self.params
+        cx = max(0.0, min(box[0] + self.center[0], frame_width))
+        cy = max(0.0, min(box[1] + self.center[1], frame_height))
+        width = max(p.min_size, min(self.size[0] * (1 - rate) + box[2] * rate, frame_width))
+        height = max(p.min_size, min(self.size[1] * (1 - rate) + box[3] * rate, frame_height))
         self.center = np.array([cx, cy])
         self.size = np.array([width, height])
-        self.frames_tracked += 1
-        if located:
-            self._train_online(search_features, crop_center, scale)
-        if p.template_update > 0 and self.frames_tracked % p.template_update_every == 0:
-            side = round(context_size(width, height, p.context_amount))
-            self.backend.blend_template(crop_patch(frame, self.center, p.exemplar_size, side, self.channel_mean),
-                                        p.template_update)
-        return (float(cx - width / 2), float(cy - height / 2), float(width), float(height)), float(confidence)
