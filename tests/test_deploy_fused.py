@@ -25,9 +25,12 @@ BACKBONES = typing.get_args(typing.get_type_hints(ModelConfig)["backbone"])
 VARIANTS = typing.get_args(typing.get_type_hints(ModelConfig)["variant"])
 
 
-@pytest.fixture(autouse=True)
-def private_cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("HIFT_CACHE_DIR", str(tmp_path / "cache"))
+@pytest.fixture(scope="module", autouse=True)
+def private_cache(tmp_path_factory):
+    # one cache for the file (not the user's): each layer is measured once here
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("HIFT_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +110,8 @@ def test_backends_reproduce_reference_boxes_and_scores(model, reference_run, nam
     assert distance <= bound and score_error <= 1e-4
 
 
-def test_the_measured_choice_is_cached_per_machine_and_reused(model, reference_run, tmp_path):
+def test_the_measured_choice_is_cached_per_machine_and_reused(model, reference_run, tmp_path, monkeypatch):
+    monkeypatch.setenv("HIFT_CACHE_DIR", str(tmp_path / "cache"))
     frames, outputs = reference_run
     backend = FusedBackend(model)
     track_reference_sequence(HiFTTracker(backend=backend), frames[:2], outputs)
@@ -196,3 +200,17 @@ def test_fused_on_cuda_matches_eager_on_cpu(model, reference_run):
     distance, score_error = _reference_distance(make_backend("fused", model, "cuda"), frames, outputs)
     print(f"fused on cuda: boxes within {distance:.2e} px of the reference")
     assert distance <= 1e-3 and score_error <= 1e-4
+
+
+@pytest.mark.parametrize("kernel, stride, side", [(11, 2, 31), (4, 2, 17), (3, 1, 12), (5, 1, 15)])
+def test_every_algorithm_computes_the_convolution(kernel, stride, side):
+    from hift.deploy.fuse import applicable_algorithms, nnpack_usable, run_convolution
+
+    torch.manual_seed(4)
+    conv = nn.Conv2d(6, 5, kernel, stride=stride).eval()
+    x = torch.randn(1, 6, side, side)
+    with torch.inference_mode():
+        expected = conv(x)
+        for algorithm in applicable_algorithms(conv, x.shape, nnpack_usable()):
+            got = run_convolution(conv, x, algorithm, conv.weight, conv.bias)
+            assert got.shape == expected.shape and torch.allclose(got, expected, atol=1e-4), algorithm

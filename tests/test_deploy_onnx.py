@@ -105,25 +105,50 @@ def test_hift_export_cli_writes_both_graphs(tmp_path, capsys):
     assert "wrote" in capsys.readouterr().out
 
 
-def test_standalone_example_tracks_like_the_reference(exported, tmp_path):
+def _example():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "onnx_track.py"
+    spec = importlib.util.spec_from_file_location("onnx_track_example", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return path, module
+
+
+def test_standalone_example_runs_alone_and_computes_what_hift_does(exported, tmp_path, monkeypatch):
     # examples/onnx_track.py: onnxruntime and numpy only, pre- and post-processing written out
     import subprocess
     import sys
+
+    from hift.tracking.crop import crop_patch
 
     out, _ = exported
     sequence = np.load(shared_path("reference", "sequence.npz"))
     outputs = json.loads(shared_path("reference", "tracker_outputs.json").read_text())
     np.save(tmp_path / "frames.npy", sequence["frames"])
-    from pathlib import Path
-
-    example = Path(__file__).resolve().parents[1] / "examples" / "onnx_track.py"
+    path, example = _example()
     init = ",".join(str(v) for v in outputs["init_box_xywh"])
-    proc = subprocess.run([sys.executable, str(example), str(out), str(tmp_path / "frames.npy"), init],
-                          capture_output=True, text=True, timeout=300, env={"PYTHONPATH": "", "PATH": ""})
+    proc = subprocess.run([sys.executable, str(path), str(out), str(tmp_path / "frames.npy"), init],
+                          capture_output=True, text=True, timeout=300, env={"PATH": ""}, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    boxes = np.array([[float(v) for v in line.split(",")] for line in proc.stdout.split()])
-    # numpy's resize rounds where OpenCV's fixed-point one does not: crops differ by a grey level
-    np.testing.assert_allclose(boxes, np.array(outputs["boxes_xywh"]), atol=0.5, rtol=0)
+    assert len(proc.stdout.split()) == len(sequence["frames"])
+    # its crop: numpy's bilinear resize, within a grey level of OpenCV's fixed-point one
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        frame = rng.integers(0, 256, (90, 120, 3), dtype=np.uint8)
+        center, side = rng.uniform(-20, 140, 2), int(rng.integers(20, 200))
+        got = example.crop(frame, center, 127, side, np.array([10, 20, 30], np.uint8))
+        want = crop_patch(frame, center, 127, side, np.array([10, 20, 30]))
+        assert np.abs(got.astype(int) - want).max() <= 1
+    # the rest of it: with hift's crop, the published tracker's boxes (this random reference network
+    # is sensitive enough for a grey level to flip a later frame's best cell, so the crop is swapped)
+    monkeypatch.setattr(example, "crop", lambda frame, center, out_side, side, fill: crop_patch(
+        frame, center, out_side, side, fill))
+    tracker = example.OnnxHiFT(out)
+    tracker.init(sequence["frames"][0], outputs["init_box_xywh"])
+    boxes = [outputs["init_box_xywh"]] + [tracker.update(frame)[0] for frame in sequence["frames"][1:]]
+    np.testing.assert_allclose(np.array(boxes), np.array(outputs["boxes_xywh"]), atol=1e-3, rtol=0)
 
 
 def test_track_runs_an_exported_folder_with_its_manifest(exported, tmp_path, capsys):

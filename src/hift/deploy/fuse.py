@@ -207,10 +207,12 @@ def run_convolution(conv: nn.Module, x: torch.Tensor, algorithm: str, weight: to
             padding = [conv.padding[0], conv.padding[0]]
             return torch._nnpack_spatial_convolution(x.contiguous(), _weight_variant(conv, weight, algorithm), bias,
                                                      padding, [1, 1])
-        # pad to an even size: the padded row/column meets the kernel's zero row/column
+        # pad to an even size: the padded row/column meets the kernel's zero row/column (an
+        # even kernel on an odd image gives one row/column more, cut off)
         image = F.pixel_unshuffle(F.pad(x, (0, x.shape[-1] % 2, 0, x.shape[-2] % 2)), 2).contiguous()
-        return torch._nnpack_spatial_convolution(image, _weight_variant(conv, weight, algorithm), bias,
-                                                 [0, 0], [1, 1])
+        out = torch._nnpack_spatial_convolution(image, _weight_variant(conv, weight, algorithm), bias, [0, 0], [1, 1])
+        kernel = conv.kernel_size[0]
+        return out[..., :(x.shape[-2] - kernel) // 2 + 1, :(x.shape[-1] - kernel) // 2 + 1]
     if algorithm == "direct_channels_last":
         x = x.contiguous(memory_format=torch.channels_last)
         weight = _weight_variant(conv, weight, algorithm)
