@@ -72,31 +72,22 @@ def _cat(path):
 
 # --- the atomic writer --------------------------------------------------------------------------------
 
-def test_a_fifo_is_written_into_not_replaced(tmp_path):
+@pytest.mark.parametrize("through_link", [False, True])
+def test_a_fifo_is_written_into_not_replaced(through_link, tmp_path):
     fifo = tmp_path / "pipe"
     os.mkfifo(fifo)
+    target = fifo
+    if through_link:  # a link to it is followed
+        target = tmp_path / "link.txt"
+        target.symlink_to(fifo)
     reader = _cat(fifo)
     try:
-        write_text_atomic(fifo, "1,2,3,4\n")
+        write_text_atomic(target, "1,2,3,4\n")
         out, _ = reader.communicate(timeout=20)
     finally:
         reader.kill()
     assert out == b"1,2,3,4\n"
-    assert fifo.is_fifo()
-
-
-def test_a_symlink_to_a_fifo_is_followed(tmp_path):
-    fifo = tmp_path / "pipe"
-    os.mkfifo(fifo)
-    link = tmp_path / "link.txt"
-    link.symlink_to(fifo)
-    reader = _cat(fifo)
-    try:
-        write_text_atomic(link, "x\n")
-        out, _ = reader.communicate(timeout=20)
-    finally:
-        reader.kill()
-    assert out == b"x\n" and link.is_symlink() and fifo.is_fifo()
+    assert fifo.is_fifo() and target.is_symlink() == through_link
 
 
 def test_a_symlink_to_a_regular_file_keeps_the_link(tmp_path):

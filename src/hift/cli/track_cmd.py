@@ -48,7 +48,7 @@ def add_parser(subparsers):
 def _select_box(first_frame):
     from hift.io.display import require_gui
 
-    require_gui("no --init box given: selecting one with the mouse; pass --init X,Y,W,H")
+    require_gui("selecting the first box with the mouse (no --init given)", "pass --init X,Y,W,H")
     import cv2
 
     box = cv2.selectROI("hift: select the target, then press ENTER", first_frame, showCrosshair=True)

@@ -32,12 +32,13 @@ def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) or sys.platform in ("win32", "darwin")
 
 
-def require_gui(what: str) -> None:
-    """InputError naming ``what`` when windows cannot be shown here."""
+def require_gui(what: str, instead: str = "") -> None:
+    """InputError naming ``what`` (and what to do ``instead``) when windows cannot be shown here."""
+    alternative = f"; or {instead}" if instead else ""
     if not opencv_has_gui():
-        raise InputError(f"{what} needs an OpenCV build with a GUI, this one is headless: {GUI_HINT}")
+        raise InputError(f"{what} needs an OpenCV build with a GUI, this one is headless: {GUI_HINT}{alternative}")
     if not has_display():
-        raise InputError(f"{what} needs a display (no DISPLAY or WAYLAND_DISPLAY is set)")
+        raise InputError(f"{what} needs a display (no DISPLAY or WAYLAND_DISPLAY is set){alternative}")
 
 
 class LiveWindow:
