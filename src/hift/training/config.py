@@ -1,9 +1,12 @@
 """Typed training configuration (strict YAML: an unknown key is an error).
 
-A run is described by one YAML file (presets in ``hift/configs``: ``hift_alexnet_paper``,
-``hift_effnet_lite0_shared``, ``cpu_smoke``) whose sections map to the dataclasses below; the
-defaults are the published HiFT schedule. ``hift train --set section.key=value`` overrides single
-values (:func:`apply_overrides`).
+A run is described by one YAML file (presets in ``hift/configs``: ``hift_alexnet_paper``, the
+ablation rows ``hift_ablation_*``, ``hift_effnet_lite0_shared``, ``cpu_smoke``, ...; ``extends:``
+starts from another preset) whose sections map to the dataclasses below. The defaults are the
+published HiFT settings as its configuration states them; where the published code did something
+else (half the printed learning rates, its loss quirks) the default keeps hift's behaviour and
+``hift_alexnet_paper`` sets the published value of the key. ``hift train --set section.key=value``
+overrides single values (:func:`apply_overrides`).
 
 Batch semantics: ``batch_size`` is the GLOBAL batch of one optimisation step, summed over all
 processes and accumulation micro-batches. The published run used 220 pairs over 2 GPUs, i.e. 110
@@ -11,6 +14,7 @@ per GPU: ``batch_size: 220`` launched with ``torchrun --nproc_per_node 2``. Each
 ``batch_size / world_size`` pairs, split into ``accumulation_steps`` micro-batches of
 ``batch_size / (world_size * accumulation_steps)`` (so a single CPU or GPU can run the published
 global batch by accumulating); the loss of the step is the mean of the micro-batch losses.
+``chunk_pairs`` fixes the chunk size instead (the published 110 pairs per GPU).
 BatchNorm statistics are those of one micro-batch (see :mod:`hift.training.distributed`).
 """
 

@@ -11,7 +11,11 @@ Batch semantics (see :class:`hift.training.config.TrainConfig`): ``batch_size`` 
 batch of one optimisation step; each of the W processes takes ``batch_size / W`` consecutive pairs
 of it (:class:`hift.data.pairs.GlobalBatchSampler`), computes the loss on them and DDP averages the
 gradients, i.e. the step minimises the mean of the per-process losses, as the published
-DataParallel training (220 = 2 GPUs x 110) did. BatchNorm statistics are per process (per
+DataParallel training (220 = 2 GPUs x 110) did: each GPU's chunk had its own loss (cls1 means over
+its own positives and negatives, BCE and IoU means, BatchNorm statistics) and the two were
+averaged. ``batch_size: 220`` on 2 ranks is therefore the published step; on one process
+``chunk_pairs: 110`` splits the batch the same way (tested on the reference batch split 2 + 2:
+``tests/test_training_ddp_chunks.py``). BatchNorm statistics are per process (per
 micro-batch with gradient accumulation) unless ``sync_batchnorm`` is set (CUDA only), also as in
 the published training.
 
