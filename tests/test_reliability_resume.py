@@ -106,6 +106,12 @@ def test_resume_drops_log_rows_of_steps_it_redoes_and_writes_an_interrupted_epoc
                           text=True).stdout.strip()
     stale = out / "checkpoints" / f".latest.{_HOST}-{dead}-x1y2z3ab.tmp.pt"
     stale.write_bytes(b"")
+    # a config.yaml of an earlier version, whose model section named the architecture and heads' width
+    import yaml
+
+    stored = yaml.safe_load((out / "config.yaml").read_text())
+    stored["model"].update(architecture="hift", head_channels=stored["model"]["d_model"])
+    (out / "config.yaml").write_text(yaml.safe_dump(stored, sort_keys=False))
     resumed = train("--out", out, "--resume", "--set", "max_steps=0")
     assert resumed.returncode == 0, resumed.stderr
     assert _steps(out) == [1, 2, 3, 4]

@@ -90,6 +90,10 @@ def _resumed_config(args, overrides):
         stored = yaml.safe_load(stored_path.read_text()) or {}
     except (OSError, yaml.YAMLError) as error:
         raise ConfigError(f"{stored_path}: cannot be read as the run's config ({str(error).splitlines()[0]})") from None
+    if isinstance(stored, dict) and isinstance(stored.get("model"), dict):
+        from hift.io.checkpoint import stored_model_config
+
+        stored["model"] = stored_model_config(stored["model"], f"{stored_path}: model")
     stored_config = train_config_from_dict(stored, where=str(stored_path))
     config = train_config_from_dict(apply_overrides(stored, overrides), where=f"{stored_path} with --set")
     changes = [(key, old, new) for key, old, new in _differences(to_dict(stored_config), to_dict(config))

@@ -59,20 +59,27 @@ def read_checkpoint(path: Union[str, Path]) -> Dict[str, Any]:
     return dict(data)
 
 
+def stored_model_config(stored: Mapping[str, Any], where: str) -> Dict[str, Any]:
+    """A model config as files written by earlier versions hold it (a checkpoint's, a run's
+    config.yaml), in today's keys: it may name the architecture (the checkpoint's top-level key
+    says it) and the heads' width, which is d_model by construction (the heads read the
+    transformer's output)."""
+    stored = dict(stored)
+    stored.pop("architecture", None)
+    d_model = stored.get("d_model", ModelConfig.d_model)
+    if stored.pop("head_channels", d_model) != d_model:
+        raise CheckpointError(f"{where}: head_channels differs from d_model {d_model}; "
+                              "the heads read the transformer's d_model channels")
+    return stored
+
+
 def split_checkpoint(data: Mapping[str, Any], path: Union[str, Path] = "<checkpoint>") -> Tuple[Dict[str, torch.Tensor], ModelConfig, bool]:
     """(state dict in hift names, model config, whether the file was in the released layout)."""
     if data.get("format") == FORMAT:
         architecture = data.get("architecture")
         if architecture not in ARCHITECTURES:
             raise CheckpointError(f"{path}: architecture {architecture!r} is not one hift can load ({', '.join(ARCHITECTURES)})")
-        stored = dict(data.get("model_config") or {})
-        # Configs may name the architecture (the top-level key says it) and the heads' width,
-        # which is d_model by construction (the heads read the transformer's output).
-        stored.pop("architecture", None)
-        d_model = stored.get("d_model", ModelConfig.d_model)
-        if stored.pop("head_channels", d_model) != d_model:
-            raise CheckpointError(f"{path}: model_config head_channels differs from d_model {d_model}; "
-                                  "the heads read the transformer's d_model channels")
+        stored = stored_model_config(data.get("model_config") or {}, f"{path}: model_config")
         try:
             config = from_dict(ModelConfig, stored, where=f"{path}: model_config")
         except ConfigError as error:
