@@ -163,3 +163,12 @@ def test_one_training_step_with_the_teacher(tmp_path, v3_dir, one_torch_thread):
     assert not torch.equal(after["backbone.adjust.2.0.weight"], before["backbone.adjust.2.0.weight"])
     for key in ("downsample_low.0.weight", "head.box_output.weight"):  # the head learns
         assert not torch.equal(after[key], before[key]), key
+
+
+def test_checkpoints_of_earlier_versions_load_whatever_head_channels_said():
+    """Earlier versions wrote ``head_channels: 192`` (never read) beside any d_model."""
+    from hift.io.checkpoint import stored_model_config
+
+    stored = {"architecture": "hift", "backbone": "nanotrack_v3_mobilenet", "d_model": 128, "head_channels": 192}
+    config = ModelConfig(**stored_model_config(stored, "old.pt"))
+    assert config.d_model == 128 and config.backbone == "nanotrack_v3_mobilenet"

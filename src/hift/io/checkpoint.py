@@ -62,14 +62,11 @@ def read_checkpoint(path: Union[str, Path]) -> Dict[str, Any]:
 def stored_model_config(stored: Mapping[str, Any], where: str) -> Dict[str, Any]:
     """A model config as files written by earlier versions hold it (a checkpoint's, a run's
     config.yaml), in today's keys: it may name the architecture (the checkpoint's top-level key
-    says it) and the heads' width, which is d_model by construction (the heads read the
-    transformer's output)."""
+    says it) and a ``head_channels`` value, which no version ever read (the heads always had
+    d_model channels, whatever it said), so both are dropped."""
     stored = dict(stored)
     stored.pop("architecture", None)
-    d_model = stored.get("d_model", ModelConfig.d_model)
-    if stored.pop("head_channels", d_model) != d_model:
-        raise CheckpointError(f"{where}: head_channels differs from d_model {d_model}; "
-                              "the heads read the transformer's d_model channels")
+    stored.pop("head_channels", None)
     return stored
 
 
