@@ -169,6 +169,7 @@ def test_checkpoints_of_earlier_versions_load_whatever_head_channels_said():
     """Earlier versions wrote ``head_channels: 192`` (never read) beside any d_model."""
     from hift.io.checkpoint import stored_model_config
 
-    stored = {"architecture": "hift", "backbone": "nanotrack_v3_mobilenet", "d_model": 128, "head_channels": 192}
+    stored = {"architecture": "hift", "backbone": "nanotrack_v3_mobilenet", "d_model": 128, "num_heads": 4,
+              "head_channels": 192}
     config = ModelConfig(**stored_model_config(stored, "old.pt"))
     assert config.d_model == 128 and config.backbone == "nanotrack_v3_mobilenet"
