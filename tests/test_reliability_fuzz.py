@@ -219,8 +219,9 @@ def test_parse_box_accepts_exactly_four_finite_values_with_positive_size(values,
 @SETTINGS
 @given(st.tuples(COORD, COORD, SIZE, SIZE), st.integers(1, 400), st.integers(1, 400))
 def test_init_box_is_accepted_iff_it_overlaps_the_frame(box, height, width):
+    """... and is at least a pixel wide and high (a sub-pixel box gives an empty template crop)."""
     x, y, w, h = box
-    overlaps = w > 0 and h > 0 and x < width and y < height and x + w > 0 and y + h > 0
+    overlaps = w >= 1 and h >= 1 and x < width and y < height and x + w > 0 and y + h > 0
     if overlaps:
         check_init_box(box, (height, width, 3))
     else:
