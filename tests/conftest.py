@@ -54,3 +54,22 @@ def track_reference_sequence(tracker, frames, outputs):
         boxes.append(box)
         scores.append(score)
     return boxes, scores
+
+
+@pytest.fixture(scope="session")
+def random_model():
+    """The default HiFT network with seeded random weights (eval mode), for tests of plumbing."""
+    import torch
+
+    from hift.models.hift import build_model
+
+    torch.manual_seed(0)
+    return build_model().eval()
+
+
+@pytest.fixture(scope="session")
+def random_checkpoint(random_model, tmp_path_factory):
+    """``random_model`` saved as a hift checkpoint."""
+    from hift.io.checkpoint import save_checkpoint
+
+    return save_checkpoint(tmp_path_factory.mktemp("ckpt") / "random.pt", random_model)

@@ -13,14 +13,13 @@ from hift.models.hift import build_model
 
 
 @pytest.fixture(scope="module")
-def model():
-    torch.manual_seed(0)
-    return build_model().eval()
+def model(random_model):
+    return random_model
 
 
 @pytest.fixture(scope="module")
-def checkpoint(model, tmp_path_factory):
-    return save_checkpoint(tmp_path_factory.mktemp("ckpt") / "random.pt", model)
+def checkpoint(random_checkpoint):
+    return random_checkpoint
 
 
 def _frames(folder, count=3):

@@ -13,20 +13,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-import torch
 
 from hift.cli.main import main
 from hift.io.atomic import write_text_atomic
-from hift.io.checkpoint import save_checkpoint
-from hift.models.hift import build_model
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    torch.manual_seed(0)
-    return save_checkpoint(tmp_path_factory.mktemp("ckpt") / "random.pt", build_model().eval())
+def checkpoint(random_checkpoint):
+    return random_checkpoint
 
 
 def _frames(folder, count=4, size=(48, 64)):

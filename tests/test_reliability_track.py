@@ -11,21 +11,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hift.cli.main import main
-from hift.io.checkpoint import save_checkpoint
-from hift.models.hift import build_model
 from hift.tracking.backend import TrackerBackend
 from hift.tracking.tracker import HiFTTracker
 
 
 @pytest.fixture(scope="module")
-def random_model():
-    torch.manual_seed(0)
-    return build_model().eval()
-
-
-@pytest.fixture(scope="module")
-def checkpoint(random_model, tmp_path_factory):
-    return save_checkpoint(tmp_path_factory.mktemp("ckpt") / "random.pt", random_model)
+def checkpoint(random_checkpoint):
+    return random_checkpoint
 
 
 def _frames(folder, count=4, size=(48, 64), channels=3, dtype=np.uint8, start=0):
