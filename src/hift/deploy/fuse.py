@@ -8,9 +8,11 @@ says what HiFT computes; everything here is about how fast:
   checked against the unfolded copy on a probe input);
 - 3x3/stride-2 max-pooling layers run as maxima of strided views (same values; ATen's NCHW
   pooling kernel is several times slower on a CPU);
+- on a CPU the copy holds its weights and activations in channels_last memory, where oneDNN's
+  depth-wise and most other kernels are fastest;
 - every convolution gets an algorithm as a setting per input size (:class:`TunedConv`):
-  ``direct`` (oneDNN, the network's own call), ``direct_channels_last`` (the same direct
-  kernel in channels_last memory), ``nnpack`` (FFT/Winograd, fewer multiplications than a
+  ``direct`` (oneDNN on the input as it comes), ``direct_nchw`` and ``direct_channels_last``
+  (the same direct kernel in one memory layout), ``nnpack`` (FFT/Winograd, fewer multiplications than a
   direct convolution) and ``nnpack_space_to_depth`` (a stride-2 unpadded convolution as the
   stride-1 one on the space-to-depth image, through NNPACK). Which one a layer uses is measured
   on this machine at first use (:func:`tune_convolutions`), kept only when it stays within a
@@ -36,7 +38,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-CONV_ALGORITHMS = ("direct", "direct_channels_last", "nnpack", "nnpack_space_to_depth")
+CONV_ALGORITHMS = ("direct", "direct_nchw", "direct_channels_last", "nnpack", "nnpack_space_to_depth")
 # A measured algorithm is used when its error against float64 stays within this many times the
 # direct kernel's error (FFT and Winograd round differently; a few times is float noise).
 MAX_ERROR_RATIO = 8.0
@@ -149,13 +151,14 @@ class TunedConv:
 
     def _conv_forward(self, x, weight, bias):
         if _RECORDING is not None:
-            _RECORDING.append((self, tuple(x.shape)))
+            _RECORDING.append((self, tuple(x.shape), x.is_contiguous(memory_format=torch.channels_last)))
         algorithm = self.algorithms.get(tuple(x.shape[-2:]), "direct")
         return run_convolution(self, x, algorithm, weight, bias)
 
 
-# (convolution, input shape) of every tuned convolution run while tune_convolutions records
-_RECORDING: Optional[List[Tuple[nn.Module, Tuple[int, ...]]]] = None
+# (convolution, input shape, input in channels_last) of every tuned convolution run while
+# tune_convolutions records
+_RECORDING: Optional[List[Tuple[nn.Module, Tuple[int, ...], bool]]] = None
 _TUNED_CLASSES: Dict[type, type] = {}
 
 
@@ -170,7 +173,7 @@ def _make_tuned(conv: nn.Conv2d) -> None:
 
 def applicable_algorithms(conv: nn.Conv2d, x_shape: Sequence[int], nnpack: bool) -> List[str]:
     """The algorithms of :data:`CONV_ALGORITHMS` that compute ``conv`` on inputs of ``x_shape``."""
-    names = ["direct"]
+    names = ["direct", "direct_nchw"]
     plain = (conv.padding_mode == "zeros" and not isinstance(conv.padding, str) and conv.dilation == (1, 1)
              and conv.groups == 1 and conv.kernel_size[0] == conv.kernel_size[1])
     if conv.groups == 1 or conv.groups == conv.in_channels:
@@ -190,6 +193,8 @@ def _weight_variant(conv: nn.Module, weight: torch.Tensor, algorithm: str) -> to
     if key not in cache:
         if algorithm == "direct_channels_last":
             cache[key] = weight.contiguous(memory_format=torch.channels_last)
+        elif algorithm == "direct_nchw":
+            cache[key] = weight.contiguous()
         elif algorithm == "nnpack_space_to_depth":
             kernel = weight.shape[-1]
             cache[key] = F.pixel_unshuffle(F.pad(weight.contiguous(), (0, kernel % 2, 0, kernel % 2)), 2).contiguous()
@@ -216,8 +221,9 @@ def run_convolution(conv: nn.Module, x: torch.Tensor, algorithm: str, weight: to
     if algorithm == "direct_channels_last":
         x = x.contiguous(memory_format=torch.channels_last)
         weight = _weight_variant(conv, weight, algorithm)
-    elif x.device.type == "cpu":
+    elif algorithm == "direct_nchw":
         x = x.contiguous()
+        weight = _weight_variant(conv, weight, algorithm)
     return nn.Conv2d._conv_forward(conv, x, weight, bias)
 
 
@@ -280,12 +286,16 @@ def _fastest_seconds(function, repeats: int = 5) -> float:
     return best
 
 
-def measure_algorithms(conv: nn.Module, x_shape: Sequence[int], candidates: Sequence[str]) -> Dict[str, dict]:
-    """{algorithm: {"seconds", "error_ratio"}} for ``conv`` on a random input of ``x_shape``; the
-    error ratio is the algorithm's largest deviation from a float64 convolution over the direct
-    kernel's."""
+def measure_algorithms(conv: nn.Module, x_shape: Sequence[int], candidates: Sequence[str],
+                       channels_last: bool = False) -> Dict[str, dict]:
+    """{algorithm: {"seconds", "error_ratio"}} for ``conv`` on a random input of ``x_shape`` (in
+    channels_last memory when ``channels_last``, as the network passes it); the error ratio is the
+    algorithm's largest deviation from a float64 convolution over that of the NCHW direct kernel
+    (eager PyTorch's)."""
     generator = torch.Generator().manual_seed(0)
     x = torch.rand(tuple(x_shape), generator=generator).to(conv.weight.device)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
     weight, bias = conv.weight.detach(), conv.bias.detach() if conv.bias is not None else None
     # the rounding is the same on a smaller image (same channels, kernel, tiles): float64 is slow
     side = max(ERROR_PROBE_SIDE, conv.kernel_size[0] + 2 * conv.stride[0])
@@ -299,7 +309,7 @@ def measure_algorithms(conv: nn.Module, x_shape: Sequence[int], candidates: Sequ
             error = float((out.double() - exact).abs().max())
             seconds = _fastest_seconds(lambda: run_convolution(conv, x, algorithm, weight, bias))
             results[algorithm] = {"seconds": seconds, "error": error}
-    floor = max(results["direct"]["error"], 1e-12)
+    floor = max(results["direct_nchw" if "direct_nchw" in results else "direct"]["error"], 1e-12)
     for entry in results.values():
         entry["error_ratio"] = entry.pop("error") / floor
     return results
@@ -327,7 +337,7 @@ def tune_convolutions(model: nn.Module, run_search_step, use_cache: bool = True)
         with torch.inference_mode():
             run_search_step()
         # the convolution's own input (after a subclass's padding), once per layer and size
-        seen = {(names[conv], shape): conv for conv, shape in _RECORDING}
+        seen = {(names[conv], shape): (conv, channels_last) for conv, shape, channels_last in _RECORDING}
     finally:
         _RECORDING = None
     nnpack = device.type == "cpu" and nnpack_usable()
@@ -336,8 +346,8 @@ def tune_convolutions(model: nn.Module, run_search_step, use_cache: bool = True)
     key = machine_key(device)
     known = cache.setdefault(key, {})
     report, changed = [], False
-    for (name, shape), conv in seen.items():
-        signature = layer_signature(conv, shape)
+    for (name, shape), (conv, channels_last) in seen.items():
+        signature = layer_signature(conv, shape) + (" cl" if channels_last else "")
         candidates = applicable_algorithms(conv, shape, nnpack) if device.type == "cpu" else ["direct"]
         entry = {"layer": name, "signature": signature}
         algorithm = known.get(signature)
@@ -345,7 +355,7 @@ def tune_convolutions(model: nn.Module, run_search_step, use_cache: bool = True)
             if len(candidates) == 1:
                 algorithm = "direct"
             else:
-                entry["measured"] = measure_algorithms(conv, shape, candidates)
+                entry["measured"] = measure_algorithms(conv, shape, candidates, channels_last)
                 algorithm = choose_algorithm(entry["measured"])
                 known[signature] = algorithm
                 changed = True
@@ -386,4 +396,6 @@ def inference_copy(model: nn.Module, device: torch.device | str = "cpu", probe_s
             _make_tuned(module)
         elif _poolable(module):
             module.__class__ = StridedMaxPool2d
+    if device.type == "cpu":
+        fast = fast.to(memory_format=torch.channels_last)
     return fast

@@ -6,6 +6,10 @@ Encoder layer (inputs A = high-resolution map + PE, B = middle-resolution map + 
 attention with query = key = Norm0(A + B), value = A; A' = Norm1(A + attention); the modulation
 layer on (A', B); then Norm2(M + FFN(M)). The decoder is a standard post-norm decoder whose target
 is the low-resolution map and whose memory is the encoder output.
+
+Attention weights are never used: in eval mode the attention layers skip computing them (the
+fused scaled-dot-product kernel); in training they take the explicit path, whose dropout draws
+are the published code's.
 """
 
 from __future__ import annotations
@@ -91,7 +95,7 @@ class EncoderLayer(nn.Module):
 
     def forward(self, high: torch.Tensor, middle: torch.Tensor) -> torch.Tensor:
         query = self.norm_query(high + middle)
-        attended = self.self_attn(query, query, high)[0]
+        attended = self.self_attn(query, query, high, need_weights=self.training)[0]
         attended = self.norm_attention(high + self.dropout_attention(attended))
         if self.modulation is not None:
             side = math.isqrt(attended.shape[0])
@@ -119,9 +123,9 @@ class DecoderLayer(nn.Module):
         self.dropout_output = nn.Dropout(dropout)
 
     def forward(self, target: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
-        attended = self.self_attn(target, target, target)[0]
+        attended = self.self_attn(target, target, target, need_weights=self.training)[0]
         target = self.norm_self(target + self.dropout_self(attended))
-        attended = self.cross_attn(target, memory, memory)[0]
+        attended = self.cross_attn(target, memory, memory, need_weights=self.training)[0]
         target = self.norm_cross(target + self.dropout_cross(attended))
         return self.norm_output(target + self.dropout_output(self.feed_forward(target)))
 
@@ -140,7 +144,7 @@ class StandardEncoderLayer(nn.Module):
 
     def forward(self, source: torch.Tensor, position: Optional[torch.Tensor] = None) -> torch.Tensor:
         query = source if position is None else source + position
-        attended = self.self_attn(query, query, source)[0]
+        attended = self.self_attn(query, query, source, need_weights=self.training)[0]
         source = self.norm_attention(source + self.dropout_attention(attended))
         return self.norm_output(source + self.dropout_output(self.feed_forward(source)))
 
