@@ -160,8 +160,7 @@ def _assert_fused_matches_eager(model):
     rng = np.random.default_rng(0)
     template = rng.integers(0, 256, (127, 127, 3), dtype=np.uint8)
     search = rng.integers(0, 256, (287, 287, 3), dtype=np.uint8)
-    expected, eager_features = EagerBackend(model), None
-    fused = FusedBackend(model)
+    expected, fused = EagerBackend(model), FusedBackend(model)
     for backend in (expected, fused):
         backend.set_template(template)
     want, want_features = expected.predict_with_features(search)
