@@ -7,8 +7,10 @@
 #   hift train --config hift_default_cpu --out runs/default_cpu --resume   # continue after a stop
 #
 # Held out: the first two sequences (sorted by name) of ../shared/data/train/sequences, Biker and
-# S0310, are the validation set that picks the best checkpoint; DTB70 is never used for training
-# or selection. Paths are relative to the repository root.
+# S0310, are the validation set that picks the best checkpoint of a run. DTB70 is never used for
+# training; its TRE runs are half of the held-out score that compared later checkpoints and chose the
+# tracker's template update and online filter (MODEL.md, Training). Paths are relative to the
+# repository root.
 model:
   backbone: efficientnet_lite0
   backbone_pretrained: true
