@@ -1,5 +1,5 @@
 """ONNX export (two graphs) against PyTorch, the onnxruntime backend against the reference run,
-and the opt-in int8 backend (runs, finite boxes). Skipped with a reason without onnx/onnxruntime."""
+and the opt-in int8 backend (near the fp32 boxes). Skipped with a reason without onnx/onnxruntime."""
 
 import json
 
@@ -82,7 +82,7 @@ def test_onnxruntime_backend_tracks_like_the_reference(exported):
         assert abs(got - expected) <= 1e-4
 
 
-def test_int8_backend_runs_and_gives_finite_boxes(model, tmp_path):
+def test_int8_backend_tracks_near_the_fp32_boxes(model, tmp_path):
     shared_path("data", "train", "sequences")
     frames = np.load(shared_path("reference", "sequence.npz"))["frames"]
     outputs = json.loads(shared_path("reference", "tracker_outputs.json").read_text())
@@ -94,6 +94,18 @@ def test_int8_backend_runs_and_gives_finite_boxes(model, tmp_path):
     tracker.init(frames[0], outputs["init_box_xywh"])
     boxes = np.array([tracker.update(frame)[0] for frame in frames[1:8]])
     assert np.all(np.isfinite(boxes)) and np.all(boxes[:, 2:] >= 10)
+    # int8 is lossy (MODEL.md: DTB70 mini 0.25 below fp32), so not the 1e-3 px of the fp32 paths; but on
+    # these 7 frames (a target of about 41 x 28 px) it stays on it. Measured here: centre errors
+    # 0.6-11.5 px, IoU 0.37-0.97 (mean 0.63) with the reference (fp32) boxes; a broken quantization
+    # (wrong scales, mismatched graphs) loses the target within a few frames.
+    reference = np.array(outputs["boxes_xywh"][1:8])
+    centre = lambda b: b[:, :2] + (b[:, 2:] - 1) / 2  # noqa: E731
+    assert np.all(np.linalg.norm(centre(boxes) - centre(reference), axis=1) < 20)
+    low = np.maximum(boxes[:, :2], reference[:, :2])
+    high = np.minimum(boxes[:, :2] + boxes[:, 2:], reference[:, :2] + reference[:, 2:])
+    inter = np.prod(np.clip(high - low, 0, None), axis=1)
+    iou = inter / (np.prod(boxes[:, 2:], axis=1) + np.prod(reference[:, 2:], axis=1) - inter)
+    assert iou.mean() >= 0.5, iou
 
 
 def test_hift_export_cli_writes_both_graphs(tmp_path, capsys):

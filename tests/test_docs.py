@@ -26,3 +26,49 @@ def test_package_offers_entry_points_lazily():
             "with pytest.raises(AttributeError): hift.no_such_name")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
+
+
+def test_readme_names_every_tracker_parameter():
+    from dataclasses import fields
+
+    from hift.tracking.params import TrackerParams
+
+    text = (ROOT / "README.md").read_text()
+    start = text.index("- `--param NAME=VALUE`")
+    bullet = text[start:text.index("\n\n", start)]
+    named = set(re.findall(r"`([a-z0-9_]+)`", bullet))
+    missing = [f.name for f in fields(TrackerParams) if f.name not in named]
+    assert not missing, f"README's --param list lacks {missing}"
+
+
+def test_train_help_lists_every_shipped_preset(capsys):
+    import pytest
+
+    from hift.cli.main import main
+
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    help_text = " ".join(capsys.readouterr().out.split())
+    presets = sorted(p.stem for p in (ROOT / "src" / "hift" / "configs").glob("*.yaml"))
+    assert presets and all(re.search(rf"\b{name}\b", help_text) for name in presets), presets
+
+
+LONG_COMMANDS = ["test", "train", "prepare", "track", "demo", "bench", "eval", "export"]
+
+
+def test_every_long_command_takes_quiet(capsys):
+    import pytest
+
+    from hift.cli.main import build_parser
+
+    parser = build_parser()
+    for command in LONG_COMMANDS:
+        with pytest.raises(SystemExit):
+            parser.parse_args([command, "--help"])
+        assert "--quiet" in capsys.readouterr().out, command
+    # the older spelling still works where it existed, hidden from the help
+    for command, extra in (("train", []), ("prepare", ["vid", "--root", "r", "--out", "o"])):
+        assert parser.parse_args([command, *extra, "--no-progress"]).quiet, command
+        with pytest.raises(SystemExit):
+            parser.parse_args([command, "--help"])
+        assert "--no-progress" not in capsys.readouterr().out, command

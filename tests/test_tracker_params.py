@@ -47,6 +47,8 @@ def frames(tmp_path_factory):
     ({"online_lr": 1.5}, "online_lr must lie in [0, 1]"),
     ({"online_mask": 0}, "online_mask must be positive"),
     ({"online_sigma": -1}, "online_sigma must be positive"),
+    ({"instance_size": 255}, "instance_size is fixed at 287"),
+    ({"exemplar_size": 128}, "exemplar_size is fixed at 127"),
 ])
 def test_bad_overrides_are_one_line_input_errors(overrides, needle):
     with pytest.raises(InputError) as error:
@@ -55,8 +57,10 @@ def test_bad_overrides_are_one_line_input_errors(overrides, needle):
 
 
 def test_overrides_keep_the_other_values_and_types():
-    params = TrackerParams().with_overrides({"window_influence": "0.55", "instance_size": "255"})
-    assert params.window_influence == 0.55 and params.instance_size == 255 and isinstance(params.instance_size, int)
+    params = TrackerParams().with_overrides({"window_influence": "0.55", "template_update_every": "3",
+                                             "instance_size": "287"})
+    assert params.window_influence == 0.55 and params.template_update_every == 3
+    assert isinstance(params.template_update_every, int) and params.instance_size == 287
     assert params.penalty_k == TrackerParams().penalty_k and params.lr == TrackerParams().lr
 
 
@@ -97,6 +101,8 @@ def test_track_uses_the_parameters(checkpoint, frames, tmp_path, capsys):
 @pytest.mark.parametrize("args, needle", [
     (["--param", "window_influence"], "expected NAME=VALUE"),
     (["--param", "bogus=1"], "unknown tracker parameter 'bogus'"),
+    (["--param", "instance_size=255"], "instance_size is fixed at 287"),
+    (["--param", "exemplar_size=111"], "exemplar_size is fixed at 127"),
 ])
 def test_track_bad_param_exits_2(args, needle, checkpoint, frames, capsys):
     folder, box = frames

@@ -27,6 +27,7 @@ def add_parser(subparsers):
     parser.add_argument("--device", default="auto", help="auto, cpu or cuda")
     parser.add_argument("--threads", type=int, help="CPU threads")
     parser.add_argument("--backend", default="fused", help="fused (default; the exact fast path), eager, onnxruntime or int8")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
     add_tracker_param_argument(parser)
     return parser
 
@@ -105,7 +106,8 @@ def run(args) -> int:
 
     tracker = build_hift_tracker(args.weights, args.device, args.backend, args.param)
     ensure_folder(out)
-    progress = tqdm(total=total or None, unit="frame", desc="hift demo", dynamic_ncols=True, file=sys.stderr)
+    progress = tqdm(total=total or None, unit="frame", desc="hift demo", dynamic_ncols=True, file=sys.stderr,
+                    disable=args.quiet)
     try:
         with AnnotatedVideoWriter(out / "tracked.mp4", fps) as writer:
             def on_frame(index, frame, box):

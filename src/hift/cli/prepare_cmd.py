@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+
 from hift.data.prepare import DATASETS, prepare
 from hift.errors import InputError
 
@@ -20,7 +22,8 @@ def add_parser(subparsers):
     parser.add_argument("--splits", nargs="+", help="splits to include (vid: train; coco: train2017; "
                         "ytbb: yt_bb_detection_train)")
     parser.add_argument("--limit", type=int, default=0, help="only the first N videos (for a quick check)")
-    parser.add_argument("--quiet", "--no-progress", dest="quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--no-progress", dest="quiet", action="store_true", help=argparse.SUPPRESS)  # older name
     return parser
 
 

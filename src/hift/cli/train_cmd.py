@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import textwrap
 from pathlib import Path
 
 from hift.errors import InputError
@@ -15,11 +16,18 @@ examples:
   hift train --config hift_alexnet_paper --set data.sources.0.root=/data/vid/crop511 ...
   hift train --out runs/smoke --resume                      # continue from OUT/checkpoints/latest.pt
   hift train --out runs/smoke --resume --set epochs=40      # ... and train for more epochs
-  torchrun --nproc_per_node 2 -m hift.cli.main train --config hift_alexnet_paper   # DDP, 2 GPUs
+  torchrun --nproc_per_node 2 -m hift train --config hift_alexnet_paper   # DDP, 2 GPUs
 
-presets: hift_alexnet_paper (published schedule), hift_effnet_lite0_shared, cpu_smoke.
+{presets}
 batch_size is the GLOBAL batch over all processes (published: 220 = 2 GPUs x 110).
 """
+
+
+def preset_names():
+    """The presets shipped in the package's configs folder, by name."""
+    from hift.config import preset_path
+
+    return sorted(path.stem for path in preset_path("cpu_smoke").parent.glob("*.yaml"))
 
 
 def add_parser(subparsers):
@@ -27,9 +35,10 @@ def add_parser(subparsers):
         "train", help="train a HiFT model (presets or YAML; torchrun for several GPUs)",
         description="Train HiFT. Writes OUT/config.yaml, OUT/train_log.csv, OUT/validation.csv, "
                     "OUT/checkpoints/{latest,best,epoch_NNN}.pt and OUT/tensorboard/.",
-        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+        epilog=EPILOG.format(presets=textwrap.fill("presets (hift/configs): " + ", ".join(preset_names()) + ".",
+                                                   width=100, subsequent_indent="  ")), formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", metavar="PRESET_OR_YAML",
-                        help="a preset name (hift_alexnet_paper, hift_effnet_lite0_shared, cpu_smoke) or a YAML file; "
+                        help="a preset name (listed below) or a YAML file; "
                              "with --resume the run's own OUT/config.yaml is used (this only gives its out_dir)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override one config value, e.g. --set batch_size=32 --set data.sources.0.root=/data "
@@ -43,7 +52,8 @@ def add_parser(subparsers):
     parser.add_argument("--device", help="auto (this process's GPU when CUDA is present), cpu or cuda")
     parser.add_argument("--threads", type=int, help="CPU threads for PyTorch and OpenCV (per process)")
     parser.add_argument("--max-steps", type=int, help="stop after this many steps in total (smoke tests, benchmarks)")
-    parser.add_argument("--no-progress", action="store_true", help="no tqdm bar (logs only)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar (logs and the summary only)")
+    parser.add_argument("--no-progress", dest="quiet", action="store_true", help=argparse.SUPPRESS)  # older name
     parser.add_argument("--dry-run", action="store_true",
                         help="print the resolved config and the learning rate applied in every epoch, then exit "
                              "(reads no data, builds no model)")
@@ -140,7 +150,7 @@ def run(args) -> int:
         if args.max_steps < 1:
             raise InputError(f"--max-steps must be at least 1, got {args.max_steps}")
         overrides.append(f"max_steps={args.max_steps}")
-    if args.no_progress:
+    if args.quiet:
         overrides.append("log.progress=false")
     if args.resume is not None and args.overwrite:
         raise InputError("--resume continues the run in OUT, --overwrite replaces it: give one")

@@ -6,6 +6,10 @@ import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Mapping
 
+# crop sides the box decoding assumes (hift.models.grid: cells at 16 j + 63 on a 287 crop)
+FIXED_EXEMPLAR_SIZE = 127
+FIXED_INSTANCE_SIZE = 287
+
 
 @dataclass
 class TrackerParams:
@@ -29,8 +33,8 @@ class TrackerParams:
     the network's choice is kept and the filter learns nothing from the frame).
     """
 
-    exemplar_size: int = 127
-    instance_size: int = 287
+    exemplar_size: int = FIXED_EXEMPLAR_SIZE
+    instance_size: int = FIXED_INSTANCE_SIZE
     context_amount: float = 0.5
     penalty_k: float = 0.08
     window_influence: float = 0.42
@@ -79,7 +83,12 @@ class TrackerParams:
         for name in ("penalty_k", "cls1_weight", "cls2_weight"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise InputError(f"{where}: {name} must be finite and >= 0, got {getattr(self, name)}")
-        for name in ("exemplar_size", "instance_size", "context_amount", "min_size", "template_update_every",
+        for name, fixed in (("exemplar_size", FIXED_EXEMPLAR_SIZE), ("instance_size", FIXED_INSTANCE_SIZE)):
+            if getattr(self, name) != fixed:
+                raise InputError(f"{where}: {name} is fixed at {fixed} (the network's 11 x 11 output grid is decoded "
+                                 f"for a {FIXED_EXEMPLAR_SIZE} template and a {FIXED_INSTANCE_SIZE} search crop), "
+                                 f"got {getattr(self, name)}")
+        for name in ("context_amount", "min_size", "template_update_every",
                      "online_sigma", "online_lambda", "online_mask"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise InputError(f"{where}: {name} must be positive, got {getattr(self, name)}")

@@ -22,5 +22,5 @@ From Python::
     summary = trainer.train()          # or trainer.resume(path) first
 
 From the shell: ``hift train --config cpu_smoke`` (one process) or
-``torchrun --nproc_per_node N -m hift.cli.main train --config ...`` (DDP).
+``torchrun --nproc_per_node N -m hift train --config ...`` (DDP).
 """

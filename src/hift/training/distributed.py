@@ -1,6 +1,6 @@
 """Plain DistributedDataParallel, launched with ``torchrun``; one process without a launcher.
 
-``torchrun --nproc_per_node N -m hift.cli.main train ...`` (or ``torchrun --nproc_per_node N
+``torchrun --nproc_per_node N -m hift train ...`` (or ``torchrun --nproc_per_node N
 $(which hift) train ...``) sets RANK, WORLD_SIZE, LOCAL_RANK, MASTER_ADDR and MASTER_PORT in
 each process's environment; :func:`init_distributed` reads them and joins the process group
 (NCCL when the processes drive GPUs, gloo on the CPU). Without those variables the run is a single
