@@ -72,3 +72,12 @@ def test_every_long_command_takes_quiet(capsys):
         with pytest.raises(SystemExit):
             parser.parse_args([command, "--help"])
         assert "--no-progress" not in capsys.readouterr().out, command
+
+
+def test_readme_names_the_peer_files_the_code_looks_for():
+    from hift.tracking.nanotrack_v3 import BACKBONE_ONNX, HEAD_ONNX
+    from hift.tracking.peers import NANO3_WEIGHTS, NANO_BACKBONE, NANO_NECKHEAD, VIT_NET
+
+    text = (ROOT / "README.md").read_text()
+    for name in (NANO_BACKBONE, NANO_NECKHEAD, NANO3_WEIGHTS, VIT_NET, BACKBONE_ONNX, HEAD_ONNX):
+        assert f"`{name}`" in text, name
