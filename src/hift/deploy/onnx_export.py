@@ -30,8 +30,8 @@ OPSET = 17
 FEATURE_NAMES = ("template_high", "template_middle", "template_low")
 OUTPUT_NAMES = ("cls1", "cls2", "loc")
 SEARCH_FEATURE_NAMES = ("search_high", "search_middle", "search_low")
-# Bumped when the graphs' inputs or outputs (or the int8 recipe) change, so that cached exports are redone.
-LAYOUT_VERSION = 3
+# Bumped when the graphs' inputs or outputs change, so that cached exports are redone.
+LAYOUT_VERSION = 2
 
 
 class TemplateBranch(nn.Module):

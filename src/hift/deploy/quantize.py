@@ -4,11 +4,9 @@ Opt-in only (``--backend int8``): it changes the arithmetic, so it never reprodu
 vectors; its accuracy is measured on DTB70 instead (see the issue notes).
 
 - What is quantized: every convolution with constant weights and every matrix product with a
-  constant operand of ``search.onnx`` (backbone, down-sampling, transformer projections and FFN)
-  but the first convolution (on raw pixels) and the output heads: with those in int8 too, the
-  shipped model's DTB70 mini AUC fell from 0.505 to 0.261, with them in float32 to 0.393. The
-  depth-wise correlations (whose "weights" are the template features, an input) and everything
-  else (LayerNorm, softmax, GroupNorm) stay float32. The template graph stays
+  constant operand of ``search.onnx`` (backbone, down-sampling, transformer projections and FFN,
+  head towers). The depth-wise correlations (whose "weights" are the template features, an input)
+  and everything else (LayerNorm, softmax, GroupNorm) stay float32. The template graph stays
   float32: it runs once per target.
 - Format: QDQ, weights int8 per output channel, activations uint8 (asymmetric). Weights use a
   reduced 7-bit range: without VNNI (this AVX2 CPU) onnxruntime's u8s8 kernels use VPMADDUBSW,
@@ -132,17 +130,6 @@ def _nodes_with_dynamic_weights(model_path: Path) -> List[str]:
     return [n.name for n in graph.node if n.op_type == "Conv" and len(n.input) > 1 and n.input[1] not in constants]
 
 
-def _nodes_kept_in_float(model_path: Path) -> List[str]:
-    """The first convolution (on raw pixels) and the output heads (whose values the tracker
-    decodes): kept in float32, where int8 costs the most accuracy for the least time."""
-    import onnx
-
-    graph = onnx.load(str(model_path)).graph
-    convs = [n for n in graph.node if n.op_type == "Conv"]
-    heads = [n.name for n in graph.node if "/head/" in n.name]
-    return ([convs[0].name] if convs else []) + heads
-
-
 def quantize_search_graph(model, search_path: Union[str, Path], out_path: Union[str, Path],
                           template_path: Union[str, Path], frames: Optional[int] = None,
                           data_root: Optional[Union[str, Path]] = None, progress: bool = False) -> Path:
@@ -177,7 +164,7 @@ def quantize_search_graph(model, search_path: Union[str, Path], out_path: Union[
                 activation_type=QuantType.QUInt8,
                 weight_type=QuantType.QInt8,
                 calibrate_method=CalibrationMethod.MinMax,
-                nodes_to_exclude=_nodes_with_dynamic_weights(source) + _nodes_kept_in_float(source),
+                nodes_to_exclude=_nodes_with_dynamic_weights(source),
                 extra_options={"ActivationSymmetric": False, "WeightSymmetric": True},
             )
     except (RuntimeError, ValueError) as error:
