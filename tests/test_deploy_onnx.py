@@ -82,7 +82,18 @@ def test_onnxruntime_backend_tracks_like_the_reference(exported):
         assert abs(got - expected) <= 1e-4
 
 
-def test_int8_backend_tracks_near_the_fp32_boxes(model, tmp_path):
+def _steps_from_reference_states(tracker, frames, reference):
+    """One ``update`` per frame, each from the reference run's previous box, so that every box is
+    one step of the backend's arithmetic and no earlier step's error carries over."""
+    boxes = []
+    for index in range(1, len(frames)):
+        previous = reference[index - 1]
+        tracker.center, tracker.size = previous[:2] + (previous[2:] - 1) / 2, previous[2:].copy()
+        boxes.append(tracker.update(frames[index])[0])
+    return np.array(boxes)
+
+
+def test_int8_backend_stays_near_the_fp32_boxes(model, exported, tmp_path):
     shared_path("data", "train", "sequences")
     frames = np.load(shared_path("reference", "sequence.npz"))["frames"]
     outputs = json.loads(shared_path("reference", "tracker_outputs.json").read_text())
@@ -90,22 +101,23 @@ def test_int8_backend_tracks_near_the_fp32_boxes(model, tmp_path):
     assert (tmp_path / "search_int8.onnx").is_file()
     graph = onnx.load(str(tmp_path / "search_int8.onnx")).graph
     assert any(node.op_type == "QuantizeLinear" for node in graph.node)
-    tracker = HiFTTracker(backend=backend)
-    tracker.init(frames[0], outputs["init_box_xywh"])
-    boxes = np.array([tracker.update(frame)[0] for frame in frames[1:8]])
-    assert np.all(np.isfinite(boxes)) and np.all(boxes[:, 2:] >= 10)
-    # int8 is lossy (MODEL.md: DTB70 mini 0.25 below fp32), so not the 1e-3 px of the fp32 paths; but on
-    # these 7 frames (a target of about 41 x 28 px) it stays on it. Measured here: centre errors
-    # 0.6-11.5 px, IoU 0.37-0.97 (mean 0.63) with the reference (fp32) boxes; a broken quantization
-    # (wrong scales, mismatched graphs) loses the target within a few frames.
-    reference = np.array(outputs["boxes_xywh"][1:8])
+    reference = np.array(outputs["boxes_xywh"], dtype=np.float64)
+    _, paths = exported
+    got = {}
+    for name, each in (("fp32", OnnxRuntimeBackend(paths["template"], paths["search"], threads=2)), ("int8", backend)):
+        tracker = HiFTTracker(backend=each)
+        tracker.init(frames[0], outputs["init_box_xywh"])
+        got[name] = _steps_from_reference_states(tracker, frames, reference)
+    assert np.all(np.isfinite(got["int8"]))
+    # int8 is lossy, so not the 1e-3 px of the fp32 paths. Step by step from the same states, on
+    # this clip (a target of about 41 x 28 px) int8 was measured 0.2-18 px from the fp32 centre
+    # (median 1.5; the large ones on frames where two cells score alike) and at 0.92-1.03 x its
+    # size; a broken quantization (wrong scales, mismatched graphs) lands far off on most frames.
     centre = lambda b: b[:, :2] + (b[:, 2:] - 1) / 2  # noqa: E731
-    assert np.all(np.linalg.norm(centre(boxes) - centre(reference), axis=1) < 20)
-    low = np.maximum(boxes[:, :2], reference[:, :2])
-    high = np.minimum(boxes[:, :2] + boxes[:, 2:], reference[:, :2] + reference[:, 2:])
-    inter = np.prod(np.clip(high - low, 0, None), axis=1)
-    iou = inter / (np.prod(boxes[:, 2:], axis=1) + np.prod(reference[:, 2:], axis=1) - inter)
-    assert iou.mean() >= 0.5, iou
+    distance = np.linalg.norm(centre(got["int8"]) - centre(got["fp32"]), axis=1)
+    assert np.median(distance) < 3 and np.mean(distance < 10) >= 0.8, distance
+    ratio = got["int8"][:, 2:] / got["fp32"][:, 2:]
+    assert np.all((ratio > 0.85) & (ratio < 1.15)), ratio
 
 
 def test_hift_export_cli_writes_both_graphs(tmp_path, capsys):
