@@ -1,11 +1,13 @@
-# The default model shipped with hift (src/hift/weights/hift_default.pt): HiFT on NanoTrack v3's
-# MobileNetV3-small trunk (trained for tracking on six large datasets by NanoTrack's authors,
-# Apache-2.0), the trunk frozen, the adjust neck, correlation down-sampling, transformer and heads
-# trained on ../shared/data/train on a 2-core CPU, with NanoTrack v3 itself as a distillation
-# teacher beside the ground-truth labels. MODEL.md has the recipe, the choices and the results.
+# HiFT on NanoTrack v3's MobileNetV3-small trunk (trained for tracking on six large datasets by
+# NanoTrack's authors, Apache-2.0): the trunk frozen, the adjust neck, correlation down-sampling,
+# transformer and heads trained on ../shared/data/train on a 2-core CPU, with NanoTrack v3 itself
+# as a distillation teacher beside the ground-truth labels. This is the first stage of the
+# candidate default model described in MODEL.md ("HiFT on NanoTrack v3's trunk"); it was measured
+# and not shipped (it scores below the shipped model on the selection set). MODEL.md has the
+# second stage, the choices and the numbers.
 #
 #   hift train --config hift_nanotrack_v3 --out runs/nanotrack_v3            # from the repository root
-#   hift train --config hift_nanotrack_v3 --out runs/nanotrack_v3 --resume   # continue after a stop
+#   hift train --out runs/nanotrack_v3 --resume                              # continue after a stop
 #
 # Sequences are named, not picked by position: training uses the 17 of
 # splits/nanotrack_v3_train_sequences.txt; Biker, S0310, BMX3 and Gull1
@@ -38,7 +40,7 @@ data:
        split: src/hift/configs/splits/nanotrack_v3_train_sequences.txt, frame_range: 30, num_use: 1900}
     - {kind: synthetic, name: synthetic, seed: 0, num_sequences: 256, num_frames: 100, frame_range: 60, num_use: 800}
 distillation: {enabled: true, score_weight: 1.0, box_weight: 1.0}
-epochs: 4
+epochs: 3
 batch_size: 32
 num_workers: 1
 amp: true
