@@ -54,8 +54,11 @@ def test_demo_runs_offline_with_the_default_model(tmp_path):
     for name in ("sample_clip_success.png", "sample_clip_precision.png"):
         assert (out / name).stat().st_size > 5000
     auc = float(proc.stdout.split("success AUC")[1].split(",")[0])
-    # the shipped model follows the sample target; an untrained network scores about 0.01
+    # the shipped model follows the sample target; an untrained network scores about 0.01, and a
+    # tracker that loses it for part of the clip falls below the floor
     assert auc > AUC_FLOOR, auc
 
 
-AUC_FLOOR = 0.3  # measured 0.376 with the shipped model (hift demo, fused, this CPU; session 5)
+# measured 0.429 with the shipped model and its stored tracker parameters, fused and eager, on the
+# AVX-512 Xeon development machine; the margin allows for another CPU's rounding, not for a worse tracker
+AUC_FLOOR = 0.40
