@@ -308,6 +308,28 @@ def _split(batch: Dict[str, torch.Tensor], parts: int) -> List[Dict[str, torch.T
     return [{k: v[i * step:(i + 1) * step] for k, v in batch.items()} for i in range(parts)]
 
 
+@dataclasses.dataclass
+class _RunMeter:
+    """What one call of :meth:`Trainer.train` measures: its start, the pairs/s rate (a running
+    average over steps), the last step's values and whether it was stopped."""
+
+    start_step: int
+    start_time: float = dataclasses.field(default_factory=time.perf_counter)
+    tick: float = 0.0
+    rate: float = float("nan")
+    last: Dict[str, float] = dataclasses.field(default_factory=dict)
+    stopped: bool = False
+
+    def record(self, losses: Dict[str, float], lr: float, batch_size: int) -> Dict[str, float]:
+        """The values of the step that just ended (losses, ``lr``, ``pairs_per_s``)."""
+        now = time.perf_counter()
+        step_rate = batch_size / max(now - self.tick, 1e-9)
+        self.tick = now
+        self.rate = step_rate if not math.isfinite(self.rate) else 0.9 * self.rate + 0.1 * step_rate
+        self.last = {**losses, "lr": lr, "pairs_per_s": self.rate}
+        return self.last
+
+
 class Trainer:
     """Trains one HiFT model as ``config`` says; see the module docstring for the files it writes.
 
@@ -320,29 +342,43 @@ class Trainer:
     def __init__(self, config: TrainConfig, out_dir: Optional[Path] = None, base_dir: Optional[Path] = None,
                  context: Optional[DistributedContext] = None, dataset=None,
                  validator: Optional[Callable] = None, on_step: Optional[Callable] = None):
-        from hift.data.pairs import GlobalBatchSampler, build_pair_dataset, make_loader
-
         self.config = config
         self.base_dir = Path(base_dir) if base_dir is not None else Path.cwd()
         self.out_dir = Path(out_dir if out_dir is not None else config.out_dir)
         self.context = context or init_distributed(config.device)
-        ctx = self.context
-        self.device = ctx.device
-        seed_everything(config.seed, ctx.rank)
+        self.device = self.context.device
+        seed_everything(config.seed, self.context.rank)
+        # the builders run in this order: the model's random initial weights are the first draws after the seed
+        self._build_model()
+        self._build_optimisation()
+        self._build_data(dataset)
+        self.validator = validator
+        if self.validator is None and config.validation.enabled:
+            self.validator = SequenceValidator(config.validation, self.base_dir)
+        self.on_step = on_step
+        self._reset_run_state()
+
+    def _build_model(self) -> None:
+        """The model with its initial weights, on the device, with the configured training options."""
+        config, ctx = self.config, self.context
         if config.model.modulation_layout == "published" and config.batch_size > ctx.world_size * config.accumulation_steps:
             logger.warning("model.modulation_layout is 'published': its reshape mixes the samples of a batch; "
                            "new training runs should use 'fixed'")
-
-        self.model = build_model(config.model)
+        model = build_model(config.model)
         if config.box_init_distance > 0 and not config.init_weights:
-            initialise_box_output(self.model, config.box_init_distance)
-        load_initial_weights(self.model, config.init_weights, config.init_backbone, self.base_dir)
-        self.model = self.model.to(self.device)
-        self.model.fft_correlation_in_training = config.correlation == "fft"
+            initialise_box_output(model, config.box_init_distance)
+        load_initial_weights(model, config.init_weights, config.init_backbone, self.base_dir)
+        model = model.to(self.device)
+        model.fft_correlation_in_training = config.correlation == "fft"
         if config.sync_batchnorm and ctx.is_distributed and self.device.type == "cuda":
-            self.model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(self.model)
+            model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+        self.model = model
+
+    def _build_optimisation(self) -> None:
+        """Schedule, optimizer, AMP scaler, loss weights and terms, distiller, micro-batching."""
+        config = self.config
         self.schedule = EpochSchedule(config.schedule, config.epochs)
-        if ctx.is_main:  # before the data are opened, so that a run that cannot start still shows it
+        if self.context.is_main:  # before the data are opened, so that a run that cannot start still shows it
             logger.info("%s", format_schedule(config.schedule, config.epochs))
         self.optimizer = build_optimizer(self.model, config.optimizer, config.schedule)
         self.use_amp = bool(config.amp and self.device.type == "cuda")
@@ -359,10 +395,15 @@ class Trainer:
             self.loss_keys = LOSS_KEYS + DISTILL_KEYS
         self.loss_semantics = LossSemantics(config.loss.cls1_pooling, config.loss.cls1_single_positive,
                                             config.loss.loc_decode)
-        self.chunks = config.chunks_per_process(ctx.world_size)
+        self.chunks = config.chunks_per_process(self.context.world_size)
         if config.backbone_bn_statistics == "search_pass":
             keep_search_pass_statistics(self.model, config.data.exemplar_size)
 
+    def _build_data(self, dataset) -> None:
+        """Pair dataset (given or built from ``config.data``), global batch sampler and loader."""
+        from hift.data.pairs import GlobalBatchSampler, build_pair_dataset, make_loader
+
+        config, ctx = self.config, self.context
         self.local_batch = config.local_batch_size(ctx.world_size)
         data_config = config.data
         if config.model.variant == "hft_rl" and data_config.cls2_label != "rectangle":
@@ -376,11 +417,9 @@ class Trainer:
         self.sampler = GlobalBatchSampler(len(self.dataset), config.batch_size, ctx.rank, ctx.world_size)
         self.loader = make_loader(self.dataset, self.sampler, config.num_workers,
                                   pin_memory=self.device.type == "cuda")
-        self.validator = validator
-        if self.validator is None and config.validation.enabled:
-            self.validator = SequenceValidator(config.validation, self.base_dir)
-        self.on_step = on_step
 
+    def _reset_run_state(self) -> None:
+        """A run at its start: counters, resume bookkeeping, stop request, logs, history."""
         self.step = 0
         self.epoch = 0
         self.batch_in_epoch = 0
@@ -590,87 +629,99 @@ class Trainer:
 
         Returns a summary dict (steps, epochs, last losses, pairs/s, best AUC, checkpoint).
         """
+        max_steps = self.config.max_steps if max_steps is None else max_steps
+        progress = self._start_run(max_steps)
+        meter = _RunMeter(start_step=self.step)
+        try:
+            while self.epoch < self.config.epochs and not meter.stopped:
+                self._run_epoch(max_steps, progress, meter)
+        finally:
+            if progress is not None:
+                progress.close()
+            self._close_logs()
+        return self._run_summary(meter)
+
+    def _start_run(self, max_steps: int):
+        """Open the logs, finish an epoch end a resumed run was cut off in; returns the progress bar."""
         cfg = self.config
-        ctx = self.context
-        max_steps = cfg.max_steps if max_steps is None else max_steps
         total_steps = cfg.epochs * self.steps_per_epoch
         goal = min(total_steps, max_steps) if max_steps else total_steps
         self._open_logs()
         if self._resumed_step is not None:
             self._complete_interrupted_epoch_end()
-        progress = None
-        if ctx.is_main and cfg.log.progress and goal > self.step:
-            from tqdm import tqdm
+        if not (self.context.is_main and cfg.log.progress and goal > self.step):
+            return None
+        from tqdm import tqdm
 
-            progress = tqdm(total=goal, initial=self.step, unit="step", desc="hift train", dynamic_ncols=True,
-                            file=sys.stderr)
-        start_time = time.perf_counter()
-        start_step = self.step
-        rate = float("nan")
-        last = {}
-        stopped = False
-        try:
-            while self.epoch < cfg.epochs and not stopped:
-                epoch = self.epoch
-                if self.batch_in_epoch >= self.steps_per_epoch:  # saved just before the epoch-end work
-                    self.epoch, self.batch_in_epoch = epoch + 1, 0
-                    continue
-                lr = self._configure_epoch(epoch)
-                if (self.batch_in_epoch == 0 and cfg.schedule.reset_momentum_on_unfreeze
-                        and self.schedule.unfreezes_at(epoch)):
-                    self.optimizer.state.clear()  # the released code builds a fresh optimizer here
-                self.sampler.set_epoch(epoch, start_batch=self.batch_in_epoch)
-                if hasattr(self.dataset, "set_epoch"):
-                    self.dataset.set_epoch(epoch)
-                with torch.random.fork_rng(devices=[]):  # iterator creation draws a seed: keep it off the RNG
-                    iterator = iter(self.loader)
-                if self._restored_rng is not None:
-                    set_rng_state(self._restored_rng)
-                    self._restored_rng = None
-                tick = time.perf_counter()
-                for batch in iterator:
-                    skipped = batch.pop("skipped", None)
-                    batch = {k: v for k, v in batch.items() if isinstance(v, torch.Tensor)}
-                    losses = self.train_step(batch)
-                    if skipped is not None:
-                        self.skipped_images += int(all_reduce_sum(skipped.sum().to(self.device), ctx).item())
-                    self.step += 1
-                    self.batch_in_epoch += 1
-                    now = time.perf_counter()
-                    step_rate = cfg.batch_size / max(now - tick, 1e-9)
-                    tick = now
-                    rate = step_rate if not math.isfinite(rate) else 0.9 * rate + 0.1 * step_rate
-                    last = {**losses, "lr": lr, "pairs_per_s": rate}
-                    self.history.append({"step": self.step, **last})
-                    if len(self.history) > 20000:  # recent steps only (a long run has ~10^5)
-                        del self.history[:10000]
-                    self._log_step(epoch, last, progress)
-                    if self.on_step is not None:
-                        self.on_step(self, losses)
-                    if cfg.checkpoint.every_steps and self.step % cfg.checkpoint.every_steps == 0 \
-                            and self.batch_in_epoch < self.steps_per_epoch:
-                        self.save_checkpoint(self.checkpoint_dir / "latest.pt")
-                    if max_steps and self.step >= max_steps:
-                        stopped = True
-                        break
-                    if self._stop_requested():
-                        stopped = True
-                        break
-                if self.batch_in_epoch >= self.steps_per_epoch:
-                    self.epoch, self.batch_in_epoch = epoch + 1, 0
-                    self._end_of_epoch(epoch)
-                elif stopped:
-                    self.save_checkpoint(self.checkpoint_dir / "latest.pt")
-        finally:
-            if progress is not None:
-                progress.close()
-            self._close_logs()
-        elapsed = time.perf_counter() - start_time
-        steps_run = self.step - start_step
+        return tqdm(total=goal, initial=self.step, unit="step", desc="hift train", dynamic_ncols=True,
+                    file=sys.stderr)
+
+    def _begin_epoch(self, epoch: int) -> Tuple[float, object]:
+        """Trainable layers, learning rate, sampler position and RNG for ``epoch``; returns the
+        learning rate and the batch iterator."""
+        lr = self._configure_epoch(epoch)
+        if (self.batch_in_epoch == 0 and self.config.schedule.reset_momentum_on_unfreeze
+                and self.schedule.unfreezes_at(epoch)):
+            self.optimizer.state.clear()  # the released code builds a fresh optimizer here
+        self.sampler.set_epoch(epoch, start_batch=self.batch_in_epoch)
+        if hasattr(self.dataset, "set_epoch"):
+            self.dataset.set_epoch(epoch)
+        with torch.random.fork_rng(devices=[]):  # iterator creation draws a seed: keep it off the RNG
+            iterator = iter(self.loader)
+        if self._restored_rng is not None:
+            set_rng_state(self._restored_rng)
+            self._restored_rng = None
+        return lr, iterator
+
+    def _run_epoch(self, max_steps: int, progress, meter: "_RunMeter") -> None:
+        """The batches of the current epoch from ``batch_in_epoch`` on, then its end (or the
+        checkpoint of a stop)."""
+        epoch = self.epoch
+        if self.batch_in_epoch >= self.steps_per_epoch:  # saved just before the epoch-end work
+            self.epoch, self.batch_in_epoch = epoch + 1, 0
+            return
+        lr, iterator = self._begin_epoch(epoch)
+        meter.tick = time.perf_counter()
+        for batch in iterator:
+            self._run_batch(batch, epoch, lr, progress, meter)
+            if (max_steps and self.step >= max_steps) or self._stop_requested():
+                meter.stopped = True
+                break
+        if self.batch_in_epoch >= self.steps_per_epoch:
+            self.epoch, self.batch_in_epoch = epoch + 1, 0
+            self._end_of_epoch(epoch)
+        elif meter.stopped:
+            self.save_checkpoint(self.checkpoint_dir / "latest.pt")
+
+    def _run_batch(self, batch: Dict, epoch: int, lr: float, progress, meter: "_RunMeter") -> None:
+        """One step on ``batch``, then its bookkeeping: counters, history, logs, ``on_step``, the
+        periodic checkpoint."""
+        skipped = batch.pop("skipped", None)
+        batch = {k: v for k, v in batch.items() if isinstance(v, torch.Tensor)}
+        losses = self.train_step(batch)
+        if skipped is not None:
+            self.skipped_images += int(all_reduce_sum(skipped.sum().to(self.device), self.context).item())
+        self.step += 1
+        self.batch_in_epoch += 1
+        last = meter.record(losses, lr, self.config.batch_size)
+        self.history.append({"step": self.step, **last})
+        if len(self.history) > 20000:  # recent steps only (a long run has ~10^5)
+            del self.history[:10000]
+        self._log_step(epoch, last, progress)
+        if self.on_step is not None:
+            self.on_step(self, losses)
+        every = self.config.checkpoint.every_steps
+        if every and self.step % every == 0 and self.batch_in_epoch < self.steps_per_epoch:
+            self.save_checkpoint(self.checkpoint_dir / "latest.pt")
+
+    def _run_summary(self, meter: "_RunMeter") -> Dict:
+        elapsed = time.perf_counter() - meter.start_time
+        steps_run = self.step - meter.start_step
         return {
             "steps": self.step, "steps_run": steps_run, "epoch": self.epoch, "seconds": elapsed,
-            "pairs_per_s": steps_run * cfg.batch_size / elapsed if elapsed > 0 and steps_run else float("nan"),
-            "loss": last.get("total", float("nan")), "best_auc": self.best_auc if math.isfinite(self.best_auc) else None,
+            "pairs_per_s": steps_run * self.config.batch_size / elapsed if elapsed > 0 and steps_run else float("nan"),
+            "loss": meter.last.get("total", float("nan")),
+            "best_auc": self.best_auc if math.isfinite(self.best_auc) else None,
             "last_auc": self.last_auc, "skipped_images": self.skipped_images, "skipped_steps": self.skipped_steps,
             "checkpoint": str(self.checkpoint_dir / "latest.pt"), "stopped_by": self.stopped_by,
         }
