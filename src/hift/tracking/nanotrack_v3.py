@@ -82,9 +82,7 @@ class TorchNetwork:
         return self.torch.from_numpy(patch_to_tensor_layout(patch)).to(self.device)
 
     def _features(self, patch: np.ndarray):
-        # the trunk's output feeds the head directly: the authors' tracker never runs the neck, whose
-        # weights in the file are untrained (BatchNorm at its initial statistics, no batch seen)
-        return self.model.backbone.features(self._tensor(patch))
+        return self.model.features(self._tensor(patch))  # the trunk only (see hift.models.nanotrack)
 
     def set_template(self, patch: np.ndarray) -> None:
         with self.torch.inference_mode():
