@@ -29,7 +29,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from hift.models.backbones.mobilenetv3 import MobileNetV3Trunk
+from hift.models.backbones.mobilenetv3 import MobileNetV3Trunk, load_strictly
 
 CHANNELS = 96
 TEMPLATE_CELLS = 64  # 8 x 8 template map: the point-wise correlation's channels
@@ -164,19 +164,8 @@ class NanoTrackV3(nn.Module):
 
 def nanotrack_v3_from_state(state: Mapping[str, torch.Tensor], where: str = "weights") -> NanoTrackV3:
     """NanoTrack v3 with ``state`` (the weights file's state dict) loaded strictly, in eval mode."""
-    from hift.errors import CheckpointError
-
     model = NanoTrackV3()
-    own = model.state_dict()
-    missing = [k for k in own if k not in state]
-    extra = [k for k in state if k not in own]
-    if missing or extra:
-        key = missing[0] if missing else extra[0]
-        raise CheckpointError(f"{where}: not NanoTrack v3's layout ({'missing' if missing else 'unexpected'} key {key!r})")
-    for key, value in own.items():
-        if tuple(state[key].shape) != tuple(value.shape):
-            raise CheckpointError(f"{where}: {key!r} has shape {tuple(state[key].shape)}, the network {tuple(value.shape)}")
-    model.load_state_dict(dict(state), strict=True)
+    load_strictly(model, state, where, "NanoTrack v3 network")
     return model.eval()
 
 

@@ -155,24 +155,31 @@ def read_nanotrack_v3_state(path: Union[None, str, Path] = None) -> Dict[str, to
     return {k[len("module."):] if k.startswith("module.") else k: v for k, v in state.items()}
 
 
+def load_strictly(module: nn.Module, state: Mapping[str, torch.Tensor], where: str, what: str, prefix: str = "") -> None:
+    """``module.load_state_dict(state)`` after checking, in one line each, that every tensor of
+    ``module`` is in ``state`` with its shape and that ``state`` holds no other key; ``prefix`` is
+    how the keys read in the file (for the messages)."""
+    from hift.errors import CheckpointError
+
+    own = module.state_dict()
+    missing = [k for k in own if k not in state]
+    if missing:
+        raise CheckpointError(f"{where}: {what} lacks {prefix}{missing[0]} (+{len(missing) - 1} more)")
+    extra = [k for k in state if k not in own]
+    if extra:
+        raise CheckpointError(f"{where}: unexpected {what} key {prefix}{extra[0]} (+{len(extra) - 1} more)")
+    for key, value in own.items():
+        if tuple(state[key].shape) != tuple(value.shape):
+            raise CheckpointError(f"{where}: {prefix}{key} has shape {tuple(state[key].shape)}, "
+                                  f"the network {tuple(value.shape)}")
+    module.load_state_dict(dict(state), strict=True)
+
+
 def load_trunk(trunk: MobileNetV3Trunk, state: Mapping[str, torch.Tensor], where: str = "weights") -> None:
     """Copy ``backbone.features.*`` of NanoTrack v3's ``state`` into ``trunk``, strictly: every
     tensor of the trunk present with its shape, and no trunk key of the file left over."""
-    from hift.errors import CheckpointError
-
-    own = trunk.state_dict()
     theirs = {k[len(TRUNK_PREFIX):]: v for k, v in state.items() if k.startswith(TRUNK_PREFIX)}
-    missing = [k for k in own if k not in theirs]
-    if missing:
-        raise CheckpointError(f"{where}: NanoTrack v3 trunk lacks {TRUNK_PREFIX}{missing[0]} (+{len(missing) - 1} more)")
-    extra = [k for k in theirs if k not in own]
-    if extra:
-        raise CheckpointError(f"{where}: unexpected trunk key {TRUNK_PREFIX}{extra[0]} (+{len(extra) - 1} more)")
-    for key, value in own.items():
-        if tuple(theirs[key].shape) != tuple(value.shape):
-            raise CheckpointError(f"{where}: {TRUNK_PREFIX}{key} has shape {tuple(theirs[key].shape)}, "
-                                  f"the network {tuple(value.shape)}")
-    trunk.load_state_dict(theirs, strict=True)
+    load_strictly(trunk, theirs, where, "NanoTrack v3 trunk", TRUNK_PREFIX)
 
 
 class NanoTrackV3MobileNet(nn.Module):
