@@ -128,6 +128,17 @@ class HiFT(nn.Module):
             fused = output.permute(1, 2, 0).reshape(batch, channels, height, width)
         return self.head(fused)
 
+    @property
+    def has_frozen_trunk_split(self) -> bool:
+        """True when the backbone is a trunk plus trained adjust layers (``trunk`` and
+        ``adjust_levels``), so that the trunk's outputs can be computed apart."""
+        return hasattr(self.backbone, "trunk") and hasattr(self.backbone, "adjust_levels")
+
+    def forward_from_trunk(self, template_levels: List[torch.Tensor], search_levels: List[torch.Tensor]) -> Dict[str, torch.Tensor]:
+        """:meth:`forward` from the trunk's outputs of both crops (see :attr:`has_frozen_trunk_split`)."""
+        template_features = self.backbone.adjust_levels(template_levels)
+        return self.head_forward(self.backbone.adjust_levels(search_levels), template_features)
+
     def forward(self, template: torch.Tensor, search: torch.Tensor) -> Dict[str, torch.Tensor]:
         """Raw outputs for a batch of (template, search) crops, as used in training. The backbone
         sees the templates first, then the search crops (the published order, which decides how

@@ -166,6 +166,30 @@ class DistillationConfig:
 
 
 @dataclass
+class FeatureCacheConfig:
+    """Frozen-trunk features computed once per training pair (:mod:`hift.training.feature_cache`).
+
+    With a trunk that stays frozen for the whole run (``schedule.backbone_train_layers`` empty or
+    unfrozen only after the last epoch), its output on a pair's crops never changes: ``enabled``
+    computes it once per pair (with the pair's labels and, when distilling, the teacher's maps) into
+    ``dir`` (empty: ``<out_dir>/feature_cache``) and trains the rest of the network on it. Only
+    backbones with a separate frozen trunk offer it (``nanotrack_v3_mobilenet``).
+
+    ``pair_epochs`` (0 = ``epochs``): how many epochs' worth of distinct pairs are cached; training
+    epoch e uses the pairs of data epoch e mod ``pair_epochs``, so 0 trains on exactly the pairs of
+    an uncached run and a smaller value reuses them. ``precision``: how the features are stored
+    (``float16`` halves memory and disk at about 5e-4 relative error; ``float32`` is exact).
+    A cache built from other data, another trunk or another teacher is refused, never mixed in.
+    """
+
+    enabled: bool = False
+    dir: str = ""
+    pair_epochs: int = 0
+    shard_pairs: int = 512
+    precision: Literal["float16", "float32"] = "float16"
+
+
+@dataclass
 class TrainConfig:
     """A whole training run. ``batch_size`` is the GLOBAL batch (published 220 = 2 GPUs x 110).
 
@@ -221,6 +245,7 @@ class TrainConfig:
     validation: ValidationConfig = field(default_factory=ValidationConfig)
     log: LogConfig = field(default_factory=LogConfig)
     distillation: DistillationConfig = field(default_factory=DistillationConfig)
+    feature_cache: FeatureCacheConfig = field(default_factory=FeatureCacheConfig)
     epochs: int = 70
     batch_size: int = 220
     accumulation_steps: int = 1
@@ -248,6 +273,8 @@ class TrainConfig:
                              f"{self.accumulation_steps}")
         if self.chunk_pairs < 0:
             raise ValueError(f"chunk_pairs must be 0 or positive, got {self.chunk_pairs}")
+        if self.feature_cache.pair_epochs < 0 or self.feature_cache.shard_pairs < 1:
+            raise ValueError("feature_cache.pair_epochs must be 0 or positive and shard_pairs positive")
         bad = [layer for layer in self.schedule.backbone_train_layers if not 1 <= layer <= 5]
         if bad:
             raise ValueError(f"schedule.backbone_train_layers: layer {bad[0]} is not in 1..5")

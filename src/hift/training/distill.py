@@ -28,16 +28,26 @@ from hift.training.loss import box_iou, decode_boxes, weighted_mean
 DISTILL_KEYS = ("distill_score", "distill_box")
 
 
+def _on_grid(logits: torch.Tensor, distances: torch.Tensor) -> Dict[str, torch.Tensor]:
+    from hift.models.nanotrack import on_hift_grid
+
+    grid = on_hift_grid(logits, distances)
+    positions = torch.as_tensor(cell_positions(grid["distances"].shape[-1]), dtype=torch.float32,
+                                device=distances.device)
+    return {"score": grid["score"], "boxes": distances_to_boxes(grid["distances"], positions)}
+
+
 def teacher_targets(teacher, template: torch.Tensor, search: torch.Tensor) -> Dict[str, torch.Tensor]:
     """The teacher's ``score`` (B, 1, 11, 11) and corner ``boxes`` (B, 4, 11, 11, search-crop pixels)
     on HiFT's grid for a batch of 127 / 287 crops (BGR 0..255)."""
-    from hift.models.nanotrack import on_hift_grid
-
     with torch.no_grad():
-        grid = on_hift_grid(*teacher(template.float(), search.float()))
-    positions = torch.as_tensor(cell_positions(grid["distances"].shape[-1]), dtype=torch.float32,
-                                device=search.device)
-    return {"score": grid["score"], "boxes": distances_to_boxes(grid["distances"], positions)}
+        return _on_grid(*teacher(template.float(), search.float()))
+
+
+def teacher_targets_from_features(teacher, template_features: torch.Tensor, search_features: torch.Tensor) -> Dict[str, torch.Tensor]:
+    """:func:`teacher_targets` from the teacher's trunk outputs (block 9) of both crops."""
+    with torch.no_grad():
+        return _on_grid(*teacher.head(template_features.float(), search_features.float()))
 
 
 def distillation_terms(outputs: Mapping[str, torch.Tensor], targets: Mapping[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
@@ -64,9 +74,22 @@ class Distiller:
         self.score_weight = score_weight
         self.box_weight = box_weight
 
+    def shares_trunk(self, trunk: torch.nn.Module) -> bool:
+        """True when ``trunk`` holds the teacher's own trunk weights (then the teacher's maps can be
+        computed from the student's trunk outputs)."""
+        mine, theirs = self.teacher.backbone.features.state_dict(), trunk.features.state_dict()
+        return mine.keys() == theirs.keys() and all(torch.equal(mine[k].cpu(), theirs[k].cpu()) for k in mine)
+
+    def targets(self, batch: Mapping[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+        """The teacher's maps for ``batch``: stored ones (``teacher_score``, ``teacher_boxes``, from a
+        feature cache) or computed from its crops."""
+        if "teacher_score" in batch:
+            return {"score": batch["teacher_score"], "boxes": batch["teacher_boxes"]}
+        return teacher_targets(self.teacher, batch["template"], batch["search"])
+
     def add_terms(self, losses: Dict[str, torch.Tensor], outputs: Mapping[str, torch.Tensor],
                   batch: Mapping[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
-        terms = distillation_terms(outputs, teacher_targets(self.teacher, batch["template"], batch["search"]))
+        terms = distillation_terms(outputs, self.targets(batch))
         losses = dict(losses)
         losses.update(terms)
         losses["total"] = losses["total"] + self.score_weight * terms["distill_score"] + self.box_weight * terms["distill_box"]

@@ -50,6 +50,7 @@ from hift.training.distributed import (
     DistributedContext, all_reduce_mean, all_reduce_sum, barrier, broadcast_object, init_distributed,
     seed_everything, wrap_model,
 )
+from hift.training.feature_cache import model_inputs
 from hift.training.loss import LossSemantics, LossWeights, hift_loss
 from hift.training.schedule import (
     EpochSchedule, add_weight_decay, build_optimizer, format_schedule, keep_search_pass_statistics,
@@ -410,6 +411,13 @@ class Trainer:
             # the "+HFT+RL" ablation is HiFT trained with the rectangle label: one key selects it
             data_config = dataclasses.replace(data_config, cls2_label="rectangle")
         self.dataset = dataset if dataset is not None else build_pair_dataset(data_config, self.base_dir)
+        self.dataset_source = self.dataset  # the crops' dataset, also when a feature cache serves the steps
+        if config.feature_cache.enabled:
+            from hift.training.feature_cache import cache_folder, prepare_feature_cache
+
+            self.dataset = prepare_feature_cache(
+                config, self.dataset, self.model, self.distiller, cache_folder(config, self.out_dir, self.base_dir),
+                self.device, ctx.is_main, wait=lambda: barrier(ctx), progress=config.log.progress)
         self.steps_per_epoch = len(self.dataset) // config.batch_size
         if self.steps_per_epoch < 1:
             raise ConfigError(f"an epoch of {len(self.dataset)} pairs holds no global batch of {config.batch_size} "
@@ -517,12 +525,20 @@ class Trainer:
         layers = self.schedule.trainable_layers(epoch)
         if layers != self._trainable:
             set_backbone_trainable(self.model, layers)
-            self.net = wrap_model(self.model, self.context)
+            self.net = wrap_model(self._network(), self.context)
             self._trainable = layers
         set_train_mode(self.model, layers)
         lr = self.schedule.lr(epoch)
         set_learning_rate(self.optimizer, lr)
         return lr
+
+    def _network(self) -> torch.nn.Module:
+        """What a step calls: the model, or its trunk-features entry when training from a feature cache."""
+        if self.config.feature_cache.enabled:
+            from hift.training.feature_cache import TrunkFeatureModel
+
+            return TrunkFeatureModel(self.model)
+        return self.model
 
     def _to_device(self, batch: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
         non_blocking = self.device.type == "cuda"
@@ -540,7 +556,7 @@ class Trainer:
             sync = contextlib.nullcontext() if last or not hasattr(self.net, "no_sync") else self.net.no_sync()
             with sync:
                 with torch.autocast(device_type=self.device.type, dtype=torch.float16, enabled=self.use_amp):
-                    outputs = self.net(part["template"], part["search"])
+                    outputs = self.net(*model_inputs(part))
                 losses = hift_loss(outputs, part, self.loss_weights, self.config.loss.box_loss, self.loss_semantics)
                 if self.distiller is not None:
                     losses = self.distiller.add_terms(losses, outputs, part)

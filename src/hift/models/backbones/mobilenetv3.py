@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Dict, List, Mapping, Optional, Tuple, Union
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import torch
 from torch import nn
@@ -212,5 +212,10 @@ class NanoTrackV3MobileNet(nn.Module):
         features = list(self.trunk.features)
         return [features[0:2], features[2:4], features[4:7], features[7:9], features[9:10]]
 
+    def adjust_levels(self, trunk_levels: Sequence[torch.Tensor]) -> List[torch.Tensor]:
+        """The three levels from the trunk's outputs (the part that trains; the trunk may be
+        frozen and its outputs computed once: :mod:`hift.training.feature_cache`)."""
+        return [adjust(level) for adjust, level in zip(self.adjust, trunk_levels)]
+
     def forward(self, image: torch.Tensor) -> List[torch.Tensor]:
-        return [adjust(level) for adjust, level in zip(self.adjust, self.trunk(image))]
+        return self.adjust_levels(self.trunk(image))
