@@ -86,8 +86,8 @@ def test_an_interrupted_build_keeps_its_shards_and_goes_on(tmp_path):
     before = torch.load(kept, weights_only=True)
     removed = shard_path(folder, 0, 1)
     removed.unlink()
-    counts = build_feature_cache(config, trainer.dataset_source, trainer.model, None, folder, torch.device("cpu"),
-                                 progress=False)
+    counts = build_feature_cache(config, config.data, trainer.dataset_source, trainer.model, None, folder,
+                                 torch.device("cpu"), progress=False)
     assert (counts["built"], counts["kept"]) == (1, 3)
     after = torch.load(kept, weights_only=True)
     assert all(torch.equal(before[k], after[k]) for k in before)
@@ -98,8 +98,11 @@ def test_a_cache_of_other_data_is_refused(tmp_path):
     Trainer(make_config(tmp_path, "feature_cache.enabled=true"))
     with pytest.raises(ConfigError, match="feature cache built from other data"):
         Trainer(make_config(tmp_path, "feature_cache.enabled=true", "data.seed=5"))
+    # the hft_rl variant trains on the rectangle cls2 label: other pairs' labels, so another cache
+    with pytest.raises(ConfigError, match="feature cache built from other data"):
+        Trainer(make_config(tmp_path, "feature_cache.enabled=true", "model.variant=hft_rl"))
     meta = json.loads((tmp_path / "feature_cache" / "meta.json").read_text())
-    assert meta["data"]["seed"] == 0
+    assert meta["data"]["seed"] == 0 and meta["data"]["cls2_label"] == "circular"
 
 
 def test_refusals_name_the_reason(tmp_path):

@@ -233,14 +233,9 @@ def _onnx_cache_dir() -> Path:
 
 def model_fingerprint(model: torch.nn.Module) -> str:
     """Hex digest of the model's config and weights (names the cached ONNX/int8 graphs)."""
-    import hashlib
+    from hift.io.checkpoint import state_digest
 
-    digest = hashlib.sha1()
-    digest.update(repr(getattr(model, "config", None)).encode())
-    for name, tensor in sorted(model.state_dict().items()):
-        digest.update(name.encode())
-        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
-    return digest.hexdigest()[:16]
+    return state_digest(model, repr(getattr(model, "config", None)))[:16]
 
 
 def make_onnx_backend(model: torch.nn.Module, int8: bool = False, directory: Optional[Union[str, Path]] = None,

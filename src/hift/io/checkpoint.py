@@ -142,6 +142,18 @@ def model_from_checkpoint(data: Mapping[str, Any], path: Union[str, Path] = "<ch
     return model.to(device).eval()
 
 
+def state_digest(module: torch.nn.Module, salt: str = "") -> str:
+    """SHA-1 hex digest of ``salt`` and ``module``'s state dict (names and bytes, in name order):
+    equal for equal weights, whatever device or dtype view they came from."""
+    import hashlib
+
+    digest = hashlib.sha1(salt.encode())
+    for name, tensor in sorted(module.state_dict().items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
 def checkpoint_dict(model: HiFT, **extra: Any) -> Dict[str, Any]:
     """The dict hift saves: format tag, architecture, model config, state dict, and ``extra``."""
     return {"format": FORMAT, "architecture": ARCHITECTURES[0],

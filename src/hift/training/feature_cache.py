@@ -17,19 +17,22 @@ goes on from them. A cache whose ``meta.json`` differs from the run's is refused
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple, Union
+from typing import Dict, List, Sequence, Tuple, Union
 
 import torch
 from torch import nn
 
+from hift.config import to_dict
 from hift.errors import ConfigError
 from hift.io.atomic import atomic_path, write_text_atomic
+from hift.io.checkpoint import state_digest
+from hift.training.distill import teacher_targets, teacher_targets_from_features
+from hift.training.schedule import trainable_backbone_layers
 
 logger = logging.getLogger(__name__)
 
@@ -47,8 +50,6 @@ def check_cacheable(config, model) -> None:
     if not model.has_frozen_trunk_split:
         raise ConfigError(f"feature_cache: backbone {config.model.backbone!r} has no separate frozen trunk "
                           "(only nanotrack_v3_mobilenet offers one); set feature_cache.enabled: false")
-    from hift.training.schedule import trainable_backbone_layers
-
     for epoch in range(config.epochs):
         layers = trainable_backbone_layers(config.schedule, epoch)
         if layers:
@@ -56,26 +57,16 @@ def check_cacheable(config, model) -> None:
                               "features change; a cache needs the trunk frozen for the whole run")
 
 
-def _state_hash(module: Optional[nn.Module]) -> Optional[str]:
-    if module is None:
-        return None
-    digest = hashlib.sha1()
-    for name, tensor in sorted(module.state_dict().items()):
-        digest.update(name.encode())
-        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
-    return digest.hexdigest()
-
-
-def cache_description(config, model, distiller) -> Dict:
-    """What a cache is built from; two runs may share a cache only when these are equal."""
-    from hift.config import to_dict
-
+def cache_description(config, data_config, model, distiller) -> Dict:
+    """What a cache is built from; two runs may share a cache only when these are equal.
+    ``data_config``: the pairs' configuration as the run uses it (the ``hft_rl`` variant changes
+    the cls2 label of ``config.data``)."""
     cache = config.feature_cache
     return {
         "format": 1,
-        "data": to_dict(config.data),
-        "trunk": _state_hash(model.backbone.trunk),
-        "teacher": _state_hash(distiller.teacher) if distiller is not None else None,
+        "data": to_dict(data_config),
+        "trunk": state_digest(model.backbone.trunk),
+        "teacher": state_digest(distiller.teacher) if distiller is not None else None,
         "precision": cache.precision,
         "shard_pairs": cache.shard_pairs,
     }
@@ -138,8 +129,6 @@ class _ShardWriter:
         self.device, self.dtype = device, dtype
 
     def features(self, batch: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
-        from hift.training.distill import teacher_targets, teacher_targets_from_features
-
         template = batch["template"].to(self.device)
         search = batch["search"].to(self.device)
         with torch.no_grad():
@@ -178,15 +167,15 @@ def _write_shard(config, dataset, writer: _ShardWriter, folder: Path, epoch: int
         torch.save(stacked, tmp)
 
 
-def build_feature_cache(config, dataset, model: nn.Module, distiller, folder: Path, device: torch.device,
-                        progress: bool = True) -> Dict[str, int]:
-    """Write the missing shards of ``folder`` for ``config``'s pairs (``dataset``: the run's
-    :class:`~hift.data.pairs.PairDataset`); returns counts of shards ``built`` and ``kept``."""
-    check_cacheable(config, model)
+def build_feature_cache(config, data_config, dataset, model: nn.Module, distiller, folder: Path,
+                        device: torch.device, progress: bool = True) -> Dict[str, int]:
+    """Write the missing shards of ``folder`` for the run's pairs (``dataset``: its
+    :class:`~hift.data.pairs.PairDataset`, built from ``data_config``; ``config`` and ``model`` as
+    :func:`check_cacheable` accepts them); returns counts of shards ``built`` and ``kept`` and the ``seconds`` taken."""
     cache = config.feature_cache
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    _check_description(folder, cache_description(config, model, distiller))
+    _check_description(folder, cache_description(config, data_config, model, distiller))
     pair_epochs = cache.pair_epochs or config.epochs
     per_epoch = len(dataset)
     shards = [(e, s) for e in range(pair_epochs) for s in range((per_epoch + cache.shard_pairs - 1) // cache.shard_pairs)]
@@ -255,13 +244,14 @@ class CachedPairDataset(torch.utils.data.Dataset):
         return {k: v[row] for k, v in shard.items()}
 
 
-def prepare_feature_cache(config, dataset, model: nn.Module, distiller, folder: Path, device: torch.device,
-                          is_main: bool = True, wait=None, progress: bool = True) -> CachedPairDataset:
+def prepare_feature_cache(config, data_config, dataset, model: nn.Module, distiller, folder: Path,
+                          device: torch.device, is_main: bool = True, wait=None,
+                          progress: bool = True) -> CachedPairDataset:
     """Build what is missing of the cache (on the main process; ``wait`` then synchronises the
     others) and return its dataset."""
     check_cacheable(config, model)
     if is_main:
-        build_feature_cache(config, dataset, model, distiller, folder, device, progress)
+        build_feature_cache(config, data_config, dataset, model, distiller, folder, device, progress)
     if wait is not None:
         wait()
     cache = config.feature_cache

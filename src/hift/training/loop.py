@@ -50,7 +50,7 @@ from hift.training.distributed import (
     DistributedContext, all_reduce_mean, all_reduce_sum, barrier, broadcast_object, init_distributed,
     seed_everything, wrap_model,
 )
-from hift.training.feature_cache import model_inputs
+from hift.training.feature_cache import TrunkFeatureModel, cache_folder, model_inputs, prepare_feature_cache
 from hift.training.loss import LossSemantics, LossWeights, hift_loss
 from hift.training.schedule import (
     EpochSchedule, add_weight_decay, build_optimizer, format_schedule, keep_search_pass_statistics,
@@ -413,10 +413,8 @@ class Trainer:
         self.dataset = dataset if dataset is not None else build_pair_dataset(data_config, self.base_dir)
         self.dataset_source = self.dataset  # the crops' dataset, also when a feature cache serves the steps
         if config.feature_cache.enabled:
-            from hift.training.feature_cache import cache_folder, prepare_feature_cache
-
             self.dataset = prepare_feature_cache(
-                config, self.dataset, self.model, self.distiller, cache_folder(config, self.out_dir, self.base_dir),
+                config, data_config, self.dataset, self.model, self.distiller, cache_folder(config, self.out_dir, self.base_dir),
                 self.device, ctx.is_main, wait=lambda: barrier(ctx), progress=config.log.progress)
         self.steps_per_epoch = len(self.dataset) // config.batch_size
         if self.steps_per_epoch < 1:
@@ -535,8 +533,6 @@ class Trainer:
     def _network(self) -> torch.nn.Module:
         """What a step calls: the model, or its trunk-features entry when training from a feature cache."""
         if self.config.feature_cache.enabled:
-            from hift.training.feature_cache import TrunkFeatureModel
-
             return TrunkFeatureModel(self.model)
         return self.model
 
