@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from hift.deploy.bench import STAGES, bench_sequence, count_gflop_per_frame, load_bench_model, time_tracker
+from hift.deploy.fuse import CONV_ALGORITHMS
 
 SCHEMA = {"backend", "threads", "fps", "fps_spread", "stages_ms", "gflop_per_frame", "nominal_gflops", "peak_gflops",
           "roofline_ratio", "machine", "tracker_params"}
@@ -34,8 +35,7 @@ def test_bench_json_has_the_schema_and_compares_in_the_same_run(tmp_path):
     assert result["machine"]["cpu"] and result["machine"]["torch"] and isinstance(result["machine"]["isa"], list)
     assert result["nominal_gflops"] == pytest.approx(result["gflop_per_frame"] * result["fps"])
     assert result["roofline_ratio"] == pytest.approx(result["nominal_gflops"] / result["peak_gflops"])
-    assert {e["algorithm"] for e in result["conv_algorithms"]} <= {"direct", "direct_channels_last", "nnpack",
-                                                                   "nnpack_space_to_depth"}
+    assert {e["algorithm"] for e in result["conv_algorithms"]} <= set(CONV_ALGORITHMS)
 
 
 def test_gflop_count_matches_a_hand_count_of_alexnet_hift():

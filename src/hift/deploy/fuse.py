@@ -14,7 +14,11 @@ says what HiFT computes; everything here is about how fast:
   ``direct`` (oneDNN on the input as it comes), ``direct_nchw`` and ``direct_channels_last``
   (the same direct kernel in one memory layout), ``nnpack`` (FFT/Winograd, fewer multiplications than a
   direct convolution) and ``nnpack_space_to_depth`` (a stride-2 unpadded convolution as the
-  stride-1 one on the space-to-depth image, through NNPACK). Which one a layer uses is measured
+  stride-1 one on the space-to-depth image, through NNPACK), both also as ``..._1thread``
+  (NNPACK's thread pool can run slower on two threads than on one: 14.8 against 11.3 ms for
+  HiFT's 5x5 layer on a 2-core Xeon, same values) and ``winograd_2x2_3x3`` (a 3x3 stride-1
+  convolution as Winograd's F(2x2, 3x3): 16 matrix products over 4x4 input tiles, 2.25 times
+  fewer multiplications, :mod:`hift.deploy.winograd`). Which one a layer uses is measured
   on this machine at first use (:func:`tune_convolutions`), kept only when it stays within a
   few times the direct kernel's rounding error, and cached per CPU model, torch version and
   thread count in ``$HIFT_CACHE_DIR/conv_algorithms.json`` (default ``~/.cache/hift``), as
@@ -38,7 +42,10 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-CONV_ALGORITHMS = ("direct", "direct_nchw", "direct_channels_last", "nnpack", "nnpack_space_to_depth")
+from hift.deploy.winograd import SCHEMES, applicable_schemes, kernel_transform, winograd_conv2d
+
+CONV_ALGORITHMS = ("direct", "direct_nchw", "direct_channels_last", "nnpack", "nnpack_space_to_depth",
+                   "nnpack_1thread", "nnpack_space_to_depth_1thread") + tuple(SCHEMES)
 # A measured algorithm is used when its error against float64 stays within this many times the
 # direct kernel's error (FFT and Winograd round differently; a few times is float noise).
 MAX_ERROR_RATIO = 8.0
@@ -178,11 +185,13 @@ def applicable_algorithms(conv: nn.Conv2d, x_shape: Sequence[int], nnpack: bool)
              and conv.groups == 1 and conv.kernel_size[0] == conv.kernel_size[1])
     if conv.groups == 1 or conv.groups == conv.in_channels:
         names.append("direct_channels_last")
+    if plain and x_shape[0] == 1 and conv.stride == (1, 1) and conv.padding[0] == conv.padding[1]:
+        names += applicable_schemes(conv.kernel_size)
     if nnpack and plain and x_shape[0] == 1:
         if conv.stride == (1, 1) and conv.padding[0] == conv.padding[1]:
-            names.append("nnpack")
+            names += ["nnpack", "nnpack_1thread"]
         if conv.stride == (2, 2) and conv.padding == (0, 0):
-            names.append("nnpack_space_to_depth")
+            names += ["nnpack_space_to_depth", "nnpack_space_to_depth_1thread"]
     return names
 
 
@@ -195,6 +204,8 @@ def _weight_variant(conv: nn.Module, weight: torch.Tensor, algorithm: str) -> to
             cache[key] = weight.contiguous(memory_format=torch.channels_last)
         elif algorithm == "direct_nchw":
             cache[key] = weight.contiguous()
+        elif algorithm in SCHEMES:
+            cache[key] = kernel_transform(weight, SCHEMES[algorithm])
         elif algorithm == "nnpack_space_to_depth":
             kernel = weight.shape[-1]
             cache[key] = F.pixel_unshuffle(F.pad(weight.contiguous(), (0, kernel % 2, 0, kernel % 2)), 2).contiguous()
@@ -206,6 +217,13 @@ def _weight_variant(conv: nn.Module, weight: torch.Tensor, algorithm: str) -> to
 def run_convolution(conv: nn.Module, x: torch.Tensor, algorithm: str, weight: torch.Tensor,
                     bias: Optional[torch.Tensor]) -> torch.Tensor:
     """``conv``'s convolution of ``x`` with ``weight``/``bias`` by ``algorithm``."""
+    if algorithm.endswith("_1thread"):
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return run_convolution(conv, x, algorithm[:-len("_1thread")], weight, bias)
+        finally:
+            torch.set_num_threads(threads)
     if algorithm in ("nnpack", "nnpack_space_to_depth") and x.device.type == "cpu" and not torch.is_grad_enabled():
         bias = bias if bias is not None else torch.zeros(weight.shape[0], dtype=weight.dtype)
         if algorithm == "nnpack":
@@ -218,6 +236,8 @@ def run_convolution(conv: nn.Module, x: torch.Tensor, algorithm: str, weight: to
         out = torch._nnpack_spatial_convolution(image, _weight_variant(conv, weight, algorithm), bias, [0, 0], [1, 1])
         kernel = conv.kernel_size[0]
         return out[..., :(x.shape[-2] - kernel) // 2 + 1, :(x.shape[-1] - kernel) // 2 + 1]
+    if algorithm in SCHEMES and not torch.is_grad_enabled():
+        return winograd_conv2d(x, _weight_variant(conv, weight, algorithm), bias, conv.padding[0], SCHEMES[algorithm])
     if algorithm == "direct_channels_last":
         x = x.contiguous(memory_format=torch.channels_last)
         weight = _weight_variant(conv, weight, algorithm)
@@ -225,6 +245,15 @@ def run_convolution(conv: nn.Module, x: torch.Tensor, algorithm: str, weight: to
         x = x.contiguous()
         weight = _weight_variant(conv, weight, algorithm)
     return nn.Conv2d._conv_forward(conv, x, weight, bias)
+
+
+class ContiguousLinear(nn.Linear):
+    """``nn.Linear`` that hands its input to the matrix product contiguous: a (cells, 1, C) view
+    of a channels-first map (the encoder's feed-forward input) is otherwise multiplied as a batched
+    product with the weight copied per cell, several times slower than one matrix product."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.linear(x.contiguous(), self.weight, self.bias)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -248,8 +277,10 @@ def cpu_model() -> str:
 
 
 def machine_key(device: torch.device) -> str:
-    """What a measured choice depends on besides the layer: CPU model, torch, thread count."""
-    return f"{cpu_model()} | torch {torch.__version__} | {torch.get_num_threads()} threads | {device.type}"
+    """What a measured choice depends on besides the layer: CPU model, torch, thread count, and
+    the algorithms there were to choose from (a choice among fewer is measured again)."""
+    return (f"{cpu_model()} | torch {torch.__version__} | {torch.get_num_threads()} threads | {device.type}"
+            f" | {' '.join(CONV_ALGORITHMS)}")
 
 
 def layer_signature(conv: nn.Conv2d, x_shape: Sequence[int]) -> str:
@@ -396,6 +427,8 @@ def inference_copy(model: nn.Module, device: torch.device | str = "cpu", probe_s
             _make_tuned(module)
         elif _poolable(module):
             module.__class__ = StridedMaxPool2d
+        elif type(module) is nn.Linear:
+            module.__class__ = ContiguousLinear
     if device.type == "cpu":
         fast = fast.to(memory_format=torch.channels_last)
     return fast
