@@ -51,10 +51,6 @@ def add_parser(subparsers):
 
 
 def run(args) -> int:
-    from hift.deploy import prefer_passive_threads
-
-    if args.backend == "fused":
-        prefer_passive_threads()  # before torch is imported (NNPACK + OpenMP pools, see there)
     from hift.cli.common import set_threads
     from hift.deploy.bench import format_report, run_bench, write_json
 

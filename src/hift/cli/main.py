@@ -60,9 +60,12 @@ def _join_negative_values(argv):
 def main(argv=None) -> int:
     from hift.deploy import prefer_passive_threads
 
-    # before torch is imported: OpenMP threads that spin between parallel regions make every
-    # PyTorch path several times slower when the cores are shared (see hift.deploy)
-    prefer_passive_threads()
+    # before torch is imported: in training the data workers share the cores with the training
+    # process, whose spinning OpenMP threads would take their time (see hift.deploy); tracking
+    # runs alone, where spinning between the many short operations is faster
+    tokens = sys.argv[1:] if argv is None else list(argv)
+    if tokens[:1] == ["train"]:
+        prefer_passive_threads()
     # before cv2 is imported: OpenCV's own WARN lines (camera probing, DNN targets) and FFmpeg's
     # decoder chatter are not for the user; hift says what went wrong in its own line
     os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")

@@ -16,7 +16,9 @@ work on the machine only adds time). ``compare`` times a second backend in the s
 interleaved run by run, and gives the ratio of the medians. ``gflop_per_frame`` is counted with
 ``torch.utils.flop_counter.FlopCounterMode`` on the eager model (direct convolutions and matrix
 products, 2 FLOP per multiply-add); ``nominal_gflops`` = that count x fps, against
-``peak_gflops``, the best rate of a 2048^3 fp32 matrix product timed in the same run. FFT and
+``peak_gflops``, the best rate of a 2048^3 fp32 matrix product, timed before every repeat
+between the runs it is compared with (the median of those; a shared machine's speed drifts over
+a minute, so one reading at the start would compare two different machines). FFT and
 Winograd convolutions do fewer operations than the count assumes, so the nominal rate may pass
 the peak. The machine (CPU model, cores, ISA flags, library versions) goes in the result.
 """
@@ -300,7 +302,6 @@ def run_bench(weights: Optional[str] = None, backend: str = "fused", device: str
     init_box = tuple(float(v) for v in ground_truth[0])
     machine = machine_info()
 
-    peak = gemm_peak_gflops() if torch_device.type == "cpu" else float("nan")
     gflop = count_gflop_per_frame(model)
     names = [backend] + ([compare] if compare and compare != backend else [])
     trackers = {name: _make_tracker(name, model, params, torch_device) for name in names}
@@ -313,7 +314,10 @@ def run_bench(weights: Optional[str] = None, backend: str = "fused", device: str
     peer_runs: List[float] = []
     bar = tqdm(total=repeats * (len(names) + (peer is not None)), desc="hift bench", unit="run",
                disable=not progress, leave=False)
+    peaks: List[float] = []
     for _ in range(repeats):  # interleaved, so that the load on the machine falls on every backend alike
+        if torch_device.type == "cpu":
+            peaks.append(gemm_peak_gflops())
         for name, tracker in trackers.items():
             runs[name].append(time_tracker(tracker, sequence, init_box))
             bar.update()
@@ -321,6 +325,7 @@ def run_bench(weights: Optional[str] = None, backend: str = "fused", device: str
             peer_runs.append(time_peer(sequence, init_box, peer[1]))
             bar.update()
     bar.close()
+    peak = statistics.median(peaks) if peaks else float("nan")
 
     def summary(name):
         fps_runs = [fps for fps, _, _ in runs[name]]
@@ -349,6 +354,7 @@ def run_bench(weights: Optional[str] = None, backend: str = "fused", device: str
         "gflop_per_frame": gflop,
         "nominal_gflops": main["nominal_gflops"],
         "peak_gflops": peak,
+        "peak_gflops_runs": peaks,
         "roofline_ratio": main["roofline_ratio"],
         "tracker_params": "published" if params == TrackerParams() else params.__dict__.copy(),
         "frames": frames,
