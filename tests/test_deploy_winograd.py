@@ -1,7 +1,9 @@
 """Winograd F(2x2, 3x3), an algorithm the fused path may choose per layer: its transforms are
 exact rationals, it computes F.conv2d (float64 to 1e-12; float32 within 4 times the direct
-kernel's error), and the tuner offers it, with NNPACK's one-thread variants, and keeps the thread count."""
+kernel's error), and the tuner offers it, with NNPACK's one-thread variants, keeps the thread
+count, and chooses the layers that take most of the time again in place."""
 
+import time
 from fractions import Fraction
 
 import numpy as np
@@ -77,3 +79,28 @@ def test_a_one_thread_algorithm_gives_the_same_values_and_restores_the_thread_co
         expected = run_convolution(conv, x, "winograd_2x2_3x3", conv.weight, conv.bias)
         assert torch.equal(run_convolution(conv, x, "winograd_2x2_3x3_1thread", conv.weight, conv.bias), expected)
     assert torch.get_num_threads() == threads
+
+
+def test_the_layers_that_take_most_time_are_chosen_again_in_place():
+    from hift.deploy.fuse import choose_in_place
+
+    big, small = nn.Conv2d(4, 4, 3), nn.Conv2d(4, 4, 3)
+    big.algorithms, small.algorithms = {(8, 8): "direct"}, {(8, 8): "direct"}
+    tried = []
+
+    def step():  # in place, "direct" of the big layer costs the step 20 ms more (a layout change, say)
+        tried.append((big.algorithms[(8, 8)], small.algorithms[(8, 8)]))
+        time.sleep(0.021 if big.algorithms[(8, 8)] == "direct" else 0.001)
+
+    def entry(seconds, error_ratios):
+        return {"algorithm": "direct", "measured": {name: {"seconds": s, "error_ratio": e}
+                                                    for name, s, e in zip(("direct", "direct_nchw", "nnpack"), seconds, error_ratios)}}
+
+    big_entry = entry((1.0, 1.2, 0.5), (1.0, 1.0, 50.0))   # nnpack: fast alone but inaccurate
+    small_entry = entry((0.01, 0.012, 0.01), (1.0, 1.0, 1.0))
+    choose_in_place([(big, (8, 8), big_entry), (small, (8, 8), small_entry)], step)
+    assert big_entry["algorithm"] == big.algorithms[(8, 8)] == "direct_nchw"
+    assert set(big_entry["in_place_ms"]) == {"direct", "direct_nchw"}  # the inaccurate one is not tried
+    assert big_entry["in_place_ms"]["direct"] > big_entry["in_place_ms"]["direct_nchw"] + 10
+    assert "in_place_ms" not in small_entry and small.algorithms[(8, 8)] == "direct"  # under the share
+    assert {small_algorithm for _, small_algorithm in tried} == {"direct"}

@@ -53,6 +53,14 @@ MAX_ERROR_RATIO = 8.0
 MIN_SPEED_GAIN = 0.05
 # Side of the image on which an algorithm's rounding error is measured.
 ERROR_PROBE_SIDE = 24
+# A layer that takes at least this share of the measured layers' time is chosen again in place:
+# the whole search step timed with each of its candidates (those within IN_PLACE_SLOWER of the
+# fastest alone), so that the layout changes and thread hand-overs around it count too (alone, a
+# one-thread NNPACK layer measured 5.3 ms against 6.9 for oneDNN's; in place, the step was 4 ms
+# faster with oneDNN's, whose channels-last output the next pooling reads faster).
+IN_PLACE_SHARE = 0.05
+IN_PLACE_SLOWER = 2.0
+IN_PLACE_REPEATS = 5
 
 
 # ---------------------------------------------------------------------------------------------
@@ -377,6 +385,7 @@ def tune_convolutions(model: nn.Module, run_search_step, use_cache: bool = True)
     key = machine_key(device)
     known = cache.setdefault(key, {})
     report, changed = [], False
+    fresh: List[Tuple[nn.Module, Tuple[int, int], dict]] = []  # measured now: chosen again in place
     for (name, shape), (conv, channels_last) in seen.items():
         signature = layer_signature(conv, shape) + (" cl" if channels_last else "")
         candidates = applicable_algorithms(conv, shape, nnpack) if device.type == "cpu" else ["direct"]
@@ -393,9 +402,47 @@ def tune_convolutions(model: nn.Module, run_search_step, use_cache: bool = True)
         conv.algorithms[tuple(shape[-2:])] = algorithm
         entry["algorithm"] = algorithm
         report.append(entry)
+        if "measured" in entry:
+            fresh.append((conv, tuple(shape[-2:]), entry))
+    if fresh:
+        choose_in_place(fresh, run_search_step)
+        for conv, size, entry in fresh:
+            known[entry["signature"]] = entry["algorithm"]
     if changed and use_cache:
         _write_cache(path, cache)
     return report
+
+
+def choose_in_place(layers: List[Tuple[nn.Module, Tuple[int, int], dict]], run_search_step) -> None:
+    """Choose again, for the layers that take most of the time (:data:`IN_PLACE_SHARE`), by timing
+    the whole search step with each accurate candidate, interleaved, median of
+    :data:`IN_PLACE_REPEATS`; biggest layer first, the others as chosen so far. Updates each
+    entry's ``algorithm`` and adds ``in_place_ms`` (candidate: step milliseconds)."""
+    times = {id(entry): entry["measured"][entry["algorithm"]]["seconds"] for _, _, entry in layers}
+    total = sum(times.values())
+    for conv, size, entry in sorted(layers, key=lambda layer: -times[id(layer[2])]):
+        if times[id(entry)] < IN_PLACE_SHARE * total:
+            break
+        measured = entry["measured"]
+        accurate = {name: m["seconds"] for name, m in measured.items() if m["error_ratio"] <= MAX_ERROR_RATIO}
+        fastest = min(accurate.values())
+        candidates = [name for name, seconds in accurate.items() if seconds <= IN_PLACE_SLOWER * fastest]
+        if len(candidates) < 2:
+            continue
+        steps: Dict[str, List[float]] = {name: [] for name in candidates}
+        with torch.inference_mode():
+            for name in candidates:  # warm each (weight variants, NNPACK's buffers)
+                conv.algorithms[size] = name
+                run_search_step()
+            for _ in range(IN_PLACE_REPEATS):
+                for name in candidates:
+                    conv.algorithms[size] = name
+                    start = time.perf_counter()
+                    run_search_step()
+                    steps[name].append(time.perf_counter() - start)
+        medians = {name: sorted(values)[len(values) // 2] for name, values in steps.items()}
+        entry["algorithm"] = conv.algorithms[size] = min(medians, key=medians.get)
+        entry["in_place_ms"] = {name: round(1e3 * value, 3) for name, value in medians.items()}
 
 
 # ---------------------------------------------------------------------------------------------
