@@ -191,3 +191,26 @@ def test_track_runs_an_exported_folder_with_its_manifest(exported, tmp_path, cap
     capsys.readouterr()
     assert main(args + ["--backend", "fused"]) == 2
     assert "runs with --backend onnxruntime or int8" in capsys.readouterr().err
+
+
+def test_int8_keeps_a_depthwise_backbone_float32_and_quantizes_the_rest(tmp_path):
+    from hift.deploy.quantize import has_int8_dot_product, keeps_backbone_float, quantization_tag
+    from hift.models.config import ModelConfig
+    from hift.models.hift import build_model
+
+    shared_path("data", "train", "sequences")
+    assert not keeps_backbone_float(build_model(ModelConfig()))  # AlexNet: plain convolutions
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(backbone="nanotrack_v3_mobilenet", backbone_pretrained=False, d_model=64,
+                                    num_heads=2, feedforward_dim=128, head_groups=16, modulation_layout="fixed")).eval()
+    assert keeps_backbone_float(model)
+    assert quantization_tag(model).endswith("f" if has_int8_dot_product() else "fr")
+    make_onnx_backend(model, int8=True, directory=tmp_path, threads=2, calibration_frames=4)
+    graph = onnx.load(str(tmp_path / "search_int8.onnx")).graph
+    dequantized = {output for node in graph.node if node.op_type == "DequantizeLinear" for output in node.output}
+    convolutions = [node for node in graph.node if node.op_type == "Conv"]
+    backbone = [n for n in convolutions if n.name.startswith("/backbone/")]
+    head = [n for n in convolutions if n.name.startswith("/head/")]
+    assert backbone and head
+    assert not any(set(n.input) & dequantized for n in backbone)  # float32 weights and inputs
+    assert all(n.input[1] in dequantized for n in head)  # int8 weights

@@ -252,7 +252,10 @@ def make_onnx_backend(model: torch.nn.Module, int8: bool = False, directory: Opt
         directory = _onnx_cache_dir() / f"{model_fingerprint(model)}-v{LAYOUT_VERSION}"
     directory = Path(directory)
     template_path, search_path = directory / "template.onnx", directory / "search.onnx"
-    int8_path = directory / "search_int8.onnx"
+    from hift.deploy.quantize import quantization_tag
+
+    # in the cache the name says how it was quantized, so that a graph of other settings is not reused
+    int8_path = directory / (f"search_int8_{quantization_tag(model)}.onnx" if cached else "search_int8.onnx")
     if not (cached and template_path.is_file() and search_path.is_file()):
         try:
             paths = export_onnx(model, directory)
@@ -261,7 +264,7 @@ def make_onnx_backend(model: torch.nn.Module, int8: bool = False, directory: Opt
                 raise
             directory = Path(tempfile.mkdtemp(prefix="hift_onnx_"))  # cache folder not writable
             template_path, search_path, int8_path = (directory / "template.onnx", directory / "search.onnx",
-                                                     directory / "search_int8.onnx")
+                                                     directory / int8_path.name)
             paths = export_onnx(model, directory)
         template_path, search_path = paths["template"], paths["search"]
     if int8:

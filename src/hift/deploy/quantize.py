@@ -5,12 +5,19 @@ vectors; its accuracy is measured on DTB70 instead (see the issue notes).
 
 - What is quantized: every convolution with constant weights and every matrix product with a
   constant operand of ``search.onnx`` (backbone, down-sampling, transformer projections and FFN,
-  head towers). The depth-wise correlations (whose "weights" are the template features, an input)
-  and everything else (LayerNorm, softmax, GroupNorm) stay float32. The template graph stays
-  float32: it runs once per target.
-- Format: QDQ, weights int8 per output channel, activations uint8 (asymmetric). Weights use a
-  reduced 7-bit range: without VNNI (this AVX2 CPU) onnxruntime's u8s8 kernels use VPMADDUBSW,
-  whose 16-bit intermediate sums can saturate with full-range weights.
+  head towers), except a backbone built of depth-wise convolutions (EfficientNet-Lite0, MobileNetV3),
+  which stays float32 (:func:`keeps_backbone_float`). The depth-wise correlations (whose "weights"
+  are the template features, an input) and everything else (LayerNorm, softmax, GroupNorm) stay
+  float32. The template graph stays float32: it runs once per target.
+  Measured on the shipped EfficientNet-Lite0 model, int8 against fp32 on 48 crops of the held-out
+  selection sequences (training data; `score peak` = the same cell has the highest foreground
+  probability): everything quantized, the peak stays in 40% of the crops (mean largest change of
+  a cell's probability 0.42); the backbone alone quantized, 46%; the backbone's depth-wise
+  convolutions kept float32, 62%; the backbone float32 and the rest int8, 90% (0.03).
+- Format: QDQ, weights int8 per output channel, activations uint8 (asymmetric). Where the CPU has
+  no int8 dot-product instructions (VNNI, AMX), weights use a reduced 7-bit range: there
+  onnxruntime's u8s8 kernels use VPMADDUBSW, whose 16-bit intermediate sums can saturate with
+  full-range weights; with them the full range is used (on the same crops, 90% against 85%).
 - Calibration: MinMax over real crops, made like the tracker makes them: for each sequence in
   ``../shared/data/train/sequences`` a template from its first frame's ground truth, and search
   crops of later frames around the ground truth, with the ground-truth size (so the crops look like
@@ -27,6 +34,8 @@ import numpy as np
 from hift.errors import HiftError, InputError
 
 DEFAULT_CALIBRATION_FRAMES = 48
+# bumped when what is quantized, or how, changes (cached int8 graphs are made again)
+QUANTIZATION_VERSION = 2
 
 
 def default_data_root() -> Path:
@@ -120,6 +129,39 @@ class _CalibrationReader:
         self._iterator = iter(self.samples)
 
 
+def keeps_backbone_float(model) -> bool:
+    """True when the backbone has depth-wise convolutions (inverted-residual blocks), whose int8
+    static quantization moves the score peak (see the module docstring)."""
+    from torch import nn
+
+    return any(isinstance(m, nn.Conv2d) and m.groups > 1 and m.groups == m.in_channels
+               for m in model.backbone.modules())
+
+
+def has_int8_dot_product() -> bool:
+    """The CPU has VNNI or AMX int8 instructions (``/proc/cpuinfo`` flags; False where unknown)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return bool({"avx512_vnni", "avx_vnni", "amx_int8"} & set(line.split(":", 1)[1].split()))
+    except OSError:
+        pass
+    return False
+
+
+def quantization_tag(model) -> str:
+    """What the int8 graph of ``model`` depends on besides its weights (names cached graphs)."""
+    return f"q{QUANTIZATION_VERSION}{'f' if keeps_backbone_float(model) else ''}{'' if has_int8_dot_product() else 'r'}"
+
+
+def _backbone_nodes(model_path: Path) -> List[str]:
+    """Conv/MatMul/Gemm nodes of the exported backbone (the exporter names nodes by module path)."""
+    import onnx
+
+    graph = onnx.load(str(model_path)).graph
+    return [n.name for n in graph.node if n.op_type in ("Conv", "MatMul", "Gemm") and n.name.startswith("/backbone/")]
+
+
 def _nodes_with_dynamic_weights(model_path: Path) -> List[str]:
     """Conv nodes whose weight is not a constant: the depth-wise correlations with the template."""
     import onnx
@@ -152,6 +194,7 @@ def quantize_search_graph(model, search_path: Union[str, Path], out_path: Union[
         source = prepared
     except Exception:  # pre-processing only improves the graph; quantize the original without it
         source = search_path
+    excluded = _nodes_with_dynamic_weights(source) + (_backbone_nodes(source) if keeps_backbone_float(model) else [])
     reader = _CalibrationReader(template_path, pairs, progress)
     try:
         with atomic_path(out_path) as tmp:
@@ -160,11 +203,11 @@ def quantize_search_graph(model, search_path: Union[str, Path], out_path: Union[
                 quant_format=QuantFormat.QDQ,
                 op_types_to_quantize=["Conv", "MatMul", "Gemm"],
                 per_channel=True,
-                reduce_range=True,
+                reduce_range=not has_int8_dot_product(),
                 activation_type=QuantType.QUInt8,
                 weight_type=QuantType.QInt8,
                 calibrate_method=CalibrationMethod.MinMax,
-                nodes_to_exclude=_nodes_with_dynamic_weights(source),
+                nodes_to_exclude=excluded,
                 extra_options={"ActivationSymmetric": False, "WeightSymmetric": True},
             )
     except (RuntimeError, ValueError) as error:
