@@ -241,3 +241,14 @@ def test_launcher_environment_is_checked():
         launch_info({"RANK": "2", "WORLD_SIZE": "2", "LOCAL_RANK": "0", "MASTER_ADDR": "h", "MASTER_PORT": "1"})
     with pytest.raises(InputError, match="not an integer"):
         launch_info({"RANK": "x", "WORLD_SIZE": "2", "LOCAL_RANK": "0"})
+
+
+def test_a_width_the_head_groups_do_not_divide_is_refused_and_others_build():
+    from hift.models.config import ModelConfig
+    from hift.models.hift import build_model
+
+    with pytest.raises(ValueError, match="not divisible by head_groups 32"):
+        ModelConfig(d_model=48, num_heads=4)
+    # 48 channels, 16 head groups: builds (the released-layout GroupNorm takes gcd(32, 48) groups)
+    model = build_model(ModelConfig(d_model=48, num_heads=4, feedforward_dim=96, head_groups=16))
+    assert model.transformer.encoder_layers[0].unused_local_conv[1].num_groups == 16

@@ -42,3 +42,6 @@ class ModelConfig:
             raise ValueError(f"d_model {self.d_model} is not divisible by num_heads {self.num_heads}")
         if self.d_model % 2:
             raise ValueError("d_model must be even (half column, half row position embedding)")
+        if self.head_groups < 1 or self.d_model % self.head_groups:
+            raise ValueError(f"d_model {self.d_model} is not divisible by head_groups {self.head_groups} "
+                             "(the GroupNorm groups of the head towers)")

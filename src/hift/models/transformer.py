@@ -83,8 +83,10 @@ class EncoderLayer(nn.Module):
         self.self_attn = nn.MultiheadAttention(d_model, num_heads, dropout=dropout)
         self.modulation = Modulation(d_model, modulation_hidden) if use_modulation else None
         # In the released checkpoints but never used in the forward pass; kept so that a
-        # released file loads (and saves back) key for key.
-        self.unused_local_conv = nn.Sequential(nn.Conv2d(d_model, d_model, 3, padding=1), nn.GroupNorm(32, d_model))
+        # released file loads (and saves back) key for key. Its 32 groups (the released ones)
+        # leave no trace in the weights, so a width that 32 does not divide takes fewer.
+        self.unused_local_conv = nn.Sequential(nn.Conv2d(d_model, d_model, 3, padding=1),
+                                               nn.GroupNorm(math.gcd(32, d_model), d_model))
         self.feed_forward = FeedForward(d_model, feedforward_dim, dropout)
         self.norm_query = nn.LayerNorm(d_model)
         self.norm_attention = nn.LayerNorm(d_model)
