@@ -20,9 +20,10 @@ says what HiFT computes; everything here is about how fast:
   convolution as Winograd's F(2x2, 3x3): 16 matrix products over 4x4 input tiles, 2.25 times
   fewer multiplications, :mod:`hift.deploy.winograd`). Which one a layer uses is measured
   on this machine at first use (:func:`tune_convolutions`), kept only when it stays within a
-  few times the direct kernel's rounding error, and cached per CPU model, torch version and
-  thread count in ``$HIFT_CACHE_DIR/conv_algorithms.json`` (default ``~/.cache/hift``), as
-  cuDNN's benchmark mode does.
+  few times the direct kernel's rounding error; the layers that take most of the time are then
+  chosen again in place (:func:`choose_in_place`); the choices are cached per CPU model, torch
+  version, thread count and algorithm set in ``$HIFT_CACHE_DIR/conv_algorithms.json`` (default
+  ``~/.cache/hift``), as cuDNN's benchmark mode does.
 
 The backend that uses it (``hift.deploy.backends.FusedBackend``) runs the template branch once
 per target with the network as it is, and the search branch and head with the copy.
