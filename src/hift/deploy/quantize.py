@@ -10,14 +10,16 @@ vectors; its accuracy is measured on DTB70 instead (see the issue notes).
   are the template features, an input) and everything else (LayerNorm, softmax, GroupNorm) stay
   float32. The template graph stays float32: it runs once per target.
   Measured on the shipped EfficientNet-Lite0 model, int8 against fp32 on 48 crops of the held-out
-  selection sequences (training data; `score peak` = the same cell has the highest foreground
-  probability): everything quantized, the peak stays in 40% of the crops (mean largest change of
-  a cell's probability 0.42); the backbone alone quantized, 46%; the backbone's depth-wise
-  convolutions kept float32, 62%; the backbone float32 and the rest int8, 90% (0.03).
+  selection sequences (training data; ``scripts/int8_fidelity.py``; the score peak is the cell
+  with the highest foreground probability): everything quantized, the peak stays in 40% of the
+  crops (mean largest change of a cell's probability 0.42); the backbone float32 and the rest
+  int8, 90% (0.03). With percentile calibration, the backbone alone quantized kept 46% and the
+  backbone with its depth-wise convolutions float32 62%: the other backbone layers matter too.
 - Format: QDQ, weights int8 per output channel, activations uint8 (asymmetric). Where the CPU has
   no int8 dot-product instructions (VNNI, AMX), weights use a reduced 7-bit range: there
   onnxruntime's u8s8 kernels use VPMADDUBSW, whose 16-bit intermediate sums can saturate with
-  full-range weights; with them the full range is used (on the same crops, 90% against 85%).
+  full-range weights; with them the full range is used (on the same crops, 90% against 85%;
+  everything quantized, 40% against 33%).
 - Calibration: MinMax over real crops, made like the tracker makes them: for each sequence in
   ``../shared/data/train/sequences`` a template from its first frame's ground truth, and search
   crops of later frames around the ground truth, with the ground-truth size (so the crops look like
