@@ -16,6 +16,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import onnx
 import onnxruntime as ort
 import torch
 from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
@@ -80,7 +81,8 @@ def main() -> None:
     root = q.default_data_root() / "train" / "sequences"
     pairs = held_out_crops(root)
     reference = [foreground(c) for c in outputs(paths["template"], paths["search"], pairs)]
-    dynamic, backbone = q._nodes_with_dynamic_weights(prepared), q._backbone_nodes(prepared)
+    graph = onnx.load(str(prepared)).graph
+    dynamic, backbone = q._nodes_with_dynamic_weights(graph), q._backbone_nodes(graph)
     calibration = q.calibration_crops(None, q.DEFAULT_CALIBRATION_FRAMES)
     variants = {"everything quantized, 7-bit weights": (True, []), "everything quantized": (False, []),
                 "backbone float32": (False, backbone), "backbone float32, 7-bit weights": (True, backbone)}

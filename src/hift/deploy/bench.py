@@ -110,16 +110,9 @@ def gemm_peak_gflops(size: int = 2048, repeats: int = 5) -> float:
 
 def machine_info() -> dict:
     """CPU model, cores, ISA flags and library versions, so that figures from two machines can be told apart."""
-    from hift.deploy.fuse import cpu_model
+    from hift.deploy.fuse import cpu_flags, cpu_model
 
-    flags = set()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                flags = set(line.split(":", 1)[1].split())
-                break
-    except OSError:
-        pass
+    flags = cpu_flags()
     info = {"cpu": cpu_model(), "logical_cores": os.cpu_count(), "isa": [f for f in ISA_FLAGS if f in flags],
             "platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__,
             "numpy": np.__version__}
@@ -135,7 +128,9 @@ def machine_info() -> dict:
 
 def int8_support(isa: List[str]) -> str:
     """What the CPU offers int8 matrix products (what makes int8 worth having)."""
-    fast = [flag for flag in ("amx_int8", "avx512_vnni", "avx_vnni") if flag in isa]
+    from hift.deploy.quantize import INT8_DOT_PRODUCT_FLAGS
+
+    fast = [flag for flag in INT8_DOT_PRODUCT_FLAGS if flag in isa]
     if fast:
         return "int8 dot-product instructions: " + ", ".join(fast)
     return "no VNNI/AMX on this CPU: int8 runs on 16-bit multiply-add kernels, little faster than fp32"

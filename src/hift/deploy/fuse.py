@@ -35,6 +35,7 @@ import copy
 import json
 import os
 import platform
+import statistics
 import time
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -285,6 +286,17 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def cpu_flags() -> set:
+    """The CPU's ISA flags (``/proc/cpuinfo`` on Linux; empty where unknown)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
 def machine_key(device: torch.device) -> str:
     """What a measured choice depends on besides the layer: CPU model, torch, thread count, and
     the algorithms there were to choose from (a choice among fewer is measured again)."""
@@ -441,7 +453,7 @@ def choose_in_place(layers: List[Tuple[nn.Module, Tuple[int, int], dict]], run_s
                     start = time.perf_counter()
                     run_search_step()
                     steps[name].append(time.perf_counter() - start)
-        medians = {name: sorted(values)[len(values) // 2] for name, values in steps.items()}
+        medians = {name: statistics.median(values) for name, values in steps.items()}
         entry["algorithm"] = conv.algorithms[size] = min(medians, key=medians.get)
         entry["in_place_ms"] = {name: round(1e3 * value, 3) for name, value in medians.items()}
 

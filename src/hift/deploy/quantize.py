@@ -38,6 +38,8 @@ from hift.errors import HiftError, InputError
 DEFAULT_CALIBRATION_FRAMES = 48
 # bumped when what is quantized, or how, changes (cached int8 graphs are made again)
 QUANTIZATION_VERSION = 2
+# ISA flags of int8 dot-product instructions, with which full-range int8 weights are safe
+INT8_DOT_PRODUCT_FLAGS = ("amx_int8", "avx512_vnni", "avx_vnni")
 
 
 def default_data_root() -> Path:
@@ -141,14 +143,10 @@ def keeps_backbone_float(model) -> bool:
 
 
 def has_int8_dot_product() -> bool:
-    """The CPU has VNNI or AMX int8 instructions (``/proc/cpuinfo`` flags; False where unknown)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                return bool({"avx512_vnni", "avx_vnni", "amx_int8"} & set(line.split(":", 1)[1].split()))
-    except OSError:
-        pass
-    return False
+    """The CPU has VNNI or AMX int8 instructions (False where its flags are unknown)."""
+    from hift.deploy.fuse import cpu_flags
+
+    return bool(set(INT8_DOT_PRODUCT_FLAGS) & cpu_flags())
 
 
 def quantization_tag(model) -> str:
@@ -156,22 +154,26 @@ def quantization_tag(model) -> str:
     return f"q{QUANTIZATION_VERSION}{'f' if keeps_backbone_float(model) else ''}{'' if has_int8_dot_product() else 'r'}"
 
 
-def _backbone_nodes(model_path: Path) -> List[str]:
-    """Conv/MatMul/Gemm nodes of the exported backbone (the exporter names nodes by module path)."""
-    import onnx
-
-    graph = onnx.load(str(model_path)).graph
+def _backbone_nodes(graph) -> List[str]:
+    """Conv/MatMul/Gemm nodes of the exported backbone in an ONNX ``graph`` (the exporter names
+    nodes by module path)."""
     return [n.name for n in graph.node if n.op_type in ("Conv", "MatMul", "Gemm") and n.name.startswith("/backbone/")]
 
 
-def _nodes_with_dynamic_weights(model_path: Path) -> List[str]:
-    """Conv nodes whose weight is not a constant: the depth-wise correlations with the template."""
-    import onnx
-
-    graph = onnx.load(str(model_path)).graph
+def _nodes_with_dynamic_weights(graph) -> List[str]:
+    """Conv nodes of an ONNX ``graph`` whose weight is not a constant: the depth-wise correlations
+    with the template."""
     constants = {i.name for i in graph.initializer}
     constants |= {o for n in graph.node if n.op_type == "Constant" for o in n.output}
     return [n.name for n in graph.node if n.op_type == "Conv" and len(n.input) > 1 and n.input[1] not in constants]
+
+
+def excluded_nodes(model, graph_path: Union[str, Path]) -> List[str]:
+    """The nodes of the search graph at ``graph_path`` that stay float32 (module docstring)."""
+    import onnx
+
+    graph = onnx.load(str(graph_path)).graph
+    return _nodes_with_dynamic_weights(graph) + (_backbone_nodes(graph) if keeps_backbone_float(model) else [])
 
 
 def quantize_search_graph(model, search_path: Union[str, Path], out_path: Union[str, Path],
@@ -196,7 +198,7 @@ def quantize_search_graph(model, search_path: Union[str, Path], out_path: Union[
         source = prepared
     except Exception:  # pre-processing only improves the graph; quantize the original without it
         source = search_path
-    excluded = _nodes_with_dynamic_weights(source) + (_backbone_nodes(source) if keeps_backbone_float(model) else [])
+    excluded = excluded_nodes(model, source)
     reader = _CalibrationReader(template_path, pairs, progress)
     try:
         with atomic_path(out_path) as tmp:
