@@ -76,7 +76,7 @@ def _reference_outputs_of(fast, vectors, tag):
     with torch.inference_mode():
         template = fast.extract(torch.from_numpy(vectors[f"{tag}_z"]))
         search = torch.from_numpy(vectors[f"{tag}_x"])
-        tune_convolutions(fast, lambda: fast.head_forward(fast.extract(search), template))
+        tune_convolutions(fast, search, template)
         return fast.head_forward(fast.extract(search), template)
 
 
@@ -132,6 +132,58 @@ def test_an_inaccurate_or_slower_algorithm_is_not_chosen():
                              "nnpack": {"seconds": 0.98, "error_ratio": 2.0}}) == "direct"
     assert choose_algorithm({"direct": {"seconds": 1.0, "error_ratio": 1.0},
                              "nnpack": {"seconds": 0.5, "error_ratio": 2.0}}) == "nnpack"
+
+
+def test_choices_that_move_the_network_output_are_undone(monkeypatch):
+    # each layer's choice passes alone (reported as accurate), but the chosen algorithm adds 0.1%
+    # noise: the step's check against float64 must fall back until the step is accurate again
+    from hift.deploy import fuse
+
+    torch.manual_seed(4)
+    source = _randomise_batchnorm(build_model(ModelConfig()))
+    rng = torch.Generator().manual_seed(0)
+    search = (torch.rand(1, 3, 287, 287, generator=rng) * 255).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        template = source.extract(torch.rand(1, 3, 127, 127, generator=rng) * 255)
+    real = fuse.run_convolution
+
+    def noisy(conv, x, algorithm, weight, bias):
+        out = real(conv, x, algorithm, weight, bias)
+        if algorithm != "winograd_2x2_3x3":
+            return out
+        noise = torch.randn(out.shape, generator=torch.Generator().manual_seed(1))
+        return out + 1e-3 * float(out.abs().max()) * noise
+
+    def tuned_step(fast):
+        with torch.inference_mode():
+            return fast.head_forward(fast.extract(search), template)
+
+    monkeypatch.setattr(fuse, "measure_algorithms", lambda conv, shape, candidates, channels_last: {
+        name: {"seconds": 0.5 if name == "winograd_2x2_3x3" else 1.0, "error_ratio": 1.0}
+        for name in candidates if name in ("direct", "winograd_2x2_3x3")})
+    monkeypatch.setattr(fuse, "choose_in_place", lambda layers, step: None)
+    # unskewed, Winograd's own rounding is within the budget: the choice is kept
+    fast = inference_copy(source)
+    kept = tune_convolutions(fast, search, template, use_cache=False)
+    assert any(entry["algorithm"] == "winograd_2x2_3x3" for entry in kept)
+    assert not any("reverted_from" in entry for entry in kept)
+    accurate = tuned_step(fast)
+
+    monkeypatch.setattr(fuse, "run_convolution", noisy)
+    fast = inference_copy(source)
+    report = tune_convolutions(fast, search, template, use_cache=False)
+    undone = [entry for entry in report if entry.get("reverted_from") == "winograd_2x2_3x3"]
+    assert undone and all(entry["algorithm"] == "direct" for entry in undone)
+    error = report[0]["network_error"]
+    assert error["tuned"] <= max(fuse.NETWORK_ERROR_RATIO * error["direct_nchw"], fuse.NETWORK_ERROR_FLOOR)
+    budget = max(fuse.NETWORK_ERROR_RATIO * error["direct_nchw"], fuse.NETWORK_ERROR_FLOOR)
+    assert fuse.output_error(tuned_step(fast), accurate) <= 2 * budget
+    # the layer-by-layer choice alone, before the check, is what it mended
+    names = {entry["layer"] for entry in undone}
+    for name, module in fast.named_modules():
+        if name in names:
+            module.algorithms = {size: "winograd_2x2_3x3" for size in module.algorithms}
+    assert fuse.output_error(tuned_step(fast), accurate) > 2 * budget
 
 
 def test_fused_backend_returns_float32_numpy_of_the_protocol_shapes(model, reference_run):

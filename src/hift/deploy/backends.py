@@ -114,8 +114,7 @@ class FusedBackend(EagerBackend):
         from hift.deploy.fuse import tune_convolutions
 
         image = self._tensor(search_patch)
-        self.conv_algorithms = tune_convolutions(
-            self.model, lambda: self.model.head_forward(self.model.extract(image), self.template_features))
+        self.conv_algorithms = tune_convolutions(self.model, image, self.template_features)
         self._tuned_sizes.add(size)
 
     def features(self, search_patch: np.ndarray):

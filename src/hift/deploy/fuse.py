@@ -23,7 +23,10 @@ says what HiFT computes; everything here is about how fast:
   few times the direct kernel's rounding error; the layers that take most of the time are then
   chosen again in place (:func:`choose_in_place`); the choices are cached per CPU model, torch
   version, thread count and algorithm set in ``$HIFT_CACHE_DIR/conv_algorithms.json`` (default
-  ``~/.cache/hift``), as cuDNN's benchmark mode does.
+  ``~/.cache/hift``), as cuDNN's benchmark mode does. Because rounding errors compound through
+  the network, the whole search step is then checked against float64 on the crop it was tuned
+  on, and choices are undone until it is as accurate as the direct kernels' step, within a
+  small factor (:func:`keep_network_accuracy`).
 
 The backend that uses it (``hift.deploy.backends.FusedBackend``) runs the template branch once
 per target with the network as it is, and the search branch and head with the copy.
@@ -375,14 +378,21 @@ def choose_algorithm(measured: Dict[str, dict]) -> str:
     return best if accurate[best] < (1 - MIN_SPEED_GAIN) * direct else "direct"
 
 
-def tune_convolutions(model: nn.Module, run_search_step, use_cache: bool = True) -> List[dict]:
-    """Give every tuned convolution of ``model`` that ``run_search_step()`` reaches its measured
-    algorithm for the input size it sees there (cached per machine, see the module docstring).
+def tune_convolutions(model: nn.Module, search_image: torch.Tensor, template_features: Sequence[torch.Tensor],
+                      use_cache: bool = True) -> List[dict]:
+    """Give every tuned convolution of ``model`` that its search step (``head_forward(extract(
+    search_image), template_features)``) reaches its measured algorithm for the input size it sees
+    there (cached per machine, see the module docstring), then check the whole step's accuracy on
+    this input (:func:`keep_network_accuracy`).
 
     Returns one entry per (layer, input size): name, signature, algorithm and, when measured now,
-    the measurements."""
+    the measurements; an entry whose choice the accuracy check undid names it in ``reverted_from``."""
     global _RECORDING
     device = next(model.parameters()).device
+
+    def run_search_step():
+        return model.head_forward(model.extract(search_image), template_features)
+
     names = {module: name for name, module in model.named_modules()}
     _RECORDING = []
     try:
@@ -399,6 +409,7 @@ def tune_convolutions(model: nn.Module, run_search_step, use_cache: bool = True)
     known = cache.setdefault(key, {})
     report, changed = [], False
     fresh: List[Tuple[nn.Module, Tuple[int, int], dict]] = []  # measured now: chosen again in place
+    layers: List[Tuple[nn.Module, Tuple[int, int], dict]] = []
     for (name, shape), (conv, channels_last) in seen.items():
         signature = layer_signature(conv, shape) + (" cl" if channels_last else "")
         candidates = applicable_algorithms(conv, shape, nnpack) if device.type == "cpu" else ["direct"]
@@ -415,15 +426,92 @@ def tune_convolutions(model: nn.Module, run_search_step, use_cache: bool = True)
         conv.algorithms[tuple(shape[-2:])] = algorithm
         entry["algorithm"] = algorithm
         report.append(entry)
+        layers.append((conv, tuple(shape[-2:]), entry))
         if "measured" in entry:
-            fresh.append((conv, tuple(shape[-2:]), entry))
+            fresh.append(layers[-1])
     if fresh:
         choose_in_place(fresh, run_search_step)
         for conv, size, entry in fresh:
             known[entry["signature"]] = entry["algorithm"]
+    if device.type == "cpu":
+        # not cached: the check is about this network on this input, the cache about layers
+        keep_network_accuracy(model, layers, search_image, template_features)
     if changed and use_cache:
         _write_cache(path, cache)
     return report
+
+
+# The tuned search step's largest relative deviation from float64 may be this many times that of
+# the same step with every convolution by the NCHW direct kernel (eager PyTorch's) ...
+NETWORK_ERROR_RATIO = 3.0
+# ... or this much, whichever is more (a step whose direct error is tiny need not be tinier).
+NETWORK_ERROR_FLOOR = 1e-5
+# Each convolution algorithm's fallback when the step is not accurate enough.
+FALLBACK = {"direct": "direct_nchw", "direct_channels_last": "direct_nchw"}
+
+
+def output_error(outputs, exact) -> float:
+    """Largest ``|got - exact| / (1 + |exact|)`` over the tensors of two step outputs (a dict, a
+    sequence or one tensor), the form of the reference tests' bound."""
+    if isinstance(outputs, dict):
+        outputs, exact = list(outputs.values()), [exact[name] for name in outputs]
+    elif isinstance(outputs, torch.Tensor):
+        outputs, exact = [outputs], [exact]
+    return max(float(((got.double() - want.double()).abs() / (1 + want.double().abs())).max())
+               for got, want in zip(outputs, exact))
+
+
+def keep_network_accuracy(model: nn.Module, layers: List[Tuple[nn.Module, Tuple[int, int], dict]],
+                          search_image: torch.Tensor, template_features: Sequence[torch.Tensor]) -> None:
+    """Undo algorithm choices until the search step on this input is within
+    :data:`NETWORK_ERROR_RATIO` (or :data:`NETWORK_ERROR_FLOOR`) of the NCHW direct kernels'
+    deviation from float64.
+
+    Each layer is measured alone (:func:`measure_algorithms`), but errors compound through the
+    network: choices that each passed alone once moved the published network's ``cls2`` 2.2e-4
+    from the reference on its noise crop, where the reference tests allow 1e-4.
+    Greedy: each round makes the one fallback (:data:`FALLBACK`, anything else -> ``direct``)
+    that lowers the step's error most. Sets ``reverted_from`` (and the new ``algorithm``) in the
+    entries it changes and ``network_error`` (tuned, direct) in the first."""
+    if not layers:
+        return
+    exact_model = copy.deepcopy(model).double()
+    for module in exact_model.modules():
+        if isinstance(module, TunedConv):
+            module.algorithms = {}  # the direct kernel, in float64
+    with torch.inference_mode():
+        exact = exact_model.head_forward(exact_model.extract(search_image.double()),
+                                         [feature.double() for feature in template_features])
+        del exact_model
+
+        def step_error() -> float:
+            return output_error(model.head_forward(model.extract(search_image), template_features), exact)
+
+        chosen = [conv.algorithms[size] for conv, size, _ in layers]
+        for conv, size, _ in layers:
+            conv.algorithms[size] = "direct_nchw"
+        direct_error = step_error()
+        for (conv, size, _), algorithm in zip(layers, chosen):
+            conv.algorithms[size] = algorithm
+        budget = max(NETWORK_ERROR_RATIO * direct_error, NETWORK_ERROR_FLOOR)
+        error = step_error()
+        while error > budget:
+            trials = {}
+            for index, (conv, size, _) in enumerate(layers):
+                current = conv.algorithms[size]
+                if current == "direct_nchw":
+                    continue
+                conv.algorithms[size] = FALLBACK.get(current, "direct")
+                trials[index] = step_error()
+                conv.algorithms[size] = current
+            if not trials:
+                break
+            index = min(trials, key=trials.get)
+            conv, size, entry = layers[index]
+            entry.setdefault("reverted_from", entry["algorithm"])
+            entry["algorithm"] = conv.algorithms[size] = FALLBACK.get(conv.algorithms[size], "direct")
+            error = trials[index]
+    layers[0][2]["network_error"] = {"tuned": error, "direct_nchw": direct_error}
 
 
 def choose_in_place(layers: List[Tuple[nn.Module, Tuple[int, int], dict]], run_search_step) -> None:
