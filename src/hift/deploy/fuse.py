@@ -18,7 +18,9 @@ says what HiFT computes; everything here is about how fast:
   (NNPACK's thread pool can run slower on two threads than on one: 14.8 against 11.3 ms for
   HiFT's 5x5 layer on a 2-core Xeon, same values) and ``winograd_2x2_3x3`` (a 3x3 stride-1
   convolution as Winograd's F(2x2, 3x3): 16 matrix products over 4x4 input tiles, 2.25 times
-  fewer multiplications, :mod:`hift.deploy.winograd`). Which one a layer uses is measured
+  fewer multiplications, :mod:`hift.deploy.winograd`) and ``fft_12``/``fft_16`` (a stride-1
+  convolution of a 5x5 or larger kernel by tiled FFT on 12x12 or 16x16 tiles, 6 times fewer
+  multiplications for a 5x5 kernel, :mod:`hift.deploy.fft`). Which one a layer uses is measured
   on this machine at first use (:func:`tune_convolutions`), kept only when it stays within a
   few times the direct kernel's rounding error; the layers that take most of the time are then
   chosen again in place (:func:`choose_in_place`); the choices are cached per CPU model, torch
@@ -47,10 +49,14 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from hift.deploy import fft
 from hift.deploy.winograd import SCHEMES, applicable_schemes, kernel_transform, winograd_conv2d
 
+FFT_ALGORITHMS = {f"fft_{tile}": tile for tile in fft.TILES}
 CONV_ALGORITHMS = ("direct", "direct_nchw", "direct_channels_last", "nnpack", "nnpack_space_to_depth",
-                   "nnpack_1thread", "nnpack_space_to_depth_1thread") + tuple(SCHEMES)
+                   "nnpack_1thread", "nnpack_space_to_depth_1thread") + tuple(SCHEMES) + tuple(FFT_ALGORITHMS)
+# Kernel sides the FFT convolution is offered for (on 3x3 layers it ran 2-3x slower than Winograd).
+FFT_MIN_KERNEL = 5
 # A measured algorithm is used when its error against float64 stays within this many times the
 # direct kernel's error (FFT and Winograd round differently; a few times is float noise).
 MAX_ERROR_RATIO = 8.0
@@ -200,6 +206,8 @@ def applicable_algorithms(conv: nn.Conv2d, x_shape: Sequence[int], nnpack: bool)
         names.append("direct_channels_last")
     if plain and x_shape[0] == 1 and conv.stride == (1, 1) and conv.padding[0] == conv.padding[1]:
         names += applicable_schemes(conv.kernel_size)
+        names += [name for name, tile in FFT_ALGORITHMS.items()
+                  if FFT_MIN_KERNEL <= conv.kernel_size[0] and fft.valid_outputs(tile, conv.kernel_size[0]) >= 4]
     if nnpack and plain and x_shape[0] == 1:
         if conv.stride == (1, 1) and conv.padding[0] == conv.padding[1]:
             names += ["nnpack", "nnpack_1thread"]
@@ -219,6 +227,8 @@ def _weight_variant(conv: nn.Module, weight: torch.Tensor, algorithm: str) -> to
             cache[key] = weight.contiguous()
         elif algorithm in SCHEMES:
             cache[key] = kernel_transform(weight, SCHEMES[algorithm])
+        elif algorithm in FFT_ALGORITHMS:
+            cache[key] = fft.kernel_transform(weight, FFT_ALGORITHMS[algorithm])
         elif algorithm == "nnpack_space_to_depth":
             kernel = weight.shape[-1]
             cache[key] = F.pixel_unshuffle(F.pad(weight.contiguous(), (0, kernel % 2, 0, kernel % 2)), 2).contiguous()
@@ -251,6 +261,9 @@ def run_convolution(conv: nn.Module, x: torch.Tensor, algorithm: str, weight: to
         return out[..., :(x.shape[-2] - kernel) // 2 + 1, :(x.shape[-1] - kernel) // 2 + 1]
     if algorithm in SCHEMES and not torch.is_grad_enabled():
         return winograd_conv2d(x, _weight_variant(conv, weight, algorithm), bias, conv.padding[0], SCHEMES[algorithm])
+    if algorithm in FFT_ALGORITHMS and not torch.is_grad_enabled():
+        return fft.fft_conv2d(x, _weight_variant(conv, weight, algorithm), bias, conv.kernel_size[0], conv.padding[0],
+                              FFT_ALGORITHMS[algorithm])
     if algorithm == "direct_channels_last":
         x = x.contiguous(memory_format=torch.channels_last)
         weight = _weight_variant(conv, weight, algorithm)

@@ -141,7 +141,9 @@ def winograd_conv2d(x: torch.Tensor, kernel: torch.Tensor, bias: Optional[torch.
     out = out.permute(2, 0, 3, 1, 4).reshape(m * tiles_h, m * tiles_w, outputs)
     if out.shape[0] != out_h or out.shape[1] != out_w:
         out = out[:out_h, :out_w].contiguous()
-    return out.permute(2, 0, 1)[None]
+    # the strides of a channels_last tensor, the batch's included (oneDNN reads a batch stride of
+    # C, as permute()[None] gives, as NCHW and converts)
+    return out.as_strided((1, outputs, out_h, out_w), (out_h * out_w * outputs, 1, out_w * outputs, outputs))
 
 
 def applicable_schemes(kernel_size: Sequence[int]) -> Tuple[str, ...]:

@@ -13,6 +13,10 @@ def depthwise_xcorr(search: torch.Tensor, template: torch.Tensor) -> torch.Tenso
     if template.shape[0] != search.shape[0]:
         template = template.expand(search.shape[0], -1, -1, -1)
         batch = search.shape[0]
+    if batch == 1:
+        # no reshape of the search map: reshaping a channels_last map gives its batch dimension a
+        # stride that oneDNN takes for NCHW, which costs a copy and an NCHW output
+        return F.conv2d(search, template.reshape(channels, 1, template.shape[2], template.shape[3]), groups=channels)
     out = F.conv2d(
         search.reshape(1, batch * channels, search.shape[2], search.shape[3]),
         template.reshape(batch * channels, 1, template.shape[2], template.shape[3]),
