@@ -6,8 +6,8 @@ says what HiFT computes; everything here is about how fast:
 
 - BatchNorm is folded into the weights of the convolution before it (:func:`fold_batchnorm`,
   checked against the unfolded copy on a probe input);
-- 3x3/stride-2 max-pooling layers run as maxima of strided views (same values; ATen's NCHW
-  pooling kernel is several times slower on a CPU);
+- 3x3/stride-2 max-pooling layers on NCHW maps run as maxima of strided views (same values;
+  ATen's NCHW pooling kernel is several times slower on a CPU; its channels-last one is kept);
 - on a CPU the copy holds its weights and activations in channels_last memory, where oneDNN's
   depth-wise and most other kernels are fastest;
 - every convolution gets an algorithm as a setting per input size (:class:`TunedConv`):
@@ -134,9 +134,14 @@ def strided_max_pool(x: torch.Tensor, kernel: int, stride: int) -> torch.Tensor:
 
 
 class StridedMaxPool2d(nn.MaxPool2d):
-    """``nn.MaxPool2d`` (unpadded, no dilation, floor mode) computed by :func:`strided_max_pool`."""
+    """``nn.MaxPool2d`` (unpadded, no dilation, floor mode) computed by :func:`strided_max_pool`
+    on an NCHW input; a channels_last one goes to ATen's channels-last kernel, which vectorises
+    over channels and took half the time of the strided maxima there (96 x 139 x 139: 1.1 against
+    2.1 ms, 2 threads)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() == 4 and x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous():
+            return super().forward(x)
         return strided_max_pool(x, _single(self.kernel_size), _single(self.stride))
 
 
