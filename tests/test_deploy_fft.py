@@ -66,3 +66,16 @@ def test_the_tuner_offers_fft_for_large_stride_1_kernels_and_runs_it():
         for algorithm in ("fft_12", "fft_16"):
             torch.testing.assert_close(run_convolution(conv, x, algorithm, conv.weight, conv.bias), expected,
                                        rtol=1e-4, atol=1e-5)
+
+
+def test_the_weight_forms_of_unchosen_algorithms_are_freed():
+    from hift.deploy.fuse import drop_unused_weight_variants
+
+    conv = nn.Conv2d(6, 5, 5).eval()
+    x = torch.randn(1, 6, 20, 20)
+    with torch.inference_mode():
+        for algorithm in ("fft_12", "fft_16", "direct_nchw"):
+            run_convolution(conv, x, algorithm, conv.weight, conv.bias)
+    conv.algorithms = {(20, 20): "fft_16"}
+    drop_unused_weight_variants(conv)
+    assert [key[0] for key in conv._weight_variants] == ["fft_16"]

@@ -242,6 +242,15 @@ def _weight_variant(conv: nn.Module, weight: torch.Tensor, algorithm: str) -> to
     return cache[key]
 
 
+def drop_unused_weight_variants(conv: nn.Module) -> None:
+    """Free the weight forms of the algorithms ``conv`` was measured with but does not use (an
+    FFT form of HiFT's 5x5 layer holds 57 MB)."""
+    used = {name[:-len("_1thread")] if name.endswith("_1thread") else name for name in conv.algorithms.values()}
+    variants = conv.__dict__.get("_weight_variants", {})
+    for key in [key for key in variants if key[0] not in used]:
+        del variants[key]
+
+
 def run_convolution(conv: nn.Module, x: torch.Tensor, algorithm: str, weight: torch.Tensor,
                     bias: Optional[torch.Tensor]) -> torch.Tensor:
     """``conv``'s convolution of ``x`` with ``weight``/``bias`` by ``algorithm``."""
@@ -454,6 +463,8 @@ def tune_convolutions(model: nn.Module, search_image: torch.Tensor, template_fea
     if device.type == "cpu":
         # not cached: the check is about this network on this input, the cache about layers
         keep_network_accuracy(model, layers, search_image, template_features)
+    for conv, _, _ in layers:
+        drop_unused_weight_variants(conv)
     if changed and use_cache:
         _write_cache(path, cache)
     return report
