@@ -44,6 +44,20 @@ def backends_of(model, onnx_dir):
     yield "onnxruntime", make_onnx_backend(model, directory=onnx_dir, threads=1)
 
 
+def float32_rounding(out_channels, in_channels, kernel, side, seed, convolve):
+    """(largest float32 error of ``convolve(x, weight)``, that of the NCHW direct kernel) against
+    float64, on a layer of these sizes with post-ReLU channels_last input."""
+    import torch
+    from torch.nn import functional as F
+
+    generator = torch.Generator().manual_seed(seed)
+    weight = torch.randn(out_channels, in_channels, kernel, kernel, generator=generator) * 0.02
+    x = torch.relu(torch.randn(1, in_channels, side, side, generator=generator)).contiguous(memory_format=torch.channels_last)
+    exact = F.conv2d(x.double(), weight.double())
+    direct = (F.conv2d(x.contiguous(), weight).double() - exact).abs().max()
+    return float((convolve(x, weight).double() - exact).abs().max()), float(direct)
+
+
 def track_reference_sequence(tracker, frames, outputs):
     """Run ``tracker`` over the reference frames from the reference init box: (boxes, scores),
     the first entries being the init box and None, as in tracker_outputs.json."""

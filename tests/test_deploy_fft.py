@@ -8,6 +8,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from conftest import float32_rounding
 from hift.deploy.fft import fft_conv2d, inverse_matrices, kernel_transform, valid_outputs
 from hift.deploy.fuse import applicable_algorithms, run_convolution
 
@@ -41,15 +42,11 @@ def test_the_inverse_matrices_invert_the_real_fft_on_the_valid_outputs():
 
 
 def test_fft_rounds_no_worse_than_the_direct_kernel_in_float32():
-    # HiFT's layer 2 (96 -> 256, 5x5 on 69 x 69) on post-ReLU activations
-    generator = torch.Generator().manual_seed(5)
-    weight = torch.randn(256, 96, 5, 5, generator=generator) * 0.02
-    x = torch.relu(torch.randn(1, 96, 69, 69, generator=generator)).contiguous(memory_format=torch.channels_last)
-    exact = F.conv2d(x.double(), weight.double())
-    direct = (F.conv2d(x.contiguous(), weight).double() - exact).abs().max()
+    # HiFT's layer 2 (96 -> 256, 5x5 on 69 x 69)
     for tile in (12, 16):
-        fft = (fft_conv2d(x, kernel_transform(weight, tile), None, 5, 0, tile).double() - exact).abs().max()
-        assert fft <= 1.5 * direct, (tile, float(fft), float(direct))
+        fft, direct = float32_rounding(256, 96, 5, 69, 5, lambda x, weight: fft_conv2d(
+            x, kernel_transform(weight, tile), None, 5, 0, tile))
+        assert fft <= 1.5 * direct, (tile, fft, direct)
 
 
 def test_the_tuner_offers_fft_for_large_stride_1_kernels_and_runs_it():

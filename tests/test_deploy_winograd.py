@@ -12,6 +12,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from conftest import float32_rounding
 from hift.deploy.fuse import applicable_algorithms, run_convolution
 from hift.deploy.winograd import (SCHEMES, WinogradScheme, bias_frequency, kernel_transform, winograd_conv2d,
                                   winograd_matrices)
@@ -51,14 +52,10 @@ def test_winograd_equals_conv2d_in_float64(channels, outputs, height, width, pad
 
 
 def test_winograd_rounds_within_a_few_times_the_direct_kernel_in_float32():
-    # HiFT's layer 4 (384 -> 384, 30 x 30) on post-ReLU activations
-    generator = torch.Generator().manual_seed(4)
-    weight = torch.randn(384, 384, 3, 3, generator=generator) * 0.02
-    x = torch.relu(torch.randn(1, 384, 30, 30, generator=generator)).contiguous(memory_format=torch.channels_last)
-    exact = F.conv2d(x.double(), weight.double())
-    direct = (F.conv2d(x.contiguous(), weight).double() - exact).abs().max()
-    winograd = (winograd_conv2d(x, kernel_transform(weight, F2_3), None, 0, F2_3).double() - exact).abs().max()
-    assert winograd <= 4 * direct, (float(winograd), float(direct))
+    # HiFT's layer 4 (384 -> 384, 30 x 30)
+    winograd, direct = float32_rounding(384, 384, 3, 30, 4, lambda x, weight: winograd_conv2d(
+        x, kernel_transform(weight, F2_3), None, 0, F2_3))
+    assert winograd <= 4 * direct, (winograd, direct)
 
 
 def test_the_tuner_offers_winograd_for_3x3_stride_1_only():
