@@ -101,3 +101,23 @@ def test_the_layers_that_take_most_time_are_chosen_again_in_place():
     assert big_entry["in_place_ms"]["direct"] > big_entry["in_place_ms"]["direct_nchw"] + 10
     assert "in_place_ms" not in small_entry and small.algorithms[(8, 8)] == "direct"  # under the share
     assert {small_algorithm for _, small_algorithm in tried} == {"direct"}
+
+
+def test_in_place_keeps_the_choice_made_alone_unless_another_is_clearly_faster():
+    from hift.deploy.fuse import IN_PLACE_MARGIN, choose_in_place
+
+    conv = nn.Conv2d(4, 4, 3)
+    conv.algorithms = {(8, 8): "winograd_2x2_3x3"}
+    step_ms = {"winograd_2x2_3x3": 20.0, "direct": 20.0 * (1 - IN_PLACE_MARGIN / 3)}  # within noise
+
+    def step():
+        time.sleep(step_ms[conv.algorithms[(8, 8)]] / 1e3)
+
+    measured = {"direct": {"seconds": 1.0, "error_ratio": 1.0}, "winograd_2x2_3x3": {"seconds": 0.5, "error_ratio": 2.0}}
+    entry = {"algorithm": "winograd_2x2_3x3", "measured": measured}
+    choose_in_place([(conv, (8, 8), entry)], step)
+    assert entry["algorithm"] == "winograd_2x2_3x3"
+    step_ms["direct"] = 10.0  # clearly faster in place: it wins
+    entry = {"algorithm": "winograd_2x2_3x3", "measured": measured}
+    choose_in_place([(conv, (8, 8), entry)], step)
+    assert entry["algorithm"] == "direct"

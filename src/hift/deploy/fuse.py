@@ -40,7 +40,6 @@ import copy
 import json
 import os
 import platform
-import statistics
 import time
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -72,6 +71,11 @@ ERROR_PROBE_SIDE = 24
 IN_PLACE_SHARE = 0.05
 IN_PLACE_SLOWER = 2.0
 IN_PLACE_REPEATS = 5
+# In place, another candidate replaces the one chosen alone only when the step is at least this
+# share faster with it (Winograd on layer 3, 1.5x the direct kernel's speed alone, once lost to it
+# in place by 1.6%: noise). The step's least time over the repeats is compared, as alone: on a busy
+# machine a step's median over 25 interleaved repeats lay 25-40% above its least time.
+IN_PLACE_MARGIN = 0.02
 
 
 # ---------------------------------------------------------------------------------------------
@@ -545,7 +549,7 @@ def keep_network_accuracy(model: nn.Module, layers: List[Tuple[nn.Module, Tuple[
 
 def choose_in_place(layers: List[Tuple[nn.Module, Tuple[int, int], dict]], run_search_step) -> None:
     """Choose again, for the layers that take most of the time (:data:`IN_PLACE_SHARE`), by timing
-    the whole search step with each accurate candidate, interleaved, median of
+    the whole search step with each accurate candidate, interleaved, least time of
     :data:`IN_PLACE_REPEATS`; biggest layer first, the others as chosen so far. Updates each
     entry's ``algorithm`` and adds ``in_place_ms`` (candidate: step milliseconds)."""
     times = {id(entry): entry["measured"][entry["algorithm"]]["seconds"] for _, _, entry in layers}
@@ -570,9 +574,13 @@ def choose_in_place(layers: List[Tuple[nn.Module, Tuple[int, int], dict]], run_s
                     start = time.perf_counter()
                     run_search_step()
                     steps[name].append(time.perf_counter() - start)
-        medians = {name: statistics.median(values) for name, values in steps.items()}
-        entry["algorithm"] = conv.algorithms[size] = min(medians, key=medians.get)
-        entry["in_place_ms"] = {name: round(1e3 * value, 3) for name, value in medians.items()}
+        least = {name: min(values) for name, values in steps.items()}
+        best = min(least, key=least.get)
+        alone = entry["algorithm"]
+        if alone in least and least[best] > (1 - IN_PLACE_MARGIN) * least[alone]:
+            best = alone
+        entry["algorithm"] = conv.algorithms[size] = best
+        entry["in_place_ms"] = {name: round(1e3 * value, 3) for name, value in least.items()}
 
 
 # ---------------------------------------------------------------------------------------------
