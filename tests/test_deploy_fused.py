@@ -186,6 +186,27 @@ def test_choices_that_move_the_network_output_are_undone(monkeypatch):
     assert fuse.output_error(tuned_step(fast), accurate) > 2 * budget
 
 
+def test_the_head_runs_as_a_trace_with_the_module_outputs(model, reference_run):
+    from hift.deploy import fuse
+
+    frames, outputs = reference_run
+    backend = FusedBackend(model)
+    boxes, _ = track_reference_sequence(HiFTTracker(backend=backend), frames[:3], outputs)
+    (traced,) = backend._traced_heads.values()
+    assert traced is not None  # the published head traces
+    rng = np.random.default_rng(1)
+    search = rng.integers(0, 256, (287, 287, 3), dtype=np.uint8)
+    with torch.inference_mode():
+        features = backend.features(search)
+        got = traced(*features, *backend.template_features)
+        want = backend.model.head_forward(features, backend.template_features)
+    assert fuse.output_error(got, (want["cls1"], want["cls2"], want["loc"])) <= fuse.TRACE_TOLERANCE
+    # a head convolution on a one-thread algorithm: the trace would drop the thread switch
+    conv = backend.model.head.cls1_output
+    conv.algorithms = {size: "direct_1thread" for size in conv.algorithms} or {(11, 11): "direct_1thread"}
+    assert fuse.trace_head(backend.model, features, backend.template_features) is None
+
+
 def test_fused_backend_returns_float32_numpy_of_the_protocol_shapes(model, reference_run):
     frames, outputs = reference_run
     backend = make_backend("fused", model, "cpu")

@@ -70,14 +70,18 @@ class EagerBackend(TrackerBackend):
         with self.timer.stage("backbone"):
             features = self.features(search_patch)
         with self.timer.stage("head"):
-            outputs = self.model.head_forward(features, self.template_features)
-            return tuple(outputs[k][0].float().cpu().numpy() for k in ("cls1", "cls2", "loc")), features
+            return tuple(output[0].float().cpu().numpy() for output in self._head(features)), features
+
+    def _head(self, features) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        outputs = self.model.head_forward(features, self.template_features)
+        return outputs["cls1"], outputs["cls2"], outputs["loc"]
 
 
 class FusedBackend(EagerBackend):
     """The same network prepared for speed by :func:`hift.deploy.fuse.inference_copy`: BatchNorm
     folded, fast pooling, each convolution's algorithm measured at the first search crop of each
-    size (``tune=False``: direct kernels only); crops converted into a reused float buffer."""
+    size and the head then run as a frozen TorchScript trace (:func:`hift.deploy.fuse.trace_head`;
+    ``tune=False``: direct kernels, no trace); crops converted into a reused float buffer."""
 
     name = "fused"
 
@@ -90,6 +94,7 @@ class FusedBackend(EagerBackend):
         self.tune = tune
         self.conv_algorithms: List[dict] = []  # what tuning chose, one entry per layer and input size
         self._tuned_sizes = set()
+        self._traced_heads: Dict[tuple, object] = {}  # search feature shapes -> fuse.trace_head or None
         self._input_buffers: Dict[Tuple[int, int], torch.Tensor] = {}
 
     def _tensor(self, patch: np.ndarray) -> torch.Tensor:
@@ -111,15 +116,22 @@ class FusedBackend(EagerBackend):
         size = search_patch.shape[:2]
         if not self.tune or size in self._tuned_sizes or self.device.type != "cpu":
             return
-        from hift.deploy.fuse import tune_convolutions
+        from hift.deploy.fuse import trace_head, tune_convolutions
 
         image = self._tensor(search_patch)
         self.conv_algorithms = tune_convolutions(self.model, image, self.template_features)
         self._tuned_sizes.add(size)
+        with torch.inference_mode():
+            features = self.model.extract(image)
+        self._traced_heads[_shapes(features)] = trace_head(self.model, features, self.template_features)
 
     def features(self, search_patch: np.ndarray):
         self._tune_for(search_patch)
         return super().features(search_patch)
+
+    def _head(self, features) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        traced = self._traced_heads.get(_shapes(features))
+        return super()._head(features) if traced is None else traced(*features, *self.template_features)
 
     def predict_with_features(self, search_patch: np.ndarray):
         if self.template_features is None:
@@ -127,6 +139,10 @@ class FusedBackend(EagerBackend):
         with self.timer.stage("tuning"):
             self._tune_for(search_patch)
         return super().predict_with_features(search_patch)
+
+
+def _shapes(tensors) -> tuple:
+    return tuple(tuple(tensor.shape) for tensor in tensors)
 
 
 def _require_onnxruntime():

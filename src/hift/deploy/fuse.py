@@ -584,6 +584,51 @@ def choose_in_place(layers: List[Tuple[nn.Module, Tuple[int, int], dict]], run_s
 
 
 # ---------------------------------------------------------------------------------------------
+# The head as a frozen TorchScript trace
+
+# A traced head is used only when its outputs stay this close to the module's (relative, as
+# output_error): the trace runs the same operations, so anything more is a tracing fault.
+TRACE_TOLERANCE = 1e-6
+
+
+class _Head(nn.Module):
+    def __init__(self, model: nn.Module, levels: int):
+        super().__init__()
+        self.model, self.levels = model, levels
+
+    def forward(self, *features: torch.Tensor) -> Tuple[torch.Tensor, ...]:
+        outputs = self.model.head_forward(list(features[:self.levels]), list(features[self.levels:]))
+        return tuple(outputs[name] for name in ("cls1", "cls2", "loc"))
+
+
+def trace_head(model: nn.Module, search_features: Sequence[torch.Tensor],
+               template_features: Sequence[torch.Tensor]):
+    """``model.head_forward`` as a frozen TorchScript trace for features of these shapes, called
+    as ``traced(*search_features, *template_features)`` -> (cls1, cls2, loc); None where it cannot
+    stand in for the module: a head convolution on a one-thread algorithm (a trace does not record
+    the thread switch), a failing trace, or outputs beyond :data:`TRACE_TOLERANCE`.
+
+    Why: the head is many small operations (correlation, transformer, towers) whose Python
+    overhead the trace removes; on the published network 16.5 -> 13.9 ms a frame (2 threads)."""
+    import warnings
+
+    for module in model.modules():
+        if isinstance(module, TunedConv) and any(name.endswith("_1thread") for name in module.algorithms.values()):
+            return None
+    inputs = tuple(search_features) + tuple(template_features)
+    head = _Head(model, len(search_features)).eval()
+    try:
+        with warnings.catch_warnings(), torch.no_grad():
+            warnings.simplefilter("ignore")  # tracer notes on shapes fixed per search size
+            traced = torch.jit.freeze(torch.jit.trace(head, inputs, check_trace=False))
+            got = traced(*inputs)
+            want = head(*inputs)
+    except Exception:  # an untraceable head just runs as a module
+        return None
+    return traced if output_error(got, want) <= TRACE_TOLERANCE else None
+
+
+# ---------------------------------------------------------------------------------------------
 # The inference copy
 
 
