@@ -31,7 +31,8 @@ says what HiFT computes; everything here is about how fast:
   small factor (:func:`keep_network_accuracy`).
 
 The backend that uses it (``hift.deploy.backends.FusedBackend``) runs the template branch once
-per target with the network as it is, and the search branch and head with the copy.
+per target with the network as it is, and the search branch and head with the copy, the head as a
+frozen TorchScript trace of it (:func:`trace_head`).
 """
 
 from __future__ import annotations
