@@ -142,7 +142,8 @@ def test_choices_that_move_the_network_output_are_undone(monkeypatch):
     torch.manual_seed(4)
     source = _randomise_batchnorm(build_model(ModelConfig()))
     rng = torch.Generator().manual_seed(0)
-    search = (torch.rand(1, 3, 287, 287, generator=rng) * 255).contiguous(memory_format=torch.channels_last)
+    # a smaller search crop than the tracker's (11x11 correlation maps, 6x6 head): the same layers, faster
+    search = (torch.rand(1, 3, 207, 207, generator=rng) * 255).contiguous(memory_format=torch.channels_last)
     with torch.inference_mode():
         template = source.extract(torch.rand(1, 3, 127, 127, generator=rng) * 255)
     real = fuse.run_convolution

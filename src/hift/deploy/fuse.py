@@ -505,8 +505,9 @@ def keep_network_accuracy(model: nn.Module, layers: List[Tuple[nn.Module, Tuple[
     network: choices that each passed alone once moved the published network's ``cls2`` 2.2e-4
     from the reference on its noise crop, where the reference tests allow 1e-4.
     Greedy: each round makes the one fallback (:data:`FALLBACK`, anything else -> ``direct``)
-    that lowers the step's error most. Sets ``reverted_from`` (and the new ``algorithm``) in the
-    entries it changes and ``network_error`` (tuned, direct) in the first."""
+    that lowers the step's error most, among the layers on a fast algorithm while there are any.
+    Sets ``reverted_from`` (and the new ``algorithm``) in the entries it changes and
+    ``network_error`` (tuned, direct) in the first."""
     if not layers:
         return
     exact_model = copy.deepcopy(model).double()
@@ -530,14 +531,16 @@ def keep_network_accuracy(model: nn.Module, layers: List[Tuple[nn.Module, Tuple[
         budget = max(NETWORK_ERROR_RATIO * direct_error, NETWORK_ERROR_FLOOR)
         error = step_error()
         while error > budget:
+            # the fast algorithms (FFT, Winograd, NNPACK) first; the direct kernels' layouts last
+            current = [conv.algorithms[size] for conv, size, _ in layers]
+            fast_ones = [index for index, name in enumerate(current) if name not in FALLBACK and name != "direct_nchw"]
+            direct_ones = [index for index, name in enumerate(current) if name in FALLBACK]
             trials = {}
-            for index, (conv, size, _) in enumerate(layers):
-                current = conv.algorithms[size]
-                if current == "direct_nchw":
-                    continue
-                conv.algorithms[size] = FALLBACK.get(current, "direct")
+            for index in fast_ones or direct_ones:
+                conv, size, _ = layers[index]
+                conv.algorithms[size] = FALLBACK.get(current[index], "direct")
                 trials[index] = step_error()
-                conv.algorithms[size] = current
+                conv.algorithms[size] = current[index]
             if not trials:
                 break
             index = min(trials, key=trials.get)
