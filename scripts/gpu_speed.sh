@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# The GPU speed figures for the README: the published AlexNet HiFT (reference weights) and the
+# shipped model, each fused against eager in the same run, with the machine in the JSON.
+#
+#   scripts/gpu_speed.sh [OUT_DIR] [WEIGHTS]          # on a CUDA machine, from the checkout
+#   DEVICE=cpu FRAMES=10 REPEATS=1 scripts/gpu_speed.sh /tmp/speed   # a smoke run anywhere
+#
+# The paper reports 129.87 FPS for HiFT on its GPU; report the FPS with the GPU's name, and the
+# ratios, which carry between machines better than the FPS do.
+set -euo pipefail
+out="${1:-gpu_speed}"
+weights="${2:-../shared/reference/official_layout_weights.pth}"
+device="${DEVICE:-cuda}"
+frames="${FRAMES:-200}"
+repeats="${REPEATS:-5}"
+mkdir -p "$out"
+if [ ! -f "$weights" ]; then
+    echo "gpu_speed: no weights at $weights (give the path to official_layout_weights.pth)" >&2
+    exit 2
+fi
+hift bench --device "$device" --weights "$weights" --compare eager --frames "$frames" --repeats "$repeats" \
+    --json "$out/alexnet_reference.json"
+hift bench --device "$device" --compare eager --frames "$frames" --repeats "$repeats" --json "$out/shipped.json"
+python - "$out" <<'PY'
+import json, sys
+from pathlib import Path
+for name in ("alexnet_reference", "shipped"):
+    result = json.loads((Path(sys.argv[1]) / f"{name}.json").read_text())
+    where = result["machine"].get("cuda_device", result["device"]) if result["device"].startswith("cuda") else result["device"]
+    print(f"gpu_speed: {name}: {result['backend']} {result['fps']:.1f} FPS median on {where}, "
+          f"/ {result['compare']['backend']} = {result['compare']['ratio']:.2f}")
+PY
