@@ -202,6 +202,10 @@ def test_the_head_runs_as_a_trace_with_the_module_outputs(model, reference_run):
         got = traced(*features, *backend.template_features)
         want = backend.model.head_forward(features, backend.template_features)
     assert fuse.output_error(got, (want["cls1"], want["cls2"], want["loc"])) <= fuse.TRACE_TOLERANCE
+    # a backbone convolution on a one-thread algorithm runs outside the trace: it still traces
+    first = backend.model.backbone.layer1[0]
+    first.algorithms = {size: "direct_1thread" for size in first.algorithms}
+    assert first.algorithms and fuse.trace_head(backend.model, features, backend.template_features) is not None
     # a head convolution on a one-thread algorithm: the trace would drop the thread switch
     conv = backend.model.head.cls1_output
     conv.algorithms = {size: "direct_1thread" for size in conv.algorithms} or {(11, 11): "direct_1thread"}

@@ -64,7 +64,7 @@ def kernel_transform(weight: torch.Tensor, tile: int) -> torch.Tensor:
     block = torch.empty(spectrum.shape[0], in_channels, 2, out_channels, 2, dtype=torch.float64)
     block[:, :, 0, :, 0], block[:, :, 1, :, 0] = real, -imaginary
     block[:, :, 0, :, 1], block[:, :, 1, :, 1] = imaginary, real
-    return block.view(spectrum.shape[0], 2 * in_channels, 2 * out_channels).to(weight.dtype, copy=True).to(weight.device)
+    return block.view(spectrum.shape[0], 2 * in_channels, 2 * out_channels).to(weight.device, weight.dtype)
 
 
 def fft_conv2d(x: torch.Tensor, transformed: torch.Tensor, bias: Optional[torch.Tensor], kernel: int,

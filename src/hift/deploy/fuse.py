@@ -616,7 +616,8 @@ def trace_head(model: nn.Module, search_features: Sequence[torch.Tensor],
     overhead the trace removes; on the published network 16.5 -> 13.9 ms a frame (2 threads)."""
     import warnings
 
-    for module in model.modules():
+    head_modules = (module for name, child in model.named_children() if name != "backbone" for module in child.modules())
+    for module in head_modules:  # the backbone runs outside the trace
         if isinstance(module, TunedConv) and any(name.endswith("_1thread") for name in module.algorithms.values()):
             return None
     inputs = tuple(search_features) + tuple(template_features)
