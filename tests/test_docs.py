@@ -153,6 +153,21 @@ def test_every_command_and_option_named_exists(path, parser_options):
             assert config.group(1) in presets, f"{path.name}: preset {config.group(1)}"
 
 
+# options of other tools that the pages name beside hift's (torchrun, Slurm, pip, a script)
+OTHER_TOOLS_OPTIONS = {"--nproc_per_node", "--array", "--cpus-per-task", "--force-reinstall", "--no-deps",
+                       "--steps"}
+
+
+@pytest.mark.parametrize("path", OWN_PAGES, ids=lambda p: p.name)
+def test_every_option_in_code_belongs_to_a_command(path, parser_options):
+    """An option named on its own (`--shard K/N`) is still one that some hift command takes."""
+    text = path.read_text()
+    spans = fenced_blocks(text) + re.findall(r"`([^`\n]+)`", re.sub(r"^```.*?^```", "", text, flags=re.M | re.S))
+    named = {o for span in spans for o in re.findall(r"(?<![\w-])(--[a-z][a-z0-9_-]*)", span)}
+    known = set().union(*parser_options.values()) | OTHER_TOOLS_OPTIONS
+    assert named <= known, f"{path.name}: {sorted(named - known)}"
+
+
 def test_python_api_in_readme_matches_the_factory():
     """README's ``hift.build_tracker(...)`` call names keywords the factory takes, with its defaults."""
     import inspect
