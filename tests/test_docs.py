@@ -153,9 +153,10 @@ def test_every_command_and_option_named_exists(path, parser_options):
             assert config.group(1) in presets, f"{path.name}: preset {config.group(1)}"
 
 
-# options of other tools that the pages name beside hift's (torchrun, Slurm, pip, a script)
+# options of other tools that the pages name beside hift's: torchrun, Slurm, pip, and the
+# scripts/gpu_train_check.py and python -m hift.training.bench measurements
 OTHER_TOOLS_OPTIONS = {"--nproc_per_node", "--array", "--cpus-per-task", "--force-reinstall", "--no-deps",
-                       "--steps"}
+                       "--steps", "--batch-size", "--warmup", "--train-layers"}
 
 
 @pytest.mark.parametrize("path", OWN_PAGES, ids=lambda p: p.name)
