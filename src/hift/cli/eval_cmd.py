@@ -10,7 +10,7 @@ from hift.errors import InputError
 def add_parser(subparsers):
     from hift.cli.common import add_segments_argument
     from hift.evaluation.benchmarks import DATASETS
-    from hift.evaluation.conventions import CONVENTIONS
+    from hift.evaluation.conventions import ALL_CONVENTIONS
 
     parser = subparsers.add_parser(
         "eval", help="score result files: success AUC, precision, normalized precision, FPS; tables and plots",
@@ -26,9 +26,11 @@ def add_parser(subparsers):
     parser.add_argument("--trackers", nargs="+", metavar="NAME", help="trackers to score (default: all folders)")
     parser.add_argument("--sequences", action="append", metavar="A,B", help="only these sequences")
     add_segments_argument(parser)
-    parser.add_argument("--convention", default="hift", choices=CONVENTIONS,
-                        help="hift (default: HiFT's bundled toolkit, the paper's numbers), pysot (pysot-toolkit) "
-                             "or got10k (got10k 0.1.3)")
+    parser.add_argument("--convention", default="hift", choices=ALL_CONVENTIONS,
+                        help="hift (default: HiFT's bundled toolkit, the paper's numbers), pysot (pysot-toolkit), "
+                             "got10k (got10k 0.1.3's OTB-style experiments), pytracking (pytracking's analysis), "
+                             "got10k_ao (GOT-10k's AO, SR@0.5, SR@0.75) or vot (accuracy, robustness, EAO of "
+                             "`hift test --protocol vot` results); docs/evaluation.md lists their rules")
     parser.add_argument("--attributes", action="store_true", help="also per-attribute tables (and plots)")
     parser.add_argument("--plots", metavar="DIR", help="write success and precision plots (PNG and PDF) here")
     parser.add_argument("--json", metavar="FILE", help="write the scores as JSON")

@@ -33,6 +33,12 @@ Frames flagged absent by the benchmark (LaSOT full occlusion / out of view, GOT-
 pysot-toolkit's LaSOT rule under ``hift`` and ``pysot``: they are left out of the scores but stay
 in the denominator. got10k's OTB-style experiments know no absence flag: they are scored like any
 frame whose ground truth is NaN.
+
+Three more conventions have their own modules: ``pytracking`` (pytracking's OPE analysis, the
+same three scores under its frame rules: :mod:`hift.evaluation.pytracking`), ``got10k_ao``
+(GOT-10k's AO and success rates: :mod:`hift.evaluation.got10k_metrics`) and ``vot`` (VOT's
+reset-based accuracy, robustness and EAO: :mod:`hift.evaluation.vot`). ``CONVENTIONS`` holds the
+three above, which score any result file; ``ALL_CONVENTIONS`` every one ``hift eval`` knows.
 """
 
 from __future__ import annotations
@@ -45,6 +51,32 @@ import numpy as np
 from hift.errors import InputError
 
 CONVENTIONS = ("hift", "pysot", "got10k")
+#: Every convention of ``hift eval --convention``.
+ALL_CONVENTIONS = CONVENTIONS + ("pytracking", "got10k_ao", "vot")
+#: Conventions whose scores are the OPE success / precision / normalized precision curves.
+OPE_CONVENTIONS = CONVENTIONS + ("pytracking",)
+
+#: One JSON key and one display name per measure, used by every output.
+MEASURE_NAMES = {
+    "success_auc": "Success AUC",
+    "precision_20": "Precision@20px",
+    "norm_precision_20": "Norm.Prec@0.2",
+    "ao": "AO",
+    "sr_50": "SR@0.5",
+    "sr_75": "SR@0.75",
+    "accuracy": "Accuracy",
+    "robustness": "Robustness",
+    "failures": "Failures",
+    "eao": "EAO",
+    "fps": "FPS",
+}
+
+#: The measures (table columns) of each convention, the first one ranks the trackers.
+CONVENTION_MEASURES = {
+    **{c: ("success_auc", "precision_20", "norm_precision_20", "fps") for c in OPE_CONVENTIONS},
+    "got10k_ao": ("ao", "sr_50", "sr_75", "fps"),
+    "vot": ("eao", "accuracy", "robustness", "failures", "fps"),
+}
 
 #: Datasets on which got10k drops NaN ground-truth frames (its ExperimentUAV123).
 GOT10K_NAN_DROPPING = ("UAV123", "UAV123_10fps", "UAV20L")
@@ -62,10 +94,10 @@ PRECISION_AT = 20          # index of 20 px in PRECISION_THRESHOLDS
 NORM_PRECISION_AT = 20     # index of 0.20 in NORM_PRECISION_THRESHOLDS
 
 
-def check_convention(convention: str) -> str:
-    """Return ``convention`` if known, else raise InputError listing the known ones."""
-    if convention not in CONVENTIONS:
-        raise InputError(f"unknown convention {convention!r} (known: {', '.join(CONVENTIONS)})")
+def check_convention(convention: str, known: Sequence[str] = CONVENTIONS) -> str:
+    """Return ``convention`` if in ``known``, else raise InputError listing the known ones."""
+    if convention not in known:
+        raise InputError(f"unknown convention {convention!r} (known: {', '.join(known)})")
     return convention
 
 
@@ -148,6 +180,7 @@ class SequenceScores:
     precision_curve: np.ndarray        # (51,)
     norm_precision_curve: np.ndarray   # (51,)
     n_frames: int                      # frames in the denominator
+    average_overlap: Optional[float] = None  # mean IoU over scored frames, where the convention defines it
 
     @property
     def success_auc(self) -> float:
@@ -220,10 +253,16 @@ def score_sequence(result: np.ndarray, ground_truth: np.ndarray, convention: str
                    dataset: str = "", absent: Optional[np.ndarray] = None) -> SequenceScores:
     """Score one sequence: ``result`` and ``ground_truth`` are (N, 4) arrays of the same length.
 
-    ``dataset`` matters only for ``got10k`` (NaN frames dropped on the UAV123 family);
-    ``absent`` (bool per frame) only for ``hift``/``pysot`` (see the module docstring).
+    ``dataset`` matters only for ``got10k`` (NaN frames dropped on the UAV123 family) and
+    ``pytracking`` (its rule, :func:`hift.evaluation.pytracking.rule_for`); ``absent`` (bool per
+    frame) for ``hift``/``pysot`` (see the module docstring) and ``pytracking`` (LaSOT visibility).
     """
-    check_convention(convention)
+    check_convention(convention, OPE_CONVENTIONS)
+    if convention == "pytracking":
+        from hift.evaluation import pytracking
+
+        visible = None if absent is None else ~np.asarray(absent, dtype=bool)
+        return pytracking.score_sequence(result, ground_truth, pytracking.rule_for(dataset), visible)
     result = np.asarray(result, dtype=np.float64).reshape(-1, 4)
     gt = np.asarray(ground_truth, dtype=np.float64).reshape(-1, 4)
     if len(result) != len(gt):
@@ -240,11 +279,13 @@ def mean_scores(scores: Iterable[SequenceScores]) -> SequenceScores:
     scores = list(scores)
     if not scores:
         raise InputError("no sequences to average")
+    overlaps = [s.average_overlap for s in scores]
     return SequenceScores(
         np.mean([s.success_curve for s in scores], axis=0),
         np.mean([s.precision_curve for s in scores], axis=0),
         np.mean([s.norm_precision_curve for s in scores], axis=0),
         int(sum(s.n_frames for s in scores)),
+        float(np.mean(overlaps)) if all(o is not None for o in overlaps) else None,
     )
 
 

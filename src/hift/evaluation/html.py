@@ -18,10 +18,11 @@ import numpy as np
 
 from hift.errors import InputError
 from hift.evaluation.benchmarks import Benchmark
+from hift.evaluation.conventions import MEASURE_NAMES, OPE_CONVENTIONS
 from hift.evaluation.report import CONVENTION_NOTES, Report, report_attributes
 
 THUMBNAIL_WIDTH = 160
-METRICS = (("success_auc", "Success AUC"), ("precision_20", "Precision@20"), ("norm_precision_20", "Norm. precision"))
+METRICS = tuple((m, MEASURE_NAMES[m]) for m in ("success_auc", "precision_20", "norm_precision_20"))
 
 
 def _data_uri(data: bytes, mime: str) -> str:
@@ -65,18 +66,20 @@ def _section(index: int, report: Report, benchmark: Optional[Benchmark], palette
     from hift.evaluation.plots import report_figures, speed_figure, tracker_styles
 
     ranked = report.ranked()
+    ope = report.convention in OPE_CONVENTIONS  # curves and plots exist only for OPE conventions
     styles = tracker_styles(palette)
     colour = {n: "#%02x%02x%02x" % tuple(round(255 * c) for c in styles[n][0]) for n in report.trackers}
     section = {
         "id": f"d{index}", "dataset": report.dataset, "n_sequences": report.n_sequences,
         "convention": report.convention, "convention_note": CONVENTION_NOTES[report.convention],
         "notes": list(report.notes),
-        "plots": [_figure_uri(fig) for _, fig in report_figures(report, palette=palette)],
+        "plots": [_figure_uri(fig) for _, fig in report_figures(report, palette=palette)] if ope else [],
         "trackers": [{"name": t.name, "colour": colour[t.name], "sequences": t.n_sequences,
-                      "cells": [_cell(getattr(t, m)) for m, _ in METRICS] + [_cell(t.fps, 1)]} for t in ranked],
-        "metric_names": [title for _, title in METRICS] + ["FPS"],
+                      "cells": [_cell(t.value(m), 1 if m in ("fps", "failures") else 3) for m in report.measures]}
+                     for t in ranked],
+        "metric_names": [MEASURE_NAMES[m] for m in report.measures],
     }
-    speed = speed_figure(report, palette)
+    speed = speed_figure(report, palette) if ope else None
     section["speed_plot"] = _figure_uri(speed) if speed is not None else None
     section["untimed"] = [t.name for t in ranked if t.fps is None]
     attributes = report_attributes(report)

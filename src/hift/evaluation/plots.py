@@ -139,7 +139,7 @@ def speed_figure(report: Report, palette: Optional[Seq[str]] = None):
     ax.set_xscale("log")
     ax.grid(True, which="both", alpha=0.4)
     ax.set_xlabel("Tracking speed (FPS, from the _time.txt files; log scale)")
-    ax.set_ylabel("Precision at 20 px")
+    ax.set_ylabel(conv.MEASURE_NAMES["precision_20"])
     ax.set_title(f"Precision and speed on {report.dataset}\nconvention: {report.convention}", fontweight="bold",
                  fontsize=11)
     low = min(t.precision_20 for t in timed)
@@ -161,7 +161,10 @@ def plot_report(report: Report, out_dir: Union[str, Path], attribute: Optional[s
 
 def plot_all(report: Report, out_dir: Union[str, Path], attributes: bool = False,
              palette: Optional[Seq[str]] = None) -> List[Path]:
-    """The overall plots of ``report`` and, with ``attributes``, one pair per attribute."""
+    """The overall plots of ``report`` and, with ``attributes``, one pair per attribute (none for the
+    conventions without OPE curves: got10k_ao, vot)."""
+    if report.convention not in conv.OPE_CONVENTIONS:
+        return []
     paths = plot_report(report, out_dir, palette=palette)
     if attributes:
         for attribute in report_attributes(report):

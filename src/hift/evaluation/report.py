@@ -25,6 +25,13 @@ CONVENTION_NOTES = {
     "hift": "hift (HiFT's bundled toolkit: success needs GT w,h > 0; GT centre not > 0 counts as a hit; all frames in the denominator)",
     "pysot": "pysot (pysot-toolkit: success needs GT x,y,w,h > 0; GT centre not > 0 counts as a hit; all frames in the denominator)",
     "got10k": "got10k (got10k 0.1.3: first box = GT; UAV123 family drops NaN-GT frames, other datasets mask nothing)",
+    "pytracking": "pytracking (pytracking's extract_results: first box = GT; valid frames need GT x,y,w,h > 0; invalid frames "
+                  "fail success, pass normalized precision, pass precision on UAV123 datasets and fail it elsewhere; "
+                  "all frames in the denominator)",
+    "got10k_ao": "got10k_ao (got10k 0.1.3 ExperimentGOT10k: frame 1 left out, only frames with the target visible, "
+                 "boxes clipped to the image; AO and SR pooled over all frames of all sequences)",
+    "vot": "vot (vot-toolkit supervised experiment: re-initialised 5 frames after a zero-overlap failure; accuracy "
+           "leaves out 10 frames after each initialisation; EAO over the dataset's sequence-length interval)",
 }
 
 
@@ -39,6 +46,15 @@ class TrackerScores:
     attributes: Dict[str, conv.SequenceScores] = field(default_factory=dict)
     attribute_counts: Dict[str, int] = field(default_factory=dict)
     n_sequences: int = 0
+    values: Dict[str, float] = field(default_factory=dict)   # measures beyond OPE's (AO, EAO, ...)
+
+    def value(self, key: str) -> Optional[float]:
+        """The measure ``key`` of :data:`conventions.MEASURE_NAMES` (None where unknown)."""
+        if key in self.values:
+            return self.values[key]
+        if key == "fps":
+            return self.fps
+        return getattr(self, key) if self.overall is not None else None
 
     @property
     def success_auc(self) -> float:
@@ -64,9 +80,16 @@ class Report:
     attribute_names: Dict[str, str] = field(default_factory=dict)
     notes: List[str] = field(default_factory=list)
 
-    def ranked(self, key: str = "success_auc") -> List[TrackerScores]:
-        """Trackers sorted by ``key`` (best first), ties by name."""
-        return sorted(self.trackers.values(), key=lambda t: (-getattr(t, key), t.name))
+    @property
+    def measures(self) -> Seq[str]:
+        """The measures of this report's convention (the table columns), FPS last."""
+        return conv.CONVENTION_MEASURES[self.convention]
+
+    def ranked(self, key: Optional[str] = None) -> List[TrackerScores]:
+        """Trackers sorted by ``key`` (default: the convention's first measure; best first), ties by name."""
+        key = key or self.measures[0]
+        sign = 1.0 if key in ("robustness", "failures") else -1.0  # fewer failures rank first
+        return sorted(self.trackers.values(), key=lambda t: (sign * float(t.value(key)), t.name))
 
 
 def dataset_results_dir(results_dir: Union[str, Path], dataset: str) -> Path:
@@ -94,9 +117,17 @@ def evaluate(benchmark: Benchmark, results_dir: Union[str, Path], trackers: Opti
     ``progress``, a bar over the result files (on standard error)."""
     from tqdm import tqdm
 
-    conv.check_convention(convention)
+    conv.check_convention(convention, conv.ALL_CONVENTIONS)
     folder = dataset_results_dir(results_dir, benchmark.name)
     names = list(trackers) if trackers else list_trackers(results_dir, benchmark.name)
+    if convention == "got10k_ao":
+        from hift.evaluation.got10k_metrics import evaluate_ao
+
+        return evaluate_ao(benchmark, folder, names)
+    if convention == "vot":
+        from hift.evaluation.vot import evaluate_vot
+
+        return evaluate_vot(benchmark, folder, names)
     report = Report(benchmark.name, convention, {}, len(benchmark), dict(benchmark.attribute_names))
     if not benchmark.complete:
         part = (f"{len(benchmark)} TRE runs of a partial {benchmark.dataset}" if benchmark.base
@@ -122,9 +153,7 @@ def _score_tracker(benchmark: Benchmark, tracker_dir: Path, name: str, conventio
         path = tracker_dir / f"{sequence.name}.txt"
         if not path.is_file():
             raise InputError(f"{name}: no result for sequence {sequence.name} ({path})")
-        boxes = fit_to_frames(read_boxes(path), len(sequence), str(path))
-        per_sequence[sequence.name] = conv.score_sequence(
-            boxes, sequence.ground_truth, convention, benchmark.dataset, sequence.absent)
+        per_sequence[sequence.name] = _score_file(path, sequence, convention, benchmark.dataset)
         time_file = find_time_file(path)
         if time_file is not None:
             times.append(read_times(time_file))
@@ -139,6 +168,22 @@ def _score_tracker(benchmark: Benchmark, tracker_dir: Path, name: str, conventio
     return TrackerScores(name, conv.mean_scores(per_sequence.values()),
                          conv.mean_fps(times, convention) if times else None,
                          per_sequence, attributes, counts, len(per_sequence))
+
+
+def _score_file(path: Path, sequence, convention: str, dataset: str) -> conv.SequenceScores:
+    """One result file scored under an OPE convention. pytracking sees the file as written (its own
+    length and validity rules) and the annotation file as written (absent frames not blanked)."""
+    if convention != "pytracking":
+        boxes = fit_to_frames(read_boxes(path), len(sequence), str(path))
+        return conv.score_sequence(boxes, sequence.ground_truth, convention, dataset, sequence.absent)
+    from hift.evaluation import pytracking
+
+    gt = sequence.ground_truth
+    if sequence.absent is not None and sequence.annotation_path is not None:
+        gt = read_boxes(sequence.annotation_path, warn_nan=False)
+    visible = None if sequence.absent is None else ~sequence.absent
+    return pytracking.score_sequence(read_boxes(path, warn_nan=False), gt, pytracking.rule_for(dataset),
+                                     visible, source=str(path))
 
 
 def _attribute_order(benchmark: Benchmark) -> List[str]:
@@ -164,33 +209,52 @@ def mean_report(reports: Seq[Report]) -> Report:
     if left_out:
         report.notes.append("left out (not in every dataset): " + ", ".join(left_out))
     for name in common:
-        overall = conv.mean_scores([r.trackers[name].overall for r in reports])
-        fps_values = [r.trackers[name].fps for r in reports]
+        scores = [r.trackers[name] for r in reports]
+        overall = conv.mean_scores([t.overall for t in scores]) if all(t.overall is not None for t in scores) else None
+        fps_values = [t.fps for t in scores]
         fps = float(np.mean(fps_values)) if all(f is not None for f in fps_values) else None
-        report.trackers[name] = TrackerScores(name, overall, fps, n_sequences=sum(r.trackers[name].n_sequences for r in reports))
+        values = {k: float(np.mean([t.values[k] for t in scores])) for k in scores[0].values}
+        report.trackers[name] = TrackerScores(name, overall, fps, n_sequences=sum(t.n_sequences for t in scores),
+                                              values=values)
     return report
 
 
 # --- formatting ----------------------------------------------------------------------------------
 
-def _fps_text(fps: Optional[float]) -> str:
-    return "-" if fps is None else f"{fps:.1f}"
+def format_value(key: str, value: Optional[float]) -> str:
+    """A measure as every table prints it: 3 decimals, FPS and failure counts 1; ``-`` when unknown."""
+    if value is None or not np.isfinite(value):
+        return "-"
+    return f"{value:.1f}" if key in ("fps", "failures") else f"{value:.3f}"
+
+
+def header(report: Report) -> tuple:
+    """Column names of a report's table: the tracker, then each measure's display name."""
+    return ("Tracker",) + tuple(conv.MEASURE_NAMES[m] for m in report.measures)
 
 
 def _rows(report: Report):
     for t in report.ranked():
-        yield t.name, f"{t.success_auc:.3f}", f"{t.precision_20:.3f}", f"{t.norm_precision_20:.3f}", _fps_text(t.fps)
+        yield (t.name,) + tuple(format_value(m, t.value(m)) for m in report.measures)
 
 
-HEADER = ("Tracker", "Success AUC", "Precision@20", "Norm.Prec@0.2", "FPS")
+#: The columns of an OPE report (``header`` gives those of any report).
+HEADER = ("Tracker",) + tuple(conv.MEASURE_NAMES[m] for m in conv.CONVENTION_MEASURES["hift"])
+#: Measures of the per-attribute tables.
+ATTRIBUTE_MEASURES = ("success_auc", "precision_20")
+
+
+def title_line(report: Report) -> str:
+    """The line above every table: dataset, sequence count and the convention with its rules."""
+    return f"{report.dataset} ({report.n_sequences} sequences) - convention: {CONVENTION_NOTES[report.convention]}"
 
 
 def format_terminal(report: Report, attributes: bool = False) -> str:
-    """Plain-text table sorted by success AUC, headed by the dataset and the convention."""
-    lines = [f"{report.dataset} ({report.n_sequences} sequences) - convention: {CONVENTION_NOTES[report.convention]}"]
+    """Plain-text table sorted by the convention's first measure, headed by the dataset and the convention."""
+    lines = [title_line(report)]
     lines += [f"note: {n}" for n in report.notes]
-    rows = [HEADER] + list(_rows(report))
-    widths = [max(len(r[i]) for r in rows) for i in range(len(HEADER))]
+    rows = [header(report)] + list(_rows(report))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     for k, row in enumerate(rows):
         lines.append("  ".join(c.ljust(widths[0]) if i == 0 else c.rjust(widths[i]) for i, c in enumerate(row)))
         if k == 0:
@@ -205,14 +269,14 @@ def _attribute_lines(report: Report) -> List[str]:
     if not names:
         return [f"(no attributes known for {report.dataset})"]
     lines = []
-    for metric, title in (("success_auc", "Success AUC"), ("precision_20", "Precision@20")):
+    for metric in ATTRIBUTE_MEASURES:
         lines.append("")
-        lines.append(f"{report.dataset} per attribute, {title} (convention: {report.convention})")
-        header = ["Tracker"] + [f"{a}({_count(report, a)})" for a in names]
-        rows = [header]
+        lines.append(f"{report.dataset} per attribute, {conv.MEASURE_NAMES[metric]} (convention: {report.convention})")
+        header_row = ["Tracker"] + [f"{a}({_count(report, a)})" for a in names]
+        rows = [header_row]
         for t in report.ranked():
             rows.append([t.name] + [f"{getattr(t.attributes[a], metric):.3f}" if a in t.attributes else "-" for a in names])
-        widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
+        widths = [max(len(r[i]) for r in rows) for i in range(len(header_row))]
         for row in rows:
             lines.append("  ".join(c.ljust(widths[0]) if i == 0 else c.rjust(widths[i]) for i, c in enumerate(row)))
     return lines
@@ -239,13 +303,14 @@ def format_markdown(reports: Seq[Report], attributes: bool = False) -> str:
         out.append(f"### {report.dataset} ({report.n_sequences} sequences)\n")
         out.append(f"Convention: {CONVENTION_NOTES[report.convention]}\n")
         out += [f"Note: {n}\n" for n in report.notes]
-        out.append("| " + " | ".join(HEADER) + " |")
-        out.append("|---|" + "---:|" * (len(HEADER) - 1))
+        out.append("| " + " | ".join(header(report)) + " |")
+        out.append("|---|" + "---:|" * len(report.measures))
         out += ["| " + " | ".join(row) + " |" for row in _rows(report)]
         if attributes and report_attributes(report):
             names = report_attributes(report)
-            for metric, title in (("success_auc", "Success AUC"), ("precision_20", "Precision@20")):
-                out.append(f"\n{report.dataset} per attribute, {title}:\n")
+            for metric in ATTRIBUTE_MEASURES:
+                out.append(f"\n{report.dataset} per attribute, {conv.MEASURE_NAMES[metric]} "
+                           f"(convention: {report.convention}):\n")
                 out.append("| Tracker | " + " | ".join(f"{a} ({_count(report, a)})" for a in names) + " |")
                 out.append("|---|" + "---:|" * len(names))
                 for t in report.ranked():
@@ -265,11 +330,13 @@ def format_latex(reports: Seq[Report]) -> str:
     """A LaTeX ``tabular`` per report (booktabs), the convention in a comment and the caption."""
     out = []
     for report in reports:
+        protocol = "VOT reset-based" if report.convention == "vot" else "OPE"
         out.append(f"% {report.dataset}: convention {CONVENTION_NOTES[report.convention]}")
         out.append(r"\begin{table}[t]\centering")
-        out.append(rf"\caption{{{_latex_escape(report.dataset)}: OPE results ({report.convention} convention).}}")
-        out.append(r"\begin{tabular}{lcccc}\toprule")
-        out.append(r"Tracker & Success AUC & Precision@20 & Norm.\ precision & FPS \\ \midrule")
+        out.append(rf"\caption{{{_latex_escape(report.dataset)}: {protocol} results "
+                   rf"({_latex_escape(report.convention)} convention).}}")
+        out.append(r"\begin{tabular}{l" + "c" * len(report.measures) + r"}\toprule")
+        out.append(" & ".join(_latex_escape(c) for c in header(report)) + r" \\ \midrule")
         for row in _rows(report):
             out.append(" & ".join(_latex_escape(c) for c in row) + r" \\")
         out.append(r"\bottomrule\end{tabular}\end{table}")
@@ -278,19 +345,19 @@ def format_latex(reports: Seq[Report]) -> str:
 
 
 def report_to_dict(report: Report) -> dict:
-    """The JSON schema of ``hift eval --json`` for one report."""
+    """The JSON schema of ``hift eval --json`` for one report: per tracker one key per measure of
+    the convention (``measures`` maps each key to its display name), with ``convention`` beside."""
     trackers = {}
     for t in report.ranked():
-        trackers[t.name] = {
-            "success_auc": t.success_auc,
-            "precision_20": t.precision_20,
-            "norm_precision_20": t.norm_precision_20,
-            "fps": t.fps,
-            "sequences": t.n_sequences,
-            "attributes": {a: {"success_auc": s.success_auc, "precision_20": s.precision_20,
-                               "sequences": t.attribute_counts.get(a, 0)} for a, s in t.attributes.items()},
-        }
-    return {"dataset": report.dataset, "convention": report.convention, "trackers": trackers}
+        entry = {m: t.value(m) for m in report.measures}
+        entry["sequences"] = t.n_sequences
+        if report.convention in conv.OPE_CONVENTIONS:
+            entry["attributes"] = {a: {"success_auc": s.success_auc, "precision_20": s.precision_20,
+                                       "sequences": t.attribute_counts.get(a, 0)} for a, s in t.attributes.items()}
+        trackers[t.name] = entry
+    return {"dataset": report.dataset, "convention": report.convention,
+            "convention_note": CONVENTION_NOTES[report.convention],
+            "measures": {m: conv.MEASURE_NAMES[m] for m in report.measures}, "trackers": trackers}
 
 
 def format_json(reports: Seq[Report], mean: Optional[Report] = None) -> str:
