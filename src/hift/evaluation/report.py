@@ -354,6 +354,8 @@ def report_to_dict(report: Report) -> dict:
         if report.convention in conv.OPE_CONVENTIONS:
             entry["attributes"] = {a: {"success_auc": s.success_auc, "precision_20": s.precision_20,
                                        "sequences": t.attribute_counts.get(a, 0)} for a, s in t.attributes.items()}
+        if report.convention == "got10k_ao" and t.overall is not None:
+            entry["success_curve"] = [float(v) for v in t.overall.success_curve]
         trackers[t.name] = entry
     return {"dataset": report.dataset, "convention": report.convention,
             "convention_note": CONVENTION_NOTES[report.convention],
