@@ -1,0 +1,169 @@
+"""The VOT reset protocol and its measures against vot-toolkit 0.9 (PyPI ``vot-toolkit``, a test
+dependency): pixel overlaps of rectangles, polygons and empty regions, accuracy, robustness and EAO
+computed by vot-toolkit's own analysis functions on the trajectories of hift's reset loop, on
+sequences with failures, polygons and NaN (no target) frames."""
+
+from __future__ import annotations
+
+import types
+
+import numpy as np
+import pytest
+
+from hift.evaluation import vot
+
+pytest.importorskip("vot.analysis.supervised", reason="needs vot-toolkit (pip install vot-toolkit)")
+from vot.analysis import supervised as vs  # noqa: E402
+from vot.region import Special  # noqa: E402
+from vot.region.raster import calculate_overlap  # noqa: E402
+from vot.region.shapes import Polygon, Rectangle  # noqa: E402
+
+SIZE = (320, 240)
+TOLERANCE = 1e-6
+
+
+def to_vot(region):
+    """hift's region (None, (4,) rectangle, (N, 2) polygon) or trajectory code as a vot-toolkit region."""
+    if region is None:
+        return Special(0)
+    if isinstance(region, (int, np.integer)):
+        return Special(int(region))
+    if region.ndim == 1:
+        return Rectangle(*region)
+    return Polygon([tuple(p) for p in region])
+
+
+def rotated(cx, cy, w, h, angle):
+    c, s = np.cos(angle), np.sin(angle)
+    corners = np.array([[-w / 2, -h / 2], [w / 2, -h / 2], [w / 2, h / 2], [-w / 2, h / 2]])
+    return corners @ np.array([[c, s], [-s, c]]) + [cx, cy]
+
+
+def random_region(rng):
+    kind = rng.integers(0, 5)
+    if kind == 0:
+        return None
+    if kind <= 2:
+        return np.array([rng.uniform(-40, 330), rng.uniform(-40, 250), rng.uniform(0, 90), rng.uniform(0, 90)])
+    return rotated(rng.uniform(-20, 340), rng.uniform(-20, 260), rng.uniform(2, 80), rng.uniform(2, 80),
+                   rng.uniform(0, np.pi))
+
+
+def test_overlap_equals_vot_toolkit_on_rectangles_polygons_and_empty_regions():
+    rng = np.random.default_rng(0)
+    pairs = [(random_region(rng), random_region(rng)) for _ in range(600)]
+    pairs += [(np.array([10.0, 10, 20, 20]), np.array([10.0, 10, 20, 20])), (None, None),
+              (np.array([300.0, 200, 50, 50]), np.array([310.0, 230, 40, 40])),
+              (rotated(100, 100, 40, 20, 0.3), np.array([80.0, 90, 40, 20]))]
+    for a, b in pairs:
+        for size in (SIZE, None):
+            assert vot.overlap(a, b, size) == pytest.approx(calculate_overlap(to_vot(a), to_vot(b), size), abs=1e-12), (a, b, size)
+
+
+class ScriptedTracker:
+    """Follows the ground truth's bounding box (frames are indices) with noise; lost on scripted frames."""
+
+    def __init__(self, regions, lost, rng):
+        self.regions, self.lost, self.rng = regions, set(lost), rng
+
+    def init(self, frame, box):
+        self.box = np.asarray(box, float)
+
+    def update(self, frame):
+        if frame in self.lost:
+            return (290.0, 5.0, 10.0, 10.0), 0.0
+        truth = vot.as_rectangle(self.regions[frame])
+        if truth is not None:
+            self.box = truth + self.rng.normal(0, 2.0, 4)
+        return tuple(self.box), 1.0
+
+
+def make_sequence(rng, n, polygons, missing):
+    centre = np.cumsum(rng.normal(0, 1.5, (n, 2)), axis=0) + [160, 120]
+    regions = []
+    for k in range(n):
+        cx, cy = np.clip(centre[k], 40, 280)
+        w, h = 40 + 10 * np.sin(k / 20), 30 + 5 * np.cos(k / 15)
+        regions.append(rotated(cx, cy, w, h, 0.2 + k / 200) if polygons else np.array([cx - w / 2, cy - h / 2, w, h]))
+    for k in rng.choice(np.arange(20, n), missing, replace=False):
+        regions[k] = None  # no target: any prediction overlaps 0 there
+    return regions
+
+
+@pytest.fixture(scope="module")
+def runs():
+    rng = np.random.default_rng(11)
+    out = []
+    for n, polygons, lost, missing in ((150, False, [30, 31, 90], 4), (400, True, [60, 200, 202, 330], 3),
+                                       (420, False, [], 0)):
+        regions = make_sequence(rng, n, polygons, missing)
+        repetitions = [vot.run_supervised(ScriptedTracker(regions, lost, rng), list(range(n)), regions, SIZE)[0]
+                       for _ in range(2)]
+        out.append((regions, repetitions))
+    return out
+
+
+def test_reset_loop_marks_failures_and_reinitialises_five_frames_later(runs):
+    regions, repetitions = runs[0]
+    trajectory = repetitions[0]
+    assert trajectory[0] == vot.INITIALIZATION and trajectory[30] == vot.FAILURE
+    assert all(trajectory[k] == vot.UNKNOWN for k in range(31, 35)) and trajectory[35] == vot.INITIALIZATION
+    failures = [k for k, e in enumerate(trajectory) if isinstance(e, int) and e == vot.FAILURE]
+    assert len(failures) >= 2
+    for k in failures:  # the frames after a failure are not tracked; re-initialised 5 frames later
+        assert all(trajectory[j] == vot.UNKNOWN for j in range(k + 1, min(k + 5, len(trajectory))))
+        if k + 5 < len(trajectory) and regions[k + 5] is not None:
+            assert trajectory[k + 5] == vot.INITIALIZATION
+    text = vot.format_trajectory(trajectory)
+    parsed = vot.parse_trajectory(text)
+    assert [e if isinstance(e, int) else "box" for e in parsed] == [e if isinstance(e, int) else "box" for e in trajectory]
+    assert all(trajectory[k] == vot.FAILURE for k in range(1, len(regions))
+               if regions[k] is None and not isinstance(trajectory[k - 1], int))  # no target: overlap 0
+
+
+class FakeSequence:
+    def __init__(self, regions):
+        self._gt = [to_vot(r) for r in regions]
+        self.size = SIZE
+
+    def groundtruth(self):
+        return self._gt
+
+    def __len__(self):
+        return len(self._gt)
+
+
+class FakeTrajectory:
+    def __init__(self, entries):
+        self._regions = [to_vot(e) for e in entries]
+
+    def regions(self):
+        return self._regions
+
+
+def test_accuracy_robustness_and_eao_equal_vot_toolkit(runs):
+    sequences = [FakeSequence(regions) for regions, _ in runs]
+    by_sequence = {id(s): [FakeTrajectory(t) for t in reps] for s, (_, reps) in zip(sequences, runs)}
+    experiment = types.SimpleNamespace(gather=lambda tracker, sequence: by_sequence[id(sequence)])
+    ar = types.SimpleNamespace(burnin=10, ignore_unknown=True, bounded=True, sensitivity=30)
+    theirs = [vs.AccuracyRobustness.subcompute(ar, experiment, None, s, []) for s in sequences]
+    average = vs.AverageAccuracyRobustness.aggregate(types.SimpleNamespace(analysis=ar), None, sequences, theirs)
+    curve = vs.EAOCurve.subcompute(types.SimpleNamespace(bounded=True), experiment, None, sequences, [])[0]
+    ours = [vot.score_sequence(reps, regions, SIZE) for regions, reps in runs]
+    for mine, (accuracy, failures, _, length) in zip(ours, theirs):
+        assert mine.accuracy == pytest.approx(accuracy, abs=TOLERANCE) and mine.failures == failures
+        assert mine.length == length
+    measures = vot.aggregate(ours)
+    assert measures["accuracy"] == pytest.approx(average[0], abs=TOLERANCE)
+    assert measures["robustness"] == pytest.approx(average[1], abs=TOLERANCE)
+    np.testing.assert_allclose(measures["eao_curve"], curve, rtol=0, atol=TOLERANCE)
+    assert measures["eao"] == pytest.approx(float(np.mean(curve[100:357])), abs=TOLERANCE)
+    assert measures["failures"] > 4 and 0 < measures["eao"] < measures["accuracy"]
+
+
+def test_ground_truth_lines_as_vot_writes_them(tmp_path):
+    path = tmp_path / "groundtruth.txt"
+    path.write_text("10,20,30,40\n1,2,3,2,3,4,1,4\nnan,nan,nan,nan\n")
+    regions = vot.read_regions(path)
+    assert regions[0].tolist() == [10, 20, 30, 40] and regions[1].shape == (4, 2) and regions[2] is None
+    assert vot.as_rectangle(regions[1]).tolist() == [1, 2, 2, 2]
