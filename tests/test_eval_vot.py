@@ -167,3 +167,46 @@ def test_ground_truth_lines_as_vot_writes_them(tmp_path):
     regions = vot.read_regions(path)
     assert regions[0].tolist() == [10, 20, 30, 40] and regions[1].shape == (4, 2) and regions[2] is None
     assert vot.as_rectangle(regions[1]).tolist() == [1, 2, 2, 2]
+
+
+def test_hift_test_protocol_vot_and_eval_on_a_vot_dataset(tmp_path, capsys):
+    """``hift test --protocol vot`` writes vot-toolkit's trajectory layout; ``hift eval --convention vot``
+    scores it with the same numbers as :func:`vot.score_sequence`, naming the convention."""
+    import json
+
+    import cv2
+
+    from hift.cli.main import main
+
+    root = tmp_path / "vot2018"
+    rng = np.random.default_rng(2)
+    for name in ("seqa", "seqb"):
+        (root / name / "color").mkdir(parents=True)
+        lines = []
+        for k in range(24):
+            image = np.full((96, 128, 3), 40, np.uint8)
+            x = 30 + 2 * k if name == "seqa" else 60 - (k % 12) * 4
+            cv2.rectangle(image, (x, 30), (x + 24, 54), (230, 200, 60), -1)
+            cv2.imwrite(str(root / name / "color" / f"{k + 1:08d}.jpg"), image)
+            corners = rotated(x + 12, 42, 24, 24, 0.05)
+            lines.append("nan,nan,nan,nan" if k == 15 else ",".join(f"{v:.2f}" for v in corners.ravel()))
+        (root / name / "groundtruth.txt").write_text("\n".join(lines) + "\n")
+    (root / "list.txt").write_text("seqa\nseqb\n")
+    results = tmp_path / "results"
+    assert main(["test", "--protocol", "vot", "--dataset", "VOT2018", "--root", str(root), "--tracker", "kcf",
+                 "--results", str(results), "--quiet"]) == 0
+    trajectory = results / "VOT2018" / "kcf" / "baseline" / "seqa" / "seqa_001.txt"
+    entries = vot.parse_trajectory(trajectory.read_text())
+    assert len(entries) == 24 and entries[0] == vot.INITIALIZATION and entries[15] == vot.FAILURE  # no target
+    assert main(["eval", "--convention", "vot", "--dataset", "VOT2018", "--root", str(root), "--results",
+                 str(results), "--json", str(tmp_path / "r.json"), "--quiet"]) == 0
+    assert "convention: vot" in capsys.readouterr().out
+    data = json.loads((tmp_path / "r.json").read_text())
+    assert data["convention"] == "vot" and set(data["measures"]) == {"eao", "accuracy", "robustness", "failures", "fps"}
+    benchmark = vot.load_vot("VOT2018", root)
+    expected = vot.aggregate([vot.score_sequence([vot.parse_trajectory(
+        (results / "VOT2018" / "kcf" / "baseline" / s.name / f"{s.name}_001.txt").read_text())], s.regions, s.size)
+        for s in benchmark])
+    for key in ("accuracy", "robustness", "failures", "eao"):
+        # 24 frames: the EAO interval 100..356 is beyond the runs, so EAO is NaN (as in vot-toolkit)
+        assert data["trackers"]["kcf"][key] == pytest.approx(expected[key], abs=1e-12, nan_ok=True), key

@@ -58,11 +58,17 @@ def run(args) -> int:
     from hift.evaluation.results import warnings_to_stderr
     from hift.io.atomic import write_text_atomic
 
-    datasets = [canonical_name(d) for d in args.dataset]
+    from hift.evaluation.vot import is_vot_dataset, load_vot
+
+    vot = args.convention == "vot"  # VOT datasets by their own name; the image size bounds the overlaps
+    datasets = [d if vot and is_vot_dataset(d) else canonical_name(d) for d in args.dataset]
     reports, benchmarks = [], []
     with warnings_to_stderr():
         for dataset, root in zip(datasets, _roots(datasets, args.root)):
-            benchmark = load_benchmark_for(dataset, root, args.sequences, args.segments, frames=False)
+            if vot and is_vot_dataset(dataset):
+                benchmark = load_vot(dataset, root, args.sequences and [n for v in args.sequences for n in v.split(",")])
+            else:
+                benchmark = load_benchmark_for(dataset, root, args.sequences, args.segments, frames=vot)
             reports.append(rep.evaluate(benchmark, args.results, args.trackers, args.convention,
                                         progress=not args.quiet))
             benchmarks.append(_with_frames(benchmark, dataset, root, args) if args.html else benchmark)

@@ -45,6 +45,8 @@ def add_parser(subparsers):
                         "(sorted by name and dealt out in turn), e.g. one per job of a Slurm array, into one "
                         "shared --results folder; `hift eval` then scores the whole")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument("--protocol", choices=("ope", "vot"), default="ope", help="ope (default: one pass) or vot "
+                        "(VOT's reset-based baseline, trajectories in RESULTS/<dataset>/<name>/baseline/)")
     add_peer_arguments(parser)
     return parser
 
@@ -105,6 +107,10 @@ def _terminate_as_interrupt():
 
 
 def run(args) -> int:
+    if getattr(args, "protocol", "ope") == "vot":
+        from hift.evaluation.vot import run_protocol
+
+        return run_protocol(args)
     from hift.cli.common import load_benchmark_for, set_threads
     from hift.evaluation.experiment import run_benchmark
     from hift.evaluation.parallel import parse_shard, shard_benchmark, threads_per_worker, usable_cores
