@@ -208,5 +208,19 @@ def test_hift_test_protocol_vot_and_eval_on_a_vot_dataset(tmp_path, capsys):
         (results / "VOT2018" / "kcf" / "baseline" / s.name / f"{s.name}_001.txt").read_text())], s.regions, s.size)
         for s in benchmark])
     for key in ("accuracy", "robustness", "failures", "eao"):
-        # 24 frames: the EAO interval 100..356 is beyond the runs, so EAO is NaN (as in vot-toolkit)
-        assert data["trackers"]["kcf"][key] == pytest.approx(expected[key], abs=1e-12, nan_ok=True), key
+        # 24 frames: the EAO interval 100..356 is beyond the runs: NaN in vot-toolkit, null in the JSON
+        if key == "eao":
+            assert np.isnan(expected[key]) and data["trackers"]["kcf"][key] is None
+        else:
+            assert data["trackers"]["kcf"][key] == pytest.approx(expected[key], abs=1e-12), key
+    assert data["trackers"]["kcf"]["fps"] > 0
+    # an interval the runs reach: EAO as computed from the same trajectories
+    assert main(["eval", "--convention", "vot", "--dataset", "VOT2018", "--root", str(root), "--results",
+                 str(results), "--json", str(tmp_path / "r2.json"), "--eao-interval", "2,10", "--quiet"]) == 0
+    expected = vot.aggregate([vot.score_sequence([vot.parse_trajectory(
+        (results / "VOT2018" / "kcf" / "baseline" / s.name / f"{s.name}_001.txt").read_text())], s.regions, s.size)
+        for s in benchmark], (2, 10))
+    eao = json.loads((tmp_path / "r2.json").read_text())["trackers"]["kcf"]["eao"]
+    assert 0 < eao <= 1 and eao == pytest.approx(expected["eao"], abs=1e-12)
+    assert main(["eval", "--convention", "vot", "--dataset", "VOT2018", "--root", str(root), "--results",
+                 str(results), "--eao-interval", "10,2"]) == 2

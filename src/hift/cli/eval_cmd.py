@@ -31,6 +31,8 @@ def add_parser(subparsers):
                              "got10k (got10k 0.1.3's OTB-style experiments), pytracking (pytracking's analysis), "
                              "got10k_ao (GOT-10k's AO, SR@0.5, SR@0.75) or vot (accuracy, robustness, EAO of "
                              "`hift test --protocol vot` results); docs/evaluation.md lists their rules")
+    parser.add_argument("--eao-interval", metavar="LOW,HIGH", help="vot only: the sequence lengths over which EAO "
+                        "is averaged (default 100,356, the VOT2016-2018 stacks; VOT2019: 46,291)")
     parser.add_argument("--attributes", action="store_true", help="also per-attribute tables (and plots)")
     parser.add_argument("--plots", metavar="DIR", help="write success and precision plots (PNG and PDF) here")
     parser.add_argument("--json", metavar="FILE", help="write the scores as JSON")
@@ -40,6 +42,16 @@ def add_parser(subparsers):
                         "tables, per-attribute and per-sequence results, precision against speed)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
+
+
+def _interval(text):
+    """``--eao-interval LOW,HIGH`` as (low, high), None when not given."""
+    if text is None:
+        return None
+    parts = text.split(",")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts) or int(parts[0]) > int(parts[1]):
+        raise InputError(f"--eao-interval: expected LOW,HIGH with 0 <= LOW <= HIGH, got {text!r}")
+    return int(parts[0]), int(parts[1])
 
 
 def _roots(datasets, roots):
@@ -70,7 +82,7 @@ def run(args) -> int:
             else:
                 benchmark = load_benchmark_for(dataset, root, args.sequences, args.segments, frames=vot)
             reports.append(rep.evaluate(benchmark, args.results, args.trackers, args.convention,
-                                        progress=not args.quiet))
+                                        progress=not args.quiet, eao_interval=_interval(args.eao_interval)))
             benchmarks.append(_with_frames(benchmark, dataset, root, args) if args.html else benchmark)
     mean = rep.mean_report(reports) if len(reports) > 1 else None
     shown = reports + ([mean] if mean is not None else [])

@@ -22,7 +22,6 @@ from hift.evaluation.conventions import MEASURE_NAMES, OPE_CONVENTIONS
 from hift.evaluation.report import CONVENTION_NOTES, Report, report_attributes
 
 THUMBNAIL_WIDTH = 160
-METRICS = tuple((m, MEASURE_NAMES[m]) for m in ("success_auc", "precision_20", "norm_precision_20"))
 
 
 def _data_uri(data: bytes, mime: str) -> str:
@@ -78,6 +77,7 @@ def _section(index: int, report: Report, benchmark: Optional[Benchmark], palette
                       "cells": [_cell(t.value(m), 1 if m in ("fps", "failures") else 3) for m in report.measures]}
                      for t in ranked],
         "metric_names": [MEASURE_NAMES[m] for m in report.measures],
+        "attribute_metrics": [(m, MEASURE_NAMES[m]) for m in ("success_auc", "precision_20")],
     }
     speed = speed_figure(report, palette) if ope else None
     section["speed_plot"] = _figure_uri(speed) if speed is not None else None

@@ -112,9 +112,10 @@ def list_trackers(results_dir: Union[str, Path], dataset: str) -> List[str]:
 
 
 def evaluate(benchmark: Benchmark, results_dir: Union[str, Path], trackers: Optional[Seq[str]] = None,
-             convention: str = "hift", progress: bool = False) -> Report:
+             convention: str = "hift", progress: bool = False, eao_interval: Optional[Seq[int]] = None) -> Report:
     """Score ``trackers`` (default: all folders) of ``RESULTS/<dataset>`` on ``benchmark``; with
-    ``progress``, a bar over the result files (on standard error)."""
+    ``progress``, a bar over the result files (on standard error). ``eao_interval`` (low, high) is
+    the sequence-length interval of EAO under ``vot`` (default VOT2018's)."""
     from tqdm import tqdm
 
     conv.check_convention(convention, conv.ALL_CONVENTIONS)
@@ -125,9 +126,9 @@ def evaluate(benchmark: Benchmark, results_dir: Union[str, Path], trackers: Opti
 
         return evaluate_ao(benchmark, folder, names)
     if convention == "vot":
-        from hift.evaluation.vot import evaluate_vot
+        from hift.evaluation.vot import EAO_INTERVAL, evaluate_vot
 
-        return evaluate_vot(benchmark, folder, names)
+        return evaluate_vot(benchmark, folder, names, tuple(eao_interval or EAO_INTERVAL))
     report = Report(benchmark.name, convention, {}, len(benchmark), dict(benchmark.attribute_names))
     if not benchmark.complete:
         part = (f"{len(benchmark)} TRE runs of a partial {benchmark.dataset}" if benchmark.base
@@ -344,12 +345,17 @@ def format_latex(reports: Seq[Report]) -> str:
     return "\n".join(out)
 
 
+def _json_number(value: Optional[float]) -> Optional[float]:
+    """A measure for JSON: None (``null``) where it is unknown or undefined (NaN is not JSON)."""
+    return None if value is None or not np.isfinite(value) else value
+
+
 def report_to_dict(report: Report) -> dict:
     """The JSON schema of ``hift eval --json`` for one report: per tracker one key per measure of
     the convention (``measures`` maps each key to its display name), with ``convention`` beside."""
     trackers = {}
     for t in report.ranked():
-        entry = {m: t.value(m) for m in report.measures}
+        entry = {m: _json_number(t.value(m)) for m in report.measures}
         entry["sequences"] = t.n_sequences
         if report.convention in conv.OPE_CONVENTIONS:
             entry["attributes"] = {a: {"success_auc": s.success_auc, "precision_20": s.precision_20,

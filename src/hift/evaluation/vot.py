@@ -1,7 +1,8 @@
 """VOT's reset-based short-term protocol (convention ``vot``), as vot-toolkit 0.9 defines it.
 
 Running (``hift test --protocol vot``, vot-toolkit's ``SupervisedExperiment``): the tracker is
-initialised on frame 0 with the ground-truth region as a rectangle (a polygon's bounding box); on
+initialised on frame 0 with the ground-truth region as a rectangle (a polygon's bounding box; a
+frame without a target is passed over to the next one with a target); on
 each later frame, an overlap with the ground truth <= 0 is a failure: that frame is marked ``2``,
 the next ``SKIP_INITIALIZE`` - 1 frames ``0`` (not tracked), and the tracker is re-initialised
 ``SKIP_INITIALIZE`` (5) frames after the failure, that frame marked ``1``. The trajectory is written
@@ -185,7 +186,7 @@ def run_supervised(tracker, frames: Seq, regions: Seq[Region], size: Tuple[int, 
     while frame < n:
         init_box = as_rectangle(regions[frame])
         if init_box is None or init_box[2] <= 0 or init_box[3] <= 0:
-            frame += 1  # no target to start from on this frame: try the next one
+            frame += 1  # no target to start from (vot-toolkit would pass the empty region): the next frame
             continue
         tic = time.perf_counter()
         tracker.init(read(frames[frame]), tuple(float(v) for v in init_box))
@@ -397,22 +398,45 @@ def evaluate_vot(benchmark: Benchmark, folder: Path, names: Seq[str], interval: 
     from hift.evaluation.report import Report, TrackerScores
 
     report = Report(benchmark.name, "vot", {}, len(benchmark))
+    report.notes.append(f"EAO over sequence lengths {interval[0]}..{interval[1]}")
     frames = [sequence_regions(s) for s in benchmark]
     if any(size is None for _, size in frames):
         report.notes.append("no frames: overlaps not bounded by the image")
     for name in names:
-        results = []
+        results, seconds = [], []
         for sequence, (regions, size) in zip(benchmark, frames):
-            files = sorted((folder / name / "baseline" / sequence.name).glob(f"{sequence.name}_[0-9][0-9][0-9].txt"))
-            if not files:
-                raise InputError(f"{name}: no trajectory for {sequence.name} "
-                                 f"({folder / name / 'baseline' / sequence.name}/{sequence.name}_001.txt)")
+            files = trajectory_files(folder / name, sequence.name)
             trajectories = [parse_trajectory(f.read_text(), str(f)) for f in files]
             results.append(score_sequence(trajectories, regions, size))
+            seconds += [read_seconds(f) for f in files]
         measures = aggregate(results, interval)
         del measures["eao_curve"]
-        report.trackers[name] = TrackerScores(name, None, None, n_sequences=len(results), values=measures)
+        timed = [t for t in seconds if t is not None]
+        fps = sum(len(t) for t in timed) / sum(float(np.sum(t)) for t in timed) if timed and any(
+            np.sum(t) > 0 for t in timed) else None
+        report.trackers[name] = TrackerScores(name, None, fps, n_sequences=len(results), values=measures)
+    if any(not np.isfinite(t.values["eao"]) for t in report.trackers.values()):
+        report.notes.append(f"EAO undefined: no run reaches the length interval {interval[0]}..{interval[1]}")
     return report
+
+
+def trajectory_files(tracker_dir: Path, sequence: str) -> List[Path]:
+    """Every repetition ``<seq>_NNN.txt`` of vot-toolkit's ``<tracker>/baseline/<seq>/``."""
+    folder = tracker_dir / "baseline" / sequence
+    files = sorted(folder.glob(f"{sequence}_[0-9][0-9][0-9].txt")) if folder.is_dir() else []
+    if not files:
+        raise InputError(f"{tracker_dir.name}: no trajectory for {sequence} ({folder}/{sequence}_001.txt)")
+    return files
+
+
+def read_seconds(trajectory_file: Path) -> Optional[np.ndarray]:
+    """Seconds per frame from ``<seq>_NNN_time.value`` beside a trajectory (None when absent)."""
+    path = trajectory_file.with_name(trajectory_file.stem + "_time.value")
+    if not path.is_file():
+        return None
+    from hift.evaluation.results import read_times
+
+    return read_times(path)
 
 
 def run_protocol(args) -> int:
@@ -424,6 +448,10 @@ def run_protocol(args) -> int:
     from hift.io.atomic import write_text_atomic
     from hift.io.frames import read_image
 
+    unsupported = [o for o, v in (("--workers", args.workers > 1), ("--shard", args.shard), ("--resume", args.resume),
+                                  ("--segments", getattr(args, "segments", None))) if v]
+    if unsupported:
+        raise InputError(f"--protocol vot runs one process over every sequence; not with {', '.join(unsupported)}")
     if is_vot_dataset(args.dataset):
         benchmark = load_vot(args.dataset, Path(args.root), args.sequences and
                              [n.strip() for v in args.sequences for n in v.split(",")])
