@@ -143,7 +143,7 @@ def test_cli_names_the_convention_in_every_output(tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["eval", "--dataset", "GOT10k_val", "--root", str(root), "--results", str(tmp_path / "results"),
                  "--convention", "got10k_ao", "--json", str(out / "r.json"), "--markdown", str(out / "r.md"),
-                 "--latex", str(out / "r.tex"), "--quiet"]) == 0
+                 "--latex", str(out / "r.tex"), "--html", str(out / "r.html"), "--quiet"]) == 0
     printed = capsys.readouterr().out
     assert "convention: got10k_ao" in printed and "SR@0.75" in printed and "AO" in printed
     data = json.loads((out / "r.json").read_text())
@@ -151,3 +151,5 @@ def test_cli_names_the_convention_in_every_output(tmp_path, capsys):
     assert set(data["trackers"]["A"]) == {"ao", "sr_50", "sr_75", "fps", "sequences", "success_curve"}
     assert len(data["trackers"]["A"]["success_curve"]) == 101
     assert "got10k_ao" in (out / "r.md").read_text() and r"got10k\_ao" in (out / "r.tex").read_text()
+    page = (out / "r.html").read_text()
+    assert "got10k_ao" in page and "SR@0.75" in page and "ExperimentGOT10k" in page

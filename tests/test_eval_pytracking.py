@@ -148,3 +148,24 @@ def test_invalid_results_are_refused_and_lasot_visibility():
     pred = np.array([[10, 10, 20, 20], [10, 10, 20, 20], [10, 10, 20, 20]], float)
     lasot = pt.score_sequence(pred, gt, "lasot", visible=np.array([True, True, False]))
     assert lasot.precision_curve[-1] == pytest.approx(2 / 3) and lasot.norm_precision_curve[-1] == pytest.approx(2 / 3)
+
+
+def test_cli_pytracking_names_its_convention_and_measures_everywhere(reference, tmp_path, capsys):
+    from hift.cli.main import main
+
+    annotations = shared_path("data", "benchmarks", "annotations", "DTB70")
+    results = shared_path("data", "benchmarks", "results")
+    out = tmp_path / "out"
+    assert main(["eval", "--dataset", "DTB70", "--root", str(annotations), "--results", str(results),
+                 "--convention", "pytracking", "--json", str(out / "r.json"), "--markdown", str(out / "r.md"),
+                 "--latex", str(out / "r.tex"), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "convention: pytracking" in printed
+    for name in ("Success AUC", "Precision@20px", "Norm.Prec@0.2"):
+        assert name in printed and name in (out / "r.md").read_text() and name in (out / "r.tex").read_text()
+    data = json.loads((out / "r.json").read_text())
+    assert data["convention"] == "pytracking" and data["measures"]["norm_precision_20"] == "Norm.Prec@0.2"
+    for tracker, theirs in reference["datasets"]["DTB70"]["rules"]["default"].items():
+        assert data["trackers"][tracker]["success_auc"] == pytest.approx(theirs["auc"], abs=TOLERANCE)
+        assert data["trackers"][tracker]["precision_20"] == pytest.approx(theirs["prec20"], abs=TOLERANCE)
+    assert "pytracking" in (out / "r.md").read_text() and "pytracking convention" in (out / "r.tex").read_text()
