@@ -179,7 +179,6 @@ def test_hift_test_protocol_vot_and_eval_on_a_vot_dataset(tmp_path, capsys):
     from hift.cli.main import main
 
     root = tmp_path / "vot2018"
-    rng = np.random.default_rng(2)
     for name in ("seqa", "seqb"):
         (root / name / "color").mkdir(parents=True)
         lines = []
