@@ -63,8 +63,8 @@ def test_overlap_equals_vot_toolkit_on_rectangles_polygons_and_empty_regions():
 class ScriptedTracker:
     """Follows the ground truth's bounding box (frames are indices) with noise; lost on scripted frames."""
 
-    def __init__(self, regions, lost, rng):
-        self.regions, self.lost, self.rng = regions, set(lost), rng
+    def __init__(self, regions, lost, seed):
+        self.regions, self.lost, self.rng = regions, set(lost), int(seed)
 
     def init(self, frame, box):
         self.box = np.asarray(box, float)
@@ -73,8 +73,8 @@ class ScriptedTracker:
         if frame in self.lost:
             return (290.0, 5.0, 10.0, 10.0), 0.0
         truth = vot.as_rectangle(self.regions[frame])
-        if truth is not None:
-            self.box = truth + self.rng.normal(0, 2.0, 4)
+        if truth is not None:  # the noise depends on the frame only: two runs see the same outputs
+            self.box = truth + np.random.default_rng(self.rng + frame).normal(0, 2.0, 4)
         return tuple(self.box), 1.0
 
 
@@ -97,8 +97,8 @@ def runs():
     for n, polygons, lost, missing in ((150, False, [30, 31, 90], 4), (400, True, [60, 200, 202, 330], 3),
                                        (420, False, [], 0)):
         regions = make_sequence(rng, n, polygons, missing)
-        repetitions = [vot.run_supervised(ScriptedTracker(regions, lost, rng), list(range(n)), regions, SIZE)[0]
-                       for _ in range(2)]
+        repetitions = [vot.run_supervised(ScriptedTracker(regions, lost, 1000 * r), list(range(n)), regions, SIZE)[0]
+                       for r in range(2)]
         out.append((regions, repetitions))
     return out
 
@@ -223,3 +223,79 @@ def test_hift_test_protocol_vot_and_eval_on_a_vot_dataset(tmp_path, capsys):
     assert 0 < eao <= 1 and eao == pytest.approx(expected["eao"], abs=1e-12)
     assert main(["eval", "--convention", "vot", "--dataset", "VOT2018", "--root", str(root), "--results",
                  str(results), "--eao-interval", "10,2"]) == 2
+
+
+class SupervisedSequence:
+    """What SupervisedExperiment.execute reads of a sequence; a frame is its index."""
+
+    name, size = "s", SIZE
+
+    def __init__(self, regions):
+        self._gt = [to_vot(r) for r in regions]
+
+    def __len__(self):
+        return len(self._gt)
+
+    def objects(self):
+        return [0]
+
+    def frame(self, index):
+        return index
+
+    def groundtruth(self, index):
+        return self._gt[index]
+
+
+def test_reset_loop_equals_vot_toolkits_supervised_experiment(runs, monkeypatch):
+    """vot-toolkit's own ``SupervisedExperiment.execute`` (failure = overlap <= 0, 5 frames skipped)
+    driving the same scripted tracker gives the trajectory of hift's loop, frame by frame."""
+    from vot.experiment.multirun import SupervisedExperiment
+    from vot.tracker import OnlineTrackerRuntime, Trajectory
+
+    class Runtime(OnlineTrackerRuntime):
+        def __init__(self, tracker):
+            self.scripted = tracker
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def stop(self):
+            pass
+
+        def restart(self):
+            pass
+
+        def initialize(self, frame, new=None):
+            rect = Rectangle.convert(new) if not isinstance(new, Rectangle) else new
+            self.scripted.init(frame, (rect.x, rect.y, rect.width, rect.height))
+            return None, 0.0
+
+        def update(self, frame, new=None):
+            box, _ = self.scripted.update(frame)
+            return types.SimpleNamespace(region=Rectangle(*box), properties={}), 0.0
+
+    written = []
+    monkeypatch.setattr(Trajectory, "write", lambda self, results, name: written.append(self.regions()))
+    monkeypatch.setattr(Trajectory, "exists", classmethod(lambda cls, results, name: False))
+    lost_of = ([30, 31, 90], [60, 200, 202, 330], [])
+    for (regions, repetitions), lost in zip(runs, lost_of):
+        sequence = SupervisedSequence(regions)
+        for r, ours in enumerate(repetitions):
+            runtime = Runtime(ScriptedTracker(regions, lost, 1000 * r))
+            experiment = types.SimpleNamespace(
+                results=lambda t, s: None, _get_runtime=lambda t, s, rt=runtime: rt, repetitions=1,
+                _can_stop=lambda t, s: False, _get_initialization=lambda s, k: s.groundtruth(k),
+                skip_initialize=5, skip_tags=[], failure_overlap=0.0)
+            written.clear()
+            SupervisedExperiment.execute(experiment, None, sequence)
+            theirs = written[0]
+            assert len(theirs) == len(ours)
+            for k, (mine, their) in enumerate(zip(ours, theirs)):
+                if isinstance(mine, int):
+                    assert isinstance(their, Special) and their.code == mine, k
+                else:
+                    assert isinstance(their, Rectangle), k
+                    np.testing.assert_allclose([their.x, their.y, their.width, their.height], mine, atol=1e-9)
