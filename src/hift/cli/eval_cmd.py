@@ -18,7 +18,8 @@ def add_parser(subparsers):
                     "annotations are read, so --root may be the benchmark folder or an annotation-only folder "
                     "of <seq>.txt files. Every report names the convention used.")
     parser.add_argument("--dataset", action="append", required=True, metavar="NAME",
-                        help=f"benchmark ({', '.join(DATASETS)}); repeat for several, which adds their mean")
+                        help=f"benchmark ({', '.join(DATASETS)}; with --convention vot also a VOT-format folder "
+                             "named VOT<year>); repeat for several, which adds their mean")
     parser.add_argument("--root", action="append", required=True, metavar="DIR",
                         help="benchmark or annotation folder: one per --dataset in the same order, or one folder "
                              "holding a <dataset>/ subfolder for each")

@@ -46,7 +46,8 @@ def add_parser(subparsers):
                         "shared --results folder; `hift eval` then scores the whole")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.add_argument("--protocol", choices=("ope", "vot"), default="ope", help="ope (default: one pass) or vot "
-                        "(VOT's reset-based baseline, trajectories in RESULTS/<dataset>/<name>/baseline/)")
+                        "(VOT's reset-based baseline, trajectories in RESULTS/<dataset>/<name>/baseline/; "
+                        "--dataset VOT<year> reads a VOT-format folder ROOT/<seq>/groundtruth.txt)")
     add_peer_arguments(parser)
     return parser
 
