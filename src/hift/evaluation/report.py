@@ -89,7 +89,13 @@ class Report:
         """Trackers sorted by ``key`` (default: the convention's first measure; best first), ties by name."""
         key = key or self.measures[0]
         sign = 1.0 if key in ("robustness", "failures") else -1.0  # fewer failures rank first
-        return sorted(self.trackers.values(), key=lambda t: (sign * float(t.value(key)), t.name))
+
+        def order(t: TrackerScores):
+            value = t.value(key)
+            undefined = value is None or not np.isfinite(value)  # an undefined score (EAO) ranks last
+            return (undefined, 0.0 if undefined else sign * float(value), t.name)
+
+        return sorted(self.trackers.values(), key=order)
 
 
 def dataset_results_dir(results_dir: Union[str, Path], dataset: str) -> Path:
