@@ -10,7 +10,7 @@ from hift.errors import InputError
 def add_parser(subparsers):
     from hift.cli.common import add_segments_argument
     from hift.evaluation.benchmarks import DATASETS
-    from hift.evaluation.conventions import CONVENTIONS
+    from hift.evaluation.conventions import ALL_CONVENTIONS
 
     parser = subparsers.add_parser(
         "eval", help="score result files: success AUC, precision, normalized precision, FPS; tables and plots",
@@ -18,7 +18,8 @@ def add_parser(subparsers):
                     "annotations are read, so --root may be the benchmark folder or an annotation-only folder "
                     "of <seq>.txt files. Every report names the convention used.")
     parser.add_argument("--dataset", action="append", required=True, metavar="NAME",
-                        help=f"benchmark ({', '.join(DATASETS)}); repeat for several, which adds their mean")
+                        help=f"benchmark ({', '.join(DATASETS)}; with --convention vot also a VOT-format folder "
+                             "named VOT<year>); repeat for several, which adds their mean")
     parser.add_argument("--root", action="append", required=True, metavar="DIR",
                         help="benchmark or annotation folder: one per --dataset in the same order, or one folder "
                              "holding a <dataset>/ subfolder for each")
@@ -26,9 +27,13 @@ def add_parser(subparsers):
     parser.add_argument("--trackers", nargs="+", metavar="NAME", help="trackers to score (default: all folders)")
     parser.add_argument("--sequences", action="append", metavar="A,B", help="only these sequences")
     add_segments_argument(parser)
-    parser.add_argument("--convention", default="hift", choices=CONVENTIONS,
-                        help="hift (default: HiFT's bundled toolkit, the paper's numbers), pysot (pysot-toolkit) "
-                             "or got10k (got10k 0.1.3)")
+    parser.add_argument("--convention", default="hift", choices=ALL_CONVENTIONS,
+                        help="hift (default: HiFT's bundled toolkit, the paper's numbers), pysot (pysot-toolkit), "
+                             "got10k (got10k 0.1.3's OTB-style experiments), pytracking (pytracking's analysis), "
+                             "got10k_ao (GOT-10k's AO, SR@0.5, SR@0.75) or vot (accuracy, robustness, EAO of "
+                             "`hift test --protocol vot` results); docs/evaluation.md lists their rules")
+    parser.add_argument("--eao-interval", metavar="LOW,HIGH", help="vot only: the sequence lengths over which EAO "
+                        "is averaged (default 100,356, the VOT2016-2018 stacks; VOT2019: 46,291)")
     parser.add_argument("--attributes", action="store_true", help="also per-attribute tables (and plots)")
     parser.add_argument("--plots", metavar="DIR", help="write success and precision plots (PNG and PDF) here")
     parser.add_argument("--json", metavar="FILE", help="write the scores as JSON")
@@ -38,6 +43,16 @@ def add_parser(subparsers):
                         "tables, per-attribute and per-sequence results, precision against speed)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
+
+
+def _interval(text):
+    """``--eao-interval LOW,HIGH`` as (low, high), None when not given."""
+    if text is None:
+        return None
+    parts = text.split(",")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts) or int(parts[0]) > int(parts[1]):
+        raise InputError(f"--eao-interval: expected LOW,HIGH with 0 <= LOW <= HIGH, got {text!r}")
+    return int(parts[0]), int(parts[1])
 
 
 def _roots(datasets, roots):
@@ -56,13 +71,19 @@ def run(args) -> int:
     from hift.evaluation.results import warnings_to_stderr
     from hift.io.atomic import write_text_atomic
 
-    datasets = [canonical_name(d) for d in args.dataset]
+    from hift.evaluation.vot import is_vot_dataset, load_vot
+
+    vot = args.convention == "vot"  # VOT datasets by their own name; the image size bounds the overlaps
+    datasets = [d if vot and is_vot_dataset(d) else canonical_name(d) for d in args.dataset]
     reports, benchmarks = [], []
     with warnings_to_stderr():
         for dataset, root in zip(datasets, _roots(datasets, args.root)):
-            benchmark = load_benchmark_for(dataset, root, args.sequences, args.segments, frames=False)
+            if vot and is_vot_dataset(dataset):
+                benchmark = load_vot(dataset, root, args.sequences and [n for v in args.sequences for n in v.split(",")])
+            else:
+                benchmark = load_benchmark_for(dataset, root, args.sequences, args.segments, frames=vot)
             reports.append(rep.evaluate(benchmark, args.results, args.trackers, args.convention,
-                                        progress=not args.quiet))
+                                        progress=not args.quiet, eao_interval=_interval(args.eao_interval)))
             benchmarks.append(_with_frames(benchmark, dataset, root, args) if args.html else benchmark)
     mean = rep.mean_report(reports) if len(reports) > 1 else None
     shown = reports + ([mean] if mean is not None else [])
