@@ -307,6 +307,8 @@ def test_windows_on_a_headless_opencv_name_the_gui_extra(args, tmp_path, checkpo
 
     if display.opencv_has_gui():
         pytest.skip("this OpenCV build has a GUI")
+    if args and display.window_system() is not None:
+        pytest.skip(f"{display.window_system()} draws the --show window here")
     monkeypatch.setenv("DISPLAY", ":0")
     folder = _frames(tmp_path / "f", count=2)
     code, _, err = _track(capsys, folder, "--weights", checkpoint, *args)

@@ -14,6 +14,8 @@ SAMPLE_SIZE = (240, 320)
 
 def add_parser(subparsers):
     from hift.cli.common import add_tracker_param_argument
+    from hift.io.display import SHOW_HELP
+    from hift.io.overlay import OVERLAY_HELP, OVERLAYS
 
     parser = subparsers.add_parser(
         "demo", help="run the shipped model offline on a sample clip or your video",
@@ -23,6 +25,9 @@ def add_parser(subparsers):
     parser.add_argument("--init", metavar="X,Y,W,H", help="initial box (required with --source unless the folder "
                         "has a groundtruth.txt / groundtruth_rect.txt beside its frames)")
     parser.add_argument("--out", default="hift_demo", help="output folder (default: ./hift_demo)")
+    parser.add_argument("--save-video", metavar="FILE", help="the annotated video (default: OUT/tracked.mp4)")
+    parser.add_argument("--overlay", choices=OVERLAYS, default="box", help=OVERLAY_HELP)
+    parser.add_argument("--show", action="store_true", help=SHOW_HELP)
     parser.add_argument("--weights", help="checkpoint instead of the shipped model")
     parser.add_argument("--device", default="auto", help="auto, cpu or cuda")
     parser.add_argument("--threads", type=int, help="CPU threads")
@@ -62,6 +67,47 @@ def short_name(source: str) -> str:
     return path.stem if path.suffix else (path.name or str(source))
 
 
+def _check_video_outputs(args, out: Path) -> Path:
+    """The video's path (``--save-video`` or OUT/tracked.mp4), checked writable before the model loads;
+    with ``--show``, an InputError now where no window can open."""
+    from hift.io.video import check_video_path
+
+    path = Path(args.save_video) if args.save_video else out / "tracked.mp4"
+    check_video_path(path)
+    if args.show:
+        from hift.io.display import require_live_view
+
+        require_live_view("--show")
+    return path
+
+
+def _open_window(args, label: str, stream, init_box):
+    """With ``--show``: (the live window, showing the first frame with "starting" at once, the
+    model loading after; the frames, the first included); else (None, the frames)."""
+    if not args.show:
+        return None, stream
+    import itertools
+
+    from hift.io.display import LiveWindow
+
+    window = LiveWindow(f"hift demo: {label}", backend=args.backend)
+    frames = iter(stream)  # a video is read once: the first frame goes back in front
+    first = next(frames, None)
+    if first is None:
+        return window, frames
+    if not isinstance(first[1], Exception):
+        window.show_starting(first[1], init_box)
+    return window, itertools.chain([first], frames)
+
+
+def _until_closed(stream, window):
+    """The frames of ``stream`` until the live window (where there is one) is closed."""
+    for item in stream:
+        if window is not None and window.closed_by_user:
+            return
+        yield item
+
+
 def run(args) -> int:
     import numpy as np
     from tqdm import tqdm
@@ -71,6 +117,7 @@ def run(args) -> int:
     from hift.evaluation.report import Report, TrackerScores
     from hift.io.atomic import write_text_atomic
     from hift.io.frames import FrameSource
+    from hift.io.overlay import write_overlaid
     from hift.io.video import AnnotatedVideoWriter
     from hift.tracking.boxes import parse_box
     from hift.tracking.run import format_boxes, run_tracker
@@ -104,21 +151,27 @@ def run(args) -> int:
               file=sys.stderr)
         ground_truth = None
 
-    tracker = build_hift_tracker(args.weights, args.device, args.backend, args.param)
     ensure_folder(out)
+    video_path = _check_video_outputs(args, out)
+    window, stream = _open_window(args, label, stream, init_box)
+    tracker = build_hift_tracker(args.weights, args.device, args.backend, args.param)
     progress = tqdm(total=total or None, unit="frame", desc="hift demo", dynamic_ncols=True, file=sys.stderr,
                     disable=args.quiet)
     try:
-        with AnnotatedVideoWriter(out / "tracked.mp4", fps) as writer:
+        with AnnotatedVideoWriter(video_path, fps) as writer:
             def on_frame(index, frame, box):
                 progress.update(1)
-                seen = tracker.last_score_map()
-                writer.write(frame, box, None if ground_truth is None else ground_truth[index],
-                             score=None if seen is None else seen.score)
+                write_overlaid(writer, args.overlay, tracker, frame, box,
+                               None if ground_truth is None else ground_truth[index])
+                if window is not None:
+                    window.show_tracked(tracker, frame, box, index + 1, args.overlay)
 
-            result = run_tracker(tracker, stream, init_box, frame_name=name_of, on_frame=on_frame)
+            result = run_tracker(tracker, _until_closed(stream, window), init_box, frame_name=name_of,
+                                 on_frame=on_frame)
     finally:
         progress.close()  # before any error line, which would otherwise share the bar's line
+        if window is not None:
+            window.close()
     if result.boxes:  # kept also when a bad frame stopped the run
         write_text_atomic(out / "boxes.txt", format_boxes(result.boxes))
     if result.error is not None:
@@ -127,7 +180,7 @@ def run(args) -> int:
     if writer.codec_note:
         print(f"hift demo: note: {writer.codec_note}", file=sys.stderr)
     lines = [f"hift demo: {label}: {result.frames} frames at {result.fps:.1f} FPS (tracker only)",
-             f"  video: {out / 'tracked.mp4'}", f"  boxes: {out / 'boxes.txt'}"]
+             f"  video: {video_path}", f"  boxes: {out / 'boxes.txt'}"]
     if ground_truth is not None:
         from hift.evaluation.plots import plot_report
 

@@ -17,7 +17,7 @@ from hift import __version__
 from hift.errors import HiftError
 
 # Order is the order of ``hift --help``.
-COMMANDS = ["track", "demo", "test", "eval", "train", "prepare", "bench", "export"]
+COMMANDS = ["track", "demo", "test", "eval", "train", "prepare", "bench", "export", "doctor"]
 
 
 class _Parser(argparse.ArgumentParser):

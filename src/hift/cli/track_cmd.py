@@ -13,7 +13,8 @@ SOURCE_HELP = ("video file, folder of frames (sorted by name; a folder holding i
 
 def add_parser(subparsers):
     from hift.cli.common import add_tracker_param_argument
-    from hift.io.overlay import OVERLAYS
+    from hift.io.display import SHOW_HELP
+    from hift.io.overlay import OVERLAY_HELP, OVERLAYS
 
     parser = subparsers.add_parser(
         "track", help="track an object in a video, frame folder, camera or stream",
@@ -29,11 +30,8 @@ def add_parser(subparsers):
                         "'-' or none: standard output")
     parser.add_argument("--save-video", metavar="FILE", help="write the frames with the box drawn (e.g. out.mp4; "
                         "H.264 where the OpenCV build has an encoder, else mp4v, said when written)")
-    parser.add_argument("--overlay", choices=OVERLAYS, default="box",
-                        help="what --save-video draws beside the frame number and score: none, box (default) or "
-                             "score (the box and HiFT's classification score map over the search region)")
-    parser.add_argument("--show", action="store_true", help="show the frames with the box in a window while "
-                        "tracking (needs a display and an OpenCV build with a GUI: the gui extra); q or Esc stops")
+    parser.add_argument("--overlay", choices=OVERLAYS, default="box", help=OVERLAY_HELP)
+    parser.add_argument("--show", action="store_true", help=SHOW_HELP)
     parser.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
     parser.add_argument("--threads", type=int, help="CPU threads for PyTorch and OpenCV")
     parser.add_argument("--backend", default="fused", help="fused (default; the exact fast path), eager (plain "
@@ -68,9 +66,9 @@ def _check_outputs(args) -> None:
     if args.save_video:
         check_video_path(args.save_video)
     if args.show:
-        from hift.io.display import require_gui
+        from hift.io.display import require_live_view
 
-        require_gui("--show")
+        require_live_view("--show")
 
 
 def run(args) -> int:
@@ -99,14 +97,15 @@ def run(args) -> int:
         raise InputError(str(first[1]))
     if init_box is None:
         init_box = _select_box(first[1])
+    window = None
+    if args.show:  # the first frame at once, "starting" on it, while the model loads
+        from hift.io.display import LiveWindow
+
+        window = LiveWindow(f"hift track: {args.source}", backend=args.backend)
+        window.show_starting(first[1], init_box)
     tracker = build_hift_tracker(args.weights, args.device, args.backend, args.param)
 
     writer = AnnotatedVideoWriter(args.save_video, source.fps) if args.save_video else None
-    window = None
-    if args.show:
-        from hift.io.display import LiveWindow
-
-        window = LiveWindow(f"hift track: {args.source}")
     progress = tqdm(total=len(source) or None, unit="frame", desc="hift track", dynamic_ncols=True,
                     file=sys.stderr, disable=args.quiet)
     done = []  # boxes of the frames handled, kept whatever ends the run
@@ -128,7 +127,7 @@ def run(args) -> int:
                 os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         progress.update(1)
         if window is not None and frame is not None:
-            window.show(frame, box)
+            window.show_tracked(tracker, frame, box, index + 1, args.overlay)
 
     def all_frames():
         yield first

@@ -1,13 +1,23 @@
-"""A live window (``hift track --show``, mouse selection of the first box), where OpenCV has a GUI.
+"""Windows: the live view (``hift track --show``, ``hift demo --show``) and, where OpenCV has a
+GUI, mouse selection of the first box.
 
-The package depends on the headless OpenCV build, which has no windows; the ``gui`` extra
-(README, "Track") swaps in the build that has them.
+The live view draws with pygame, the ``gui`` extra: pygame brings its own window system (SDL)
+and no module ``cv2``, so it installs beside the headless OpenCV the package depends on, and
+no later install of another extra takes it away (both OpenCV wheels install ``cv2`` into the
+same files, so swapping in OpenCV's GUI build lasts only until the headless wheel is
+reinstalled). Without pygame the live view uses OpenCV's own windows where the build has them.
+``HIFT_WINDOW=pygame`` or ``opencv`` picks one. The window shows what saved videos show
+(:func:`hift.io.overlay.render_view`) plus the tracking speed and the backend; q, Esc or
+closing the window stops.
 """
 
 from __future__ import annotations
 
+import collections
+import importlib.util
 import os
 import sys
+import time
 from typing import Optional, Sequence
 
 import numpy as np
@@ -16,6 +26,13 @@ from hift.errors import InputError
 
 GUI_HINT = ("pip install \"hift-tracker[gui]\" && pip uninstall -y opencv-contrib-python-headless && "
             "pip install --force-reinstall --no-deps opencv-contrib-python (README, Track)")
+LIVE_VIEW_HINT = "pip install \"hift-tracker[gui]\" (pygame; it keeps working whatever else is installed)"
+WINDOW_ENV = "HIFT_WINDOW"
+WINDOW_SYSTEMS = ("pygame", "opencv")
+SCREEN_FRACTION = 0.9  # a frame larger than the screen is shown scaled to this share of it
+SHOW_HELP = ("show the frames in a window while tracking: the box, frame number, score, FPS and backend (needs a "
+             "display and the gui extra, pygame); q, Esc or closing the window stops")
+RATE_FRAMES = 30  # the FPS shown: frames per second over the last this many frames
 
 
 def opencv_has_gui() -> bool:
@@ -28,12 +45,33 @@ def opencv_has_gui() -> bool:
     return False
 
 
+def pygame_installed() -> bool:
+    """Whether pygame (the ``gui`` extra) can be imported."""
+    return importlib.util.find_spec("pygame") is not None
+
+
+def window_system() -> Optional[str]:
+    """``pygame`` or ``opencv``: what draws the live view here (``HIFT_WINDOW`` where set and
+    available, else pygame where installed, else OpenCV where its build has a GUI); None: nothing can."""
+    available = [name for name, ok in (("pygame", pygame_installed), ("opencv", opencv_has_gui)) if ok()]
+    chosen = os.environ.get(WINDOW_ENV, "").strip().lower()
+    if chosen in available:
+        return chosen
+    return available[0] if available else None
+
+
 def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) or sys.platform in ("win32", "darwin")
 
 
+def has_display_for(system: Optional[str]) -> bool:
+    """Whether ``system`` can open a window here; for pygame also where ``SDL_VIDEODRIVER`` names
+    a driver (a console's ``kmsdrm``, the ``dummy`` of headless tests)."""
+    return has_display() or (system == "pygame" and bool(os.environ.get("SDL_VIDEODRIVER")))
+
+
 def require_gui(what: str, instead: str = "") -> None:
-    """InputError naming ``what`` (and what to do ``instead``) when windows cannot be shown here."""
+    """InputError naming ``what`` (and what to do ``instead``) when OpenCV's windows cannot be shown here."""
     alternative = f"; or {instead}" if instead else ""
     if not opencv_has_gui():
         raise InputError(f"{what} needs an OpenCV build with a GUI, this one is headless: {GUI_HINT}{alternative}")
@@ -41,24 +79,88 @@ def require_gui(what: str, instead: str = "") -> None:
         raise InputError(f"{what} needs a display (no DISPLAY or WAYLAND_DISPLAY is set){alternative}")
 
 
-class LiveWindow:
-    """Shows frames with the tracked box; ``closed_by_user`` once q or Esc is pressed."""
+def require_live_view(what: str = "--show") -> str:
+    """The window system for the live view, or an InputError naming ``what`` and the fix."""
+    system = window_system()
+    if system is None:
+        raise InputError(f"{what} needs a window: {LIVE_VIEW_HINT}; this OpenCV build is headless and pygame "
+                         "is not installed")
+    if not has_display_for(system):
+        raise InputError(f"{what} needs a display (no DISPLAY or WAYLAND_DISPLAY is set)")
+    return system
 
-    def __init__(self, title: str):
-        self.title = title
-        self.closed_by_user = False
 
-    def show(self, frame: np.ndarray, box: Optional[Sequence[float]]) -> None:
+class RateMeter:
+    """Frames per second over the last ``frames`` calls of :meth:`tick` (None before two)."""
+
+    def __init__(self, frames: int = RATE_FRAMES, clock=time.perf_counter):
+        self.clock = clock
+        self.times = collections.deque(maxlen=frames + 1)
+
+    def tick(self) -> Optional[float]:
+        self.times.append(self.clock())
+        if len(self.times) < 2 or self.times[-1] <= self.times[0]:
+            return None
+        return (len(self.times) - 1) / (self.times[-1] - self.times[0])
+
+
+class _PygameScreen:
+    """A pygame window showing BGR frames; SDL's own signal handlers stay off (Ctrl-C is hift's)."""
+
+    def __init__(self, title: str, size):
+        os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # its banner would go to standard output
+        os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
+        import pygame
+
+        self.pygame = pygame
+        pygame.display.init()
+        info = pygame.display.Info()
+        screen = (info.current_w, info.current_h) if info.current_w > 0 and info.current_h > 0 else size
+        fit = min(1.0, SCREEN_FRACTION * screen[0] / size[0], SCREEN_FRACTION * screen[1] / size[1])
+        self.size = (max(1, int(size[0] * fit)), max(1, int(size[1] * fit)))
+        self.surface = pygame.display.set_mode(self.size)
+        pygame.display.set_caption(title)
+
+    def draw(self, canvas: np.ndarray) -> None:
         import cv2
 
-        from hift.io.video import draw_box
+        if (canvas.shape[1], canvas.shape[0]) != self.size:
+            canvas = cv2.resize(canvas, self.size, interpolation=cv2.INTER_AREA)
+        rgb = np.ascontiguousarray(canvas[:, :, ::-1])
+        self.surface.blit(self.pygame.image.frombuffer(rgb.tobytes(), self.size, "RGB"), (0, 0))
+        self.pygame.display.flip()
 
-        canvas = frame.copy()
-        if box is not None:
-            draw_box(canvas, box)
+    def shown(self) -> np.ndarray:
+        """What the window holds now, (H, W, 3) BGR."""
+        return np.ascontiguousarray(self.pygame.surfarray.array3d(self.surface).transpose(1, 0, 2)[:, :, ::-1])
+
+    def closed(self) -> bool:
+        """Whether q, Esc or the window's close button was pressed since the last call."""
+        pygame = self.pygame
+        for event in pygame.event.get():
+            if event.type == pygame.QUIT or (event.type == pygame.KEYDOWN and event.key in (pygame.K_q, pygame.K_ESCAPE)):
+                return True
+        return False
+
+    def close(self) -> None:
+        self.pygame.display.quit()
+
+
+class _OpenCVScreen:
+    """An OpenCV window (builds with a GUI only)."""
+
+    def __init__(self, title: str, size):
+        self.title = title
+
+    def draw(self, canvas: np.ndarray) -> None:
+        import cv2
+
         cv2.imshow(self.title, canvas)
-        if cv2.waitKey(1) & 0xFF in (ord("q"), 27):
-            self.closed_by_user = True
+
+    def closed(self) -> bool:
+        import cv2
+
+        return cv2.waitKey(1) & 0xFF in (ord("q"), 27)
 
     def close(self) -> None:
         import cv2
@@ -67,3 +169,65 @@ class LiveWindow:
             cv2.destroyWindow(self.title)
         except cv2.error:
             pass
+
+
+class LiveWindow:
+    """The live view: frames with the box, frame number, score, FPS and backend
+    (:func:`hift.io.overlay.render_view`); ``closed_by_user`` once q, Esc or the close button is
+    pressed. The window opens on the first frame shown (:meth:`show_starting` shows it at once,
+    before the model is ready); ``last_canvas`` is the picture shown last."""
+
+    def __init__(self, title: str, backend: str = "", system: Optional[str] = None):
+        self.title = title
+        self.backend = backend
+        self.system = system or require_live_view()
+        self.closed_by_user = False
+        self.last_canvas: Optional[np.ndarray] = None
+        self.rate = RateMeter()
+        self._screen = None
+
+    def _present(self, canvas: np.ndarray) -> None:
+        if self._screen is None:
+            self._screen = self._open((canvas.shape[1], canvas.shape[0]))
+        self._screen.draw(canvas)
+        self.last_canvas = canvas
+        if self._screen.closed():
+            self.closed_by_user = True
+
+    def _open(self, size):
+        screen = _PygameScreen if self.system == "pygame" else _OpenCVScreen
+        try:
+            return screen(self.title, size)
+        except Exception as error:  # pygame.error / cv2.error: no usable display behind DISPLAY
+            raise InputError(f"--show: cannot open a window with {self.system} ({str(error).strip() or type(error).__name__})") from None
+
+    def show_starting(self, frame: np.ndarray, box: Optional[Sequence[float]] = None) -> None:
+        """Show the first frame (and the init box) with "starting" while the model loads."""
+        from hift.io.overlay import STARTING, render_view
+
+        self._present(render_view(frame, box, 1, backend=self.backend, status=STARTING))
+
+    def show(self, frame: np.ndarray, box: Optional[Sequence[float]], frame_number: int = 1,
+             score: Optional[float] = None, score_map=None) -> None:
+        """Show ``frame`` (number ``frame_number``, 1-based) with ``box`` and ``score``, the heat map
+        of ``score_map`` where given, the FPS of the frames shown lately and the backend."""
+        from hift.io.overlay import render_view
+
+        fps = self.rate.tick()
+        self._present(render_view(frame, box, frame_number, score, score_map=score_map, fps=fps,
+                                  backend=self.backend))
+
+    def show_tracked(self, tracker, frame: np.ndarray, box: Sequence[float], frame_number: int,
+                     overlay: str = "box") -> None:
+        """:meth:`show` with the score of ``tracker``'s last update and, for ``overlay`` ``score``,
+        its score map (the box is shown whatever ``overlay`` says: it is what the window is for)."""
+        from hift.io.overlay import seen_by
+
+        seen = seen_by(tracker)
+        self.show(frame, box, frame_number, None if seen is None else seen.score,
+                  seen if overlay == "score" else None)
+
+    def close(self) -> None:
+        if self._screen is not None:
+            self._screen.close()
+            self._screen = None

@@ -163,23 +163,17 @@ class AnnotatedVideoWriter:
             raise InputError(f"{self.path}: cannot write a video there ({video_failure_reason(self.path)})")
 
     def write(self, frame: np.ndarray, box: Optional[Sequence[float]] = None,
-              ground_truth: Optional[Sequence[float]] = None, score: Optional[float] = None) -> None:
-        """Add ``frame`` with the box and ground truth drawn (each where given), the frame number,
-        the score and a legend of the boxes."""
-        from hift.io.overlay import draw_caption
+              ground_truth: Optional[Sequence[float]] = None, score: Optional[float] = None,
+              score_map=None) -> None:
+        """Add ``frame`` with the box and ground truth drawn (each where given), the score map as a
+        heat map (where given), the frame number, the score and a legend
+        (:func:`hift.io.overlay.render_view`)."""
+        from hift.io.overlay import render_view
 
         if self._writer is None:
             self._open(frame)
-        canvas = frame.copy()
-        legend = []
-        if ground_truth is not None:
-            draw_box(canvas, ground_truth, WHITE, 1)
-            legend.append(("ground truth", WHITE))
-        if box is not None:
-            draw_box(canvas, box, GREEN, 2)
-            legend.insert(0, (self.tracker_label, GREEN))
-        draw_caption(canvas, self.frames + 1, score, legend)
-        self._writer.write(canvas)
+        self._writer.write(render_view(frame, box, self.frames + 1, score, ground_truth=ground_truth,
+                                       score_map=score_map, tracker_label=self.tracker_label))
         self.frames += 1
 
     def _abandon(self) -> None:
