@@ -57,6 +57,11 @@ def run(args) -> int:
     from hift.io.atomic import write_text_atomic
 
     datasets = [canonical_name(d) for d in args.dataset]
+    if not args.quiet:  # a header first: the bar (standard error too) follows it, then clears itself
+        import sys
+
+        print(f"hift eval: scoring {', '.join(args.trackers) if args.trackers else 'every tracker'} of "
+              f"{args.results} on {', '.join(datasets)}", file=sys.stderr, flush=True)
     reports, benchmarks = [], []
     with warnings_to_stderr():
         for dataset, root in zip(datasets, _roots(datasets, args.root)):

@@ -42,6 +42,7 @@ def run(args) -> int:
         raise InputError(f"--{'param' if args.param else 'half'} is for --format checkpoint")
     if args.calibration_frames < 1:
         raise InputError(f"--calibration-frames must be at least 1, got {args.calibration_frames}")
+    _require_onnx_extra(args.int8)  # before the model loads
     from tqdm import tqdm
 
     from hift.io.checkpoint import read_checkpoint
@@ -70,6 +71,16 @@ def run(args) -> int:
         steps.close()  # before any error line, which would otherwise share the bar's line
     print(f"hift export: wrote {', '.join(str(p) for p in written)}")
     return 0
+
+
+def _require_onnx_extra(int8: bool) -> None:
+    """InputError naming the onnx extra where onnx (or, for ``int8``, onnxruntime) does not import."""
+    for module in ("onnx",) + (("onnxruntime",) if int8 else ()):
+        try:
+            __import__(module)
+        except ImportError:
+            raise InputError(f"--format onnx{' --int8' if int8 else ''} needs {module}, the onnx extra: "
+                             "pip install \"hift-tracker[onnx]\"") from None
 
 
 def _export_checkpoint(args) -> int:

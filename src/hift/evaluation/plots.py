@@ -1,10 +1,10 @@
 """Success and precision plots in the style of the HiFT paper (pysot-toolkit's OPE figures).
 
 One PNG and one PDF per plot: square axes with a grid, thick lines, each tracker in the colour of
-its place among the report's trackers sorted by name (so the same in every plot of a report), the
-legend sorted by score (best first) with the score in each label (``[0.594] SiamAPN++``: AUC for
-success, precision at 20 px for precision), the convention named under the title. matplotlib is
-imported only here and only when a plot is drawn (it is an optional dependency: ``hift[plots]``).
+its place among the report's trackers sorted by name (so the same in every plot of a report; hift
+always green, as its box in videos), the legend sorted by score (best first) with the score in
+each label (``[0.594] SiamAPN++``: AUC for success, precision at 20 px for precision), the
+convention named under the title. matplotlib is imported only here and only when a plot is drawn.
 """
 
 from __future__ import annotations
@@ -22,13 +22,15 @@ from hift.io.atomic import ensure_folder
 COLOURS = [(1, 0, 0), (0, 1, 0), (1, 0, 1), (1, 1, 0), (0, 162 / 255, 232 / 255), (0.5, 0.5, 0.5),
            (0, 0, 1), (0, 1, 1), (136 / 255, 0, 21 / 255), (1, 127 / 255, 39 / 255), (0, 0, 0)]
 LINE_STYLES = ["-", "--", ":"]
+HIFT_NAME = "hift"
+HIFT_COLOUR = (0, 1, 0)  # RGB of hift.io.overlay.TRACKER_COLOUR, the box of hift's videos and live view
 
 
 def _pyplot():
     try:
         import matplotlib
     except ImportError:
-        raise InputError("plots need matplotlib: pip install 'hift-tracker[plots]'") from None
+        raise InputError("plots need matplotlib: pip install matplotlib") from None
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
@@ -40,11 +42,18 @@ def _safe(name: str) -> str:
 
 
 def tracker_styles(names: Seq[str]) -> Dict[str, Tuple[tuple, str]]:
-    """(colour, line style) per tracker, by its place among ``names`` sorted: every plot drawn
-    for one report gives a tracker the same colour, whatever its rank in that plot."""
-    ordered = sorted(set(names))
-    return {n: (COLOURS[i % len(COLOURS)], LINE_STYLES[(i // len(COLOURS)) % len(LINE_STYLES)])
-            for i, n in enumerate(ordered)}
+    """(colour, line style) per tracker: hift always :data:`HIFT_COLOUR`, solid (in the demo's plots,
+    every report and its videos alike); the others by their place among ``names`` sorted, over the
+    other colours, so every plot drawn for one report gives a tracker the same colour."""
+    others = [c for c in COLOURS if c != HIFT_COLOUR]
+    styles, place = {}, 0
+    for name in sorted(set(names)):
+        if name.lower() == HIFT_NAME:
+            styles[name] = (HIFT_COLOUR, LINE_STYLES[0])
+            continue
+        styles[name] = (others[place % len(others)], LINE_STYLES[(place // len(others)) % len(LINE_STYLES)])
+        place += 1
+    return styles
 
 
 def _curve_figure(plt, curves, scores, names, styles, x, title, subtitle, xlabel, ylabel, xlim, legend_loc,
@@ -123,27 +132,48 @@ def report_figures(report: Report, attribute: Optional[str] = None, size: float 
     return [("success", success), ("precision", precision)]
 
 
+SPEED_PAD = 0.25  # of the spread of the precisions (at least 0.1), kept free above and below the markers
+SPEED_FPS_PAD = 1.6  # factor of free FPS range left and right of the markers (log axis)
+
+
+def padded_range(low: float, high: float, pad: float = SPEED_PAD, minimum_span: float = 0.1) -> Tuple[float, float]:
+    """(bottom, top) of an axis holding values from ``low`` to ``high`` off its borders: ``pad`` times
+    their spread (at least ``minimum_span``) free on each side, the bottom not below 0."""
+    span = max(high - low, minimum_span)
+    return max(0.0, low - pad * span), high + pad * span
+
+
 def speed_figure(report: Report, palette: Optional[Seq[str]] = None):
     """Precision at 20 px against FPS (log scale), one marker per tracker with timings, as in the
-    HiFT paper's speed figure; None when no tracker has timings. ``palette`` as for report_figures."""
+    HiFT paper's speed figure; None when no tracker has timings. The markers keep off the borders
+    (precisions near 1 included) and each name sits beside its marker, on the side with room.
+    ``palette`` as for report_figures."""
     timed = [t for t in report.trackers.values() if t.fps is not None and t.fps > 0]
     if not timed:
         return None
     plt = _pyplot()
     styles = tracker_styles(palette or list(report.trackers))
     fig, ax = plt.subplots(figsize=(7, 4.5))
+    slowest, fastest = min(t.fps for t in timed), max(t.fps for t in timed)
+    left, right = slowest / SPEED_FPS_PAD, fastest * SPEED_FPS_PAD
+    middle = float(np.sqrt(left * right))  # the middle of a log axis
     for t in sorted(timed, key=lambda t: t.name):
         ax.scatter([t.fps], [t.precision_20], s=70, color=styles[t.name][0], edgecolors="black", zorder=3,
                    label=t.name)
-        ax.annotate(t.name, (t.fps, t.precision_20), textcoords="offset points", xytext=(6, 4), fontsize=9)
+        on_left = t.fps > middle
+        ax.annotate(t.name, (t.fps, t.precision_20), textcoords="offset points", xytext=(-8 if on_left else 8, 0),
+                    ha="right" if on_left else "left", va="center", fontsize=9)
     ax.set_xscale("log")
+    ax.set_xlim(left, right)
     ax.grid(True, which="both", alpha=0.4)
     ax.set_xlabel("Tracking speed (FPS, from the _time.txt files; log scale)")
     ax.set_ylabel("Precision at 20 px")
     ax.set_title(f"Precision and speed on {report.dataset}\nconvention: {report.convention}", fontweight="bold",
                  fontsize=11)
-    low = min(t.precision_20 for t in timed)
-    ax.set_ylim(max(0.0, low - 0.1), min(1.0, max(t.precision_20 for t in timed) + 0.1))
+    bottom, top = padded_range(min(t.precision_20 for t in timed), max(t.precision_20 for t in timed))
+    ax.set_ylim(bottom, top)
+    ax.set_yticks([tick for tick in ax.get_yticks() if bottom <= tick <= min(top, 1.0)])  # no precision above 1
+    ax.set_ylim(bottom, top)
     fig.tight_layout()
     return fig
 

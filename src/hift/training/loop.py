@@ -311,22 +311,21 @@ def _split(batch: Dict[str, torch.Tensor], parts: int) -> List[Dict[str, torch.T
 
 @dataclasses.dataclass
 class _RunMeter:
-    """What one call of :meth:`Trainer.train` measures: its start, the pairs/s rate (a running
-    average over steps), the last step's values and whether it was stopped."""
+    """What one call of :meth:`Trainer.train` measures: its start, the pairs/s rate (the pairs of
+    this run over the seconds since it started, as the summary line counts them), the last step's
+    values and whether it was stopped."""
 
     start_step: int
     start_time: float = dataclasses.field(default_factory=time.perf_counter)
-    tick: float = 0.0
+    pairs: int = 0
     rate: float = float("nan")
     last: Dict[str, float] = dataclasses.field(default_factory=dict)
     stopped: bool = False
 
     def record(self, losses: Dict[str, float], lr: float, batch_size: int) -> Dict[str, float]:
         """The values of the step that just ended (losses, ``lr``, ``pairs_per_s``)."""
-        now = time.perf_counter()
-        step_rate = batch_size / max(now - self.tick, 1e-9)
-        self.tick = now
-        self.rate = step_rate if not math.isfinite(self.rate) else 0.9 * self.rate + 0.1 * step_rate
+        self.pairs += batch_size
+        self.rate = self.pairs / max(time.perf_counter() - self.start_time, 1e-9)
         self.last = {**losses, "lr": lr, "pairs_per_s": self.rate}
         return self.last
 
@@ -693,7 +692,6 @@ class Trainer:
             self.epoch, self.batch_in_epoch = epoch + 1, 0
             return
         lr, iterator = self._begin_epoch(epoch)
-        meter.tick = time.perf_counter()
         for batch in iterator:
             self._run_batch(batch, epoch, lr, progress, meter)
             if (max_steps and self.step >= max_steps) or self._stop_requested():
