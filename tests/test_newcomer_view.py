@@ -62,7 +62,8 @@ def test_render_view_draws_box_caption_speed_backend_and_status():
     box = (150, 120, 40, 30)
     plain = overlay.render_view(frame, None, 3)
     canvas = overlay.render_view(frame, box, 3, 0.61, fps=24.0, backend="fused", status=overlay.STARTING)
-    assert (canvas[120, 160:180] == overlay.TRACKER_COLOUR).all() and (canvas[150, 160:180] == overlay.TRACKER_COLOUR).all()
+    for edge in (120, 150):  # the box's top and bottom
+        assert (canvas[edge, 160:180] == overlay.TRACKER_COLOUR).all()
     assert (canvas[135, 165:185] == 128).all()  # inside the box: the frame
     # four caption lines (frame and score, speed and backend, status) and the legend: taller than one line
     dark_rows = np.nonzero(np.all(canvas[:, :100] < 60, axis=2).any(axis=1))[0]
@@ -158,6 +159,18 @@ def test_q_in_the_window_stops(dummy_video):
         assert window.closed_by_user
     finally:
         window.close()
+
+
+def test_a_display_nobody_answers_on_is_one_line_not_a_hidden_window(monkeypatch):
+    monkeypatch.setenv("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    pytest.importorskip("pygame", reason="the gui extra (pygame) is not installed")
+    monkeypatch.setenv("DISPLAY", ":987")  # no X server there
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.delenv("SDL_VIDEODRIVER", raising=False)
+    monkeypatch.setenv(display.WINDOW_ENV, "pygame")
+    window = display.LiveWindow("hift test")
+    with pytest.raises(display.InputError, match=r"--show: cannot open a window with pygame .*:987"):
+        window.show_starting(np.zeros((60, 80, 3), np.uint8))
 
 
 def test_show_without_any_window_system_is_one_line_naming_the_gui_extra(monkeypatch):

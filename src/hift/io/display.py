@@ -32,6 +32,7 @@ WINDOW_SYSTEMS = ("pygame", "opencv")
 SCREEN_FRACTION = 0.9  # a frame larger than the screen is shown scaled to this share of it
 SHOW_HELP = ("show the frames in a window while tracking: the box, frame number, score, FPS and backend (needs a "
              "display and the gui extra, pygame); q, Esc or closing the window stops")
+HIDDEN_DRIVERS = ("offscreen", "dummy")  # SDL video drivers that draw into memory only
 RATE_FRAMES = 30  # the FPS shown: frames per second over the last this many frames
 
 
@@ -112,8 +113,15 @@ class _PygameScreen:
         os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
         import pygame
 
+        from hift.io.video import _without_stderr
+
         self.pygame = pygame
-        pygame.display.init()
+        _without_stderr(pygame.display.init)  # SDL names each video driver that failed on standard error
+        driver = pygame.display.get_driver()
+        if driver in HIDDEN_DRIVERS and os.environ.get("SDL_VIDEODRIVER", "").strip() != driver:
+            pygame.display.quit()  # SDL fell back to a driver that shows nothing: no usable display
+            shown = os.environ.get("WAYLAND_DISPLAY") or os.environ.get("DISPLAY") or "none set"
+            raise RuntimeError(f"no window system answers on display {shown}; SDL found only {driver!r}")
         info = pygame.display.Info()
         screen = (info.current_w, info.current_h) if info.current_w > 0 and info.current_h > 0 else size
         fit = min(1.0, SCREEN_FRACTION * screen[0] / size[0], SCREEN_FRACTION * screen[1] / size[1])
@@ -137,10 +145,9 @@ class _PygameScreen:
     def closed(self) -> bool:
         """Whether q, Esc or the window's close button was pressed since the last call."""
         pygame = self.pygame
-        for event in pygame.event.get():
-            if event.type == pygame.QUIT or (event.type == pygame.KEYDOWN and event.key in (pygame.K_q, pygame.K_ESCAPE)):
-                return True
-        return False
+        stop_keys = (pygame.K_q, pygame.K_ESCAPE)
+        events = pygame.event.get()
+        return any(e.type == pygame.QUIT or (e.type == pygame.KEYDOWN and e.key in stop_keys) for e in events)
 
     def close(self) -> None:
         self.pygame.display.quit()
@@ -199,7 +206,8 @@ class LiveWindow:
         try:
             return screen(self.title, size)
         except Exception as error:  # pygame.error / cv2.error: no usable display behind DISPLAY
-            raise InputError(f"--show: cannot open a window with {self.system} ({str(error).strip() or type(error).__name__})") from None
+            why = str(error).strip() or type(error).__name__
+            raise InputError(f"--show: cannot open a window with {self.system} ({why})") from None
 
     def show_starting(self, frame: np.ndarray, box: Optional[Sequence[float]] = None) -> None:
         """Show the first frame (and the init box) with "starting" while the model loads."""
