@@ -71,9 +71,10 @@ def test_eval_prints_a_header_before_its_bar_and_the_table_first_on_stdout(capsy
     assert main(["eval", "--dataset", "DTB70", "--root", str(root), "--results", str(results),
                  "--trackers", "SiamAPN"]) == 0
     captured = capsys.readouterr()
+    header = captured.err.index("hift eval: scoring SiamAPN of ")
+    assert header < captured.err.index("scoring DTB70: ")  # the bar comes after the header
     first_err = captured.err.lstrip("\r").splitlines()[0]
-    assert first_err.startswith("hift eval: scoring SiamAPN of ") and "DTB70" in first_err
-    assert captured.err.index("hift eval: scoring SiamAPN") < captured.err.index("scoring DTB70: ")
+    assert "%|" not in first_err and "result/s" not in first_err
     first_out = captured.out.splitlines()[0]
     assert "result/s" not in first_out and "%|" not in first_out and "DTB70" in captured.out
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from hift.errors import InputError
@@ -57,15 +58,14 @@ def run(args) -> int:
     from hift.io.atomic import write_text_atomic
 
     datasets = [canonical_name(d) for d in args.dataset]
-    if not args.quiet:  # a header first: the bar (standard error too) follows it, then clears itself
-        import sys
-
-        print(f"hift eval: scoring {', '.join(args.trackers) if args.trackers else 'every tracker'} of "
-              f"{args.results} on {', '.join(datasets)}", file=sys.stderr, flush=True)
     reports, benchmarks = [], []
     with warnings_to_stderr():
         for dataset, root in zip(datasets, _roots(datasets, args.root)):
             benchmark = load_benchmark_for(dataset, root, args.sequences, args.segments, frames=False)
+            if not args.quiet:  # a header first (a missing folder's error before it); the bar follows and clears
+                named = args.trackers or rep.list_trackers(args.results, benchmark.name)
+                print(f"hift eval: scoring {', '.join(named)} of {args.results} on {benchmark.name}", file=sys.stderr,
+                      flush=True)
             reports.append(rep.evaluate(benchmark, args.results, args.trackers, args.convention,
                                         progress=not args.quiet))
             benchmarks.append(_with_frames(benchmark, dataset, root, args) if args.html else benchmark)
