@@ -24,8 +24,8 @@ python -m hift test --dataset folder --root "$shared/data/train/sequences" --seq
 python -m hift test --dataset folder --root "$out/synthetic_val" --tracker "$tracker" "${w[@]}" --name "$name" \
   --results "$out/synth" --threads 2 --quiet "$@"
 python -m hift eval --dataset folder --root "$shared/data/train/sequences" --sequences "$sequences" --segments 3 \
-  --results "$out/real" --trackers "$name" --json "$out/json/real_$name.json" --quiet >/dev/null
-python -m hift eval --dataset folder --root "$out/synthetic_val" --results "$out/synth" --trackers "$name" \
+  --results "$out/real" --tracker "$name" --json "$out/json/real_$name.json" --quiet >/dev/null
+python -m hift eval --dataset folder --root "$out/synthetic_val" --results "$out/synth" --tracker "$name" \
   --json "$out/json/synth_$name.json" --quiet >/dev/null
 python - "$name" "$out" <<'PY'
 import json, sys

@@ -17,7 +17,10 @@ def _backbones():
 
 
 def add_parser(subparsers):
+    from argparse import SUPPRESS
+
     from hift.cli.peer_options import PEER_NAMES, add_peer_arguments, tracker_lines
+    from hift.cli.vocabulary import deprecated
 
     parser = subparsers.add_parser(
         "bench", help="measure tracker speed (per stage, end to end) on a fixed generated sequence",
@@ -30,7 +33,8 @@ def add_parser(subparsers):
     parser.add_argument("--backbone", choices=_backbones(),
                         help="without --weights: the shipped model when it has this backbone, else random "
                              "weights of the published architecture on it (said in the output)")
-    parser.add_argument("--backend", default="fused", choices=BACKENDS, help="default: fused")
+    parser.add_argument("--backend", default="fused", choices=BACKENDS, metavar="BACKEND",
+                        help=f"{', '.join(BACKENDS)} (default: fused)")
     parser.add_argument("--compare", choices=BACKENDS, metavar="BACKEND",
                         help="also time this backend in the same run (interleaved) and give the ratio of the medians, "
                              "e.g. --compare eager")
@@ -44,8 +48,9 @@ def add_parser(subparsers):
     parser.add_argument("--repeats", type=int, default=3,
                         help="timed runs; the median, minimum and maximum are reported (default 3)")
     parser.add_argument("--json", metavar="FILE", help="write the results as JSON")
-    parser.add_argument("--peer", choices=PEER_NAMES, metavar="NAME",
-                        help="also time a peer tracker on the same sequence: " + tracker_lines(PEER_NAMES))
+    parser.add_argument("--tracker", dest="peer", choices=PEER_NAMES, metavar="NAME",
+                        help="also time this peer tracker on the same sequence: " + tracker_lines(PEER_NAMES))
+    parser.add_argument("--peer", dest="peer", choices=PEER_NAMES, action=deprecated("--tracker"), help=SUPPRESS)
     add_peer_arguments(parser)
     return parser
 

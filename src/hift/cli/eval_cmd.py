@@ -9,7 +9,10 @@ from hift.errors import InputError
 
 
 def add_parser(subparsers):
+    from argparse import SUPPRESS
+
     from hift.cli.common import add_segments_argument
+    from hift.cli.vocabulary import CommaList, deprecated
     from hift.evaluation.benchmarks import DATASETS
     from hift.evaluation.conventions import CONVENTIONS
 
@@ -18,13 +21,15 @@ def add_parser(subparsers):
         description="Score RESULTS/<dataset>/<tracker>/<seq>.txt against the benchmark's annotations. Only the "
                     "annotations are read, so --root may be the benchmark folder or an annotation-only folder "
                     "of <seq>.txt files. Every report names the convention used.")
-    parser.add_argument("--dataset", action="append", required=True, metavar="NAME",
-                        help=f"benchmark ({', '.join(DATASETS)}); repeat for several, which adds their mean")
+    parser.add_argument("--dataset", action=CommaList, required=True, metavar="NAME",
+                        help=f"benchmark ({', '.join(DATASETS)}); several (A,B, or repeated) add their mean")
     parser.add_argument("--root", action="append", required=True, metavar="DIR",
                         help="benchmark or annotation folder: one per --dataset in the same order, or one folder "
                              "holding a <dataset>/ subfolder for each")
     parser.add_argument("--results", required=True, metavar="DIR", help="results folder (RESULTS)")
-    parser.add_argument("--trackers", nargs="+", metavar="NAME", help="trackers to score (default: all folders)")
+    parser.add_argument("--tracker", dest="trackers", action=CommaList, metavar="A,B",
+                        help="trackers to score, comma-separated (default: all folders)")
+    parser.add_argument("--trackers", dest="trackers", action=deprecated("--tracker A,B", CommaList), help=SUPPRESS)
     parser.add_argument("--sequences", action="append", metavar="A,B", help="only these sequences")
     add_segments_argument(parser)
     parser.add_argument("--convention", default="hift", choices=CONVENTIONS,

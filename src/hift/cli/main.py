@@ -43,6 +43,10 @@ def build_parser() -> argparse.ArgumentParser:
         sub.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                          help="show tracebacks instead of one-line errors")
         sub.set_defaults(_run=module.run)
+    from hift.cli.vocabulary import flag_table
+
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter  # the table keeps its lines
+    parser.epilog = flag_table(parser)
     return parser
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from hift.cli.vocabulary import CommaList, deprecated_flag
 from hift.data.prepare import DATASETS, prepare
 from hift.errors import InputError
 
@@ -14,16 +15,18 @@ def add_parser(subparsers):
         description="Crop every annotated target to 511x511 with context (pysot's par_crop) and write "
                     "OUT/crop511/<video>/<frame>.<track>.x.jpg plus OUT/train.json. Re-running keeps finished crops.")
     parser.add_argument("dataset", choices=DATASETS, help="raw dataset layout")
-    parser.add_argument("--root", required=True, help="raw dataset folder (ILSVRC2015, COCO, GOT-10k train, YouTube-BB, LaSOT)")
-    parser.add_argument("--out", required=True, help="output folder (gets crop511/ and train.json)")
-    parser.add_argument("--workers", type=int, default=0, help="processes (default: all CPUs; 1 = no multiprocessing)")
+    parser.add_argument("--root", required=True, metavar="DIR",
+                        help="raw dataset folder (ILSVRC2015, COCO, GOT-10k train, YouTube-BB, LaSOT)")
+    parser.add_argument("--out", required=True, metavar="DIR", help="output folder (gets crop511/ and train.json)")
+    parser.add_argument("--workers", type=int, default=0, metavar="N",
+                        help="processes (default: all CPUs; 1 = no multiprocessing)")
     parser.add_argument("--instance-size", type=int, default=511, help="side of the cached crops (default 511)")
     parser.add_argument("--quality", type=int, default=95, help="JPEG quality (default 95)")
-    parser.add_argument("--splits", nargs="+", help="splits to include (vid: train; coco: train2017; "
-                        "ytbb: yt_bb_detection_train)")
+    parser.add_argument("--splits", action=CommaList, metavar="A,B", help="splits to include, comma-separated "
+                        "(vid: train; coco: train2017; ytbb: yt_bb_detection_train)")
     parser.add_argument("--limit", type=int, default=0, help="only the first N videos (for a quick check)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    parser.add_argument("--no-progress", dest="quiet", action="store_true", help=argparse.SUPPRESS)  # older name
+    parser.add_argument("--no-progress", dest="quiet", action=deprecated_flag("--quiet"), help=argparse.SUPPRESS)
     return parser
 
 

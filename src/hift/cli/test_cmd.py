@@ -22,8 +22,8 @@ def add_parser(subparsers):
         description="Run a tracker over a benchmark. Writes RESULTS/<dataset>/<name>/<seq>.txt (one x,y,w,h "
                     "line per frame, the first being the init box, as in HiFT's test script) and <seq>_time.txt "
                     "(seconds per frame). Evaluate them with `hift eval`.")
-    parser.add_argument("--dataset", required=True, help=f"benchmark: {', '.join(DATASETS)}")
-    parser.add_argument("--root", required=True, help="benchmark folder (official or HiFT's flattened layout)")
+    parser.add_argument("--dataset", required=True, metavar="NAME", help=f"benchmark: {', '.join(DATASETS)}")
+    parser.add_argument("--root", required=True, metavar="DIR", help="benchmark folder (official or HiFT's flattened layout)")
     parser.add_argument("--tracker", required=True, choices=TRACKERS, metavar="NAME",
                         help=f"tracker: {tracker_lines()}")
     parser.add_argument("--results", required=True, metavar="DIR", help="results folder (RESULTS)")

@@ -8,6 +8,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+from hift.cli.vocabulary import deprecated_flag
 from hift.errors import InputError
 
 EPILOG = """\
@@ -48,12 +49,12 @@ def add_parser(subparsers):
                              "logging, device and workers may change), from CKPT or OUT/checkpoints/latest.pt")
     parser.add_argument("--overwrite", action="store_true",
                         help="start a new run in an OUT that holds one (its log, checkpoints and config are removed)")
-    parser.add_argument("--out", help="output folder (default: out_dir of the config)")
+    parser.add_argument("--out", metavar="DIR", help="output folder (default: out_dir of the config)")
     parser.add_argument("--device", help="auto (this process's GPU when CUDA is present), cpu or cuda")
     parser.add_argument("--threads", type=int, help="CPU threads for PyTorch and OpenCV (per process)")
     parser.add_argument("--max-steps", type=int, help="stop after this many steps in total (smoke tests, benchmarks)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar (logs and the summary only)")
-    parser.add_argument("--no-progress", dest="quiet", action="store_true", help=argparse.SUPPRESS)  # older name
+    parser.add_argument("--no-progress", dest="quiet", action=deprecated_flag("--quiet"), help=argparse.SUPPRESS)
     parser.add_argument("--dry-run", action="store_true",
                         help="print the resolved config and the learning rate applied in every epoch, then exit "
                              "(reads no data, builds no model)")
