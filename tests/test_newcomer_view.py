@@ -215,3 +215,20 @@ def test_demo_show_without_a_window_fails_before_the_model_loads(tmp_path, monke
     monkeypatch.setattr(common, "build_hift_tracker", lambda *a, **k: pytest.fail("the model was loaded"))
     assert main(["demo", "--out", str(tmp_path / "out"), "--show"]) == 2
     assert "hift-tracker[gui]" in capsys.readouterr().err
+
+
+def test_closing_the_demo_window_stops_and_scores_the_frames_tracked(tmp_path, dummy_video, monkeypatch, capsys):
+    real_present, shown = display.LiveWindow._present, []
+
+    def present_then_close(self, canvas):  # the user closes the window on the third picture
+        real_present(self, canvas)
+        shown.append(canvas)
+        self.closed_by_user = self.closed_by_user or len(shown) >= 3
+
+    monkeypatch.setattr(display.LiveWindow, "_present", present_then_close)
+    out = tmp_path / "out"
+    assert main(["demo", "--source", str(_clip(tmp_path, count=8)), "--out", str(out), "--threads", "1", "--quiet",
+                 "--show", "--backend", "eager"]) == 0
+    text = capsys.readouterr().out
+    boxes = (out / "boxes.txt").read_text().splitlines()
+    assert len(boxes) == 2 and "stopped in the window" in text and "success AUC" in text  # "starting", 2 frames

@@ -25,7 +25,7 @@ def add_parser(subparsers):
     parser.add_argument("--init", metavar="X,Y,W,H", help="initial box (required with --source unless the folder "
                         "has a groundtruth.txt / groundtruth_rect.txt beside its frames)")
     parser.add_argument("--out", default="hift_demo", metavar="DIR", help="output folder (default: ./hift_demo)")
-    parser.add_argument("--save-video", metavar="FILE", help="the annotated video (default: OUT/tracked.mp4)")
+    parser.add_argument("--save-video", metavar="FILE", help="the annotated video (default: DIR/tracked.mp4, DIR of --out)")
     parser.add_argument("--overlay", choices=OVERLAYS, default="box", help=OVERLAY_HELP)
     parser.add_argument("--show", action="store_true", help=SHOW_HELP)
     parser.add_argument("--weights", help="checkpoint instead of the shipped model")
@@ -172,6 +172,9 @@ def run(args) -> int:
         progress.close()  # before any error line, which would otherwise share the bar's line
         if window is not None:
             window.close()
+    stopped = window is not None and window.closed_by_user
+    if stopped and ground_truth is not None:  # scored over the frames tracked before the window closed
+        ground_truth = ground_truth[:len(result.boxes)]
     if result.boxes:  # kept also when a bad frame stopped the run
         write_text_atomic(out / "boxes.txt", format_boxes(result.boxes))
     if result.error is not None:
@@ -179,7 +182,8 @@ def run(args) -> int:
         raise type(result.error)(f"{result.error}{kept}")
     if writer.codec_note:
         print(f"hift demo: note: {writer.codec_note}", file=sys.stderr)
-    lines = [f"hift demo: {label}: {result.frames} frames at {result.fps:.1f} FPS (tracker only)",
+    lines = [f"hift demo: {label}: {result.frames} frames at {result.fps:.1f} FPS (tracker only)"
+             + (", stopped in the window" if stopped else ""),
              f"  video: {video_path}", f"  boxes: {out / 'boxes.txt'}"]
     if ground_truth is not None:
         from hift.evaluation.plots import plot_report
