@@ -25,7 +25,8 @@ def add_parser(subparsers):
     parser.add_argument("--init", metavar="X,Y,W,H", help="initial box (required with --source unless the folder "
                         "has a groundtruth.txt / groundtruth_rect.txt beside its frames)")
     parser.add_argument("--out", default="hift_demo", metavar="DIR", help="output folder (default: ./hift_demo)")
-    parser.add_argument("--save-video", metavar="FILE", help="the annotated video (default: DIR/tracked.mp4, DIR of --out)")
+    parser.add_argument("--save-video", metavar="FILE",
+                        help="the annotated video (default: DIR/tracked.mp4, DIR of --out)")
     parser.add_argument("--overlay", choices=OVERLAYS, default="box", help=OVERLAY_HELP)
     parser.add_argument("--show", action="store_true", help=SHOW_HELP)
     parser.add_argument("--weights", help="checkpoint instead of the shipped model")
