@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from hift.errors import InputError
 
 
 def add_parser(subparsers):
+    from argparse import SUPPRESS
+
     from hift.cli.common import add_segments_argument
+    from hift.cli.vocabulary import CommaList, deprecated
     from hift.evaluation.benchmarks import DATASETS
     from hift.evaluation.conventions import ALL_CONVENTIONS
 
@@ -17,14 +21,16 @@ def add_parser(subparsers):
         description="Score RESULTS/<dataset>/<tracker>/<seq>.txt against the benchmark's annotations. Only the "
                     "annotations are read, so --root may be the benchmark folder or an annotation-only folder "
                     "of <seq>.txt files. Every report names the convention used.")
-    parser.add_argument("--dataset", action="append", required=True, metavar="NAME",
+    parser.add_argument("--dataset", action=CommaList, required=True, metavar="NAME",
                         help=f"benchmark ({', '.join(DATASETS)}; with --convention vot also a VOT-format folder "
-                             "named VOT<year>); repeat for several, which adds their mean")
+                             "named VOT<year>); several (A,B, or repeated) add their mean")
     parser.add_argument("--root", action="append", required=True, metavar="DIR",
                         help="benchmark or annotation folder: one per --dataset in the same order, or one folder "
                              "holding a <dataset>/ subfolder for each")
     parser.add_argument("--results", required=True, metavar="DIR", help="results folder (RESULTS)")
-    parser.add_argument("--trackers", nargs="+", metavar="NAME", help="trackers to score (default: all folders)")
+    parser.add_argument("--tracker", dest="trackers", action=CommaList, metavar="A,B",
+                        help="trackers to score, comma-separated (default: all folders)")
+    parser.add_argument("--trackers", dest="trackers", action=deprecated("--tracker A,B", CommaList), help=SUPPRESS)
     parser.add_argument("--sequences", action="append", metavar="A,B", help="only these sequences")
     add_segments_argument(parser)
     parser.add_argument("--convention", default="hift", choices=ALL_CONVENTIONS,
@@ -82,6 +88,10 @@ def run(args) -> int:
                 benchmark = load_vot(dataset, root, args.sequences and [n for v in args.sequences for n in v.split(",")])
             else:
                 benchmark = load_benchmark_for(dataset, root, args.sequences, args.segments, frames=vot)
+            if not args.quiet:  # a header first (a missing folder's error before it); the bar follows and clears
+                named = args.trackers or rep.list_trackers(args.results, benchmark.name)
+                print(f"hift eval: scoring {', '.join(named)} of {args.results} on {benchmark.name}", file=sys.stderr,
+                      flush=True)
             reports.append(rep.evaluate(benchmark, args.results, args.trackers, args.convention,
                                         progress=not args.quiet, eao_interval=_interval(args.eao_interval)))
             benchmarks.append(_with_frames(benchmark, dataset, root, args) if args.html else benchmark)
