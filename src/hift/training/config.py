@@ -231,6 +231,11 @@ class TrainConfig:
     convolution, as published) or ``fft`` (the same correlation through the FFT, about 4x faster
     backward on a CPU; equal to float32 rounding in the forward, gradients about 5e-4 relative off).
 
+    ``dtype``: the floating type of the model, its inputs and so of the whole step (losses, box
+    decoding, gradients, clipping, SGD): ``float32`` for training, ``float64`` to check the step
+    against a float64 reference without float32 rounding (CPU; no AMP, feature cache or
+    distillation).
+
     ``backbone_bn_statistics``: the backbone runs twice per chunk, template then search, each pass
     normalised by its own batch statistics; ``both_passes`` (published) updates the running
     statistics after each pass (twice per step), ``search_pass`` only after the search pass.
@@ -261,6 +266,7 @@ class TrainConfig:
     chunk_pairs: int = 0
     correlation: Literal["exact", "fft"] = "fft"
     backbone_bn_statistics: Literal["both_passes", "search_pass"] = "both_passes"
+    dtype: Literal["float32", "float64"] = "float32"
     out_dir: str = "runs/hift"
 
     def __post_init__(self):
@@ -275,6 +281,9 @@ class TrainConfig:
             raise ValueError(f"chunk_pairs must be 0 or positive, got {self.chunk_pairs}")
         if self.feature_cache.pair_epochs < 0 or self.feature_cache.shard_pairs < 1:
             raise ValueError("feature_cache.pair_epochs must be 0 or positive and shard_pairs positive")
+        if self.dtype == "float64" and (self.feature_cache.enabled or self.distillation.enabled):
+            raise ValueError("dtype float64 trains the whole model from images: feature_cache and "
+                             "distillation need dtype float32")
         bad = [layer for layer in self.schedule.backbone_train_layers if not 1 <= layer <= 5]
         if bad:
             raise ValueError(f"schedule.backbone_train_layers: layer {bad[0]} is not in 1..5")

@@ -369,7 +369,8 @@ class Trainer:
         if config.box_init_distance > 0 and not config.init_weights:
             initialise_box_output(model, config.box_init_distance)
         load_initial_weights(model, config.init_weights, config.init_backbone, self.base_dir)
-        model = model.to(self.device)
+        self.dtype = getattr(torch, config.dtype)
+        model = model.to(device=self.device, dtype=self.dtype)  # exact: float32 weights widen to float64
         model.fft_correlation_in_training = config.correlation == "fft"
         if config.sync_batchnorm and ctx.is_distributed and self.device.type == "cuda":
             model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
@@ -382,7 +383,7 @@ class Trainer:
         if self.context.is_main:  # before the data are opened, so that a run that cannot start still shows it
             logger.info("%s", format_schedule(config.schedule, config.epochs))
         self.optimizer = build_optimizer(self.model, config.optimizer, config.schedule)
-        self.use_amp = bool(config.amp and self.device.type == "cuda")
+        self.use_amp = bool(config.amp and self.device.type == "cuda" and self.dtype == torch.float32)
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp)
         self.loss_weights = LossWeights(cls=config.loss.cls_weight, loc=config.loss.loc_weight)
         self.distiller = None
@@ -537,8 +538,14 @@ class Trainer:
         return self.model
 
     def _to_device(self, batch: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+        """``batch`` on the device, the two crops in the model's ``dtype``; the labels keep their
+        own type (the loss promotes them, see :mod:`hift.training.loss`)."""
         non_blocking = self.device.type == "cuda"
-        return {k: v.to(self.device, non_blocking=non_blocking) for k, v in batch.items()}
+        moved = {k: v.to(self.device, non_blocking=non_blocking) for k, v in batch.items()}
+        for key in ("template", "search"):
+            if key in moved and moved[key].is_floating_point():
+                moved[key] = moved[key].to(self.dtype)
+        return moved
 
     def train_step(self, batch: Dict[str, torch.Tensor]) -> Dict[str, float]:
         """One optimisation step on this process's share of a global batch; returns the loss terms

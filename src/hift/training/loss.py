@@ -19,8 +19,12 @@ Targets come from :mod:`hift.data.labels` (see ``shared/reference/README.md``, "
   as they are; ``"clip"`` clamps to [-0.99, 0.99] as the tracker decodes;
 - total: 2.4 * IoU loss + 1.0 * (cls1 + cls2).
 
-Precision follows the targets, as in the published code: with float64 labels (the published
-dataset's) the BCE and the weighted IoU mean are float64, cls1 is float32.
+Precision follows the tensors given, never a fixed type: every term is computed in at least
+float32 (a float16 AMP output is promoted) and in the precision of the network's outputs, so a
+float64 model gives a float64 loss end to end. As in the published code, the BCE and the weighted
+IoU mean also take the labels' precision (float64 labels, the published dataset's, make them
+float64 for a float32 model), while cls1 and the box decoding stay in the outputs' precision
+(float32 for a float32 model, as the published decoder's float32 grid makes them).
 
 IoU as in the released code: the intersection width and height are clamped at 0, areas are
 (x2 - x1)(y2 - y1) of the decoded corners, IoU = intersection / (union + 1e-6) clamped at 0, plus
@@ -85,9 +89,15 @@ def select_nll(log_probs: torch.Tensor, label: torch.Tensor, code: int, drop_sin
     return -picked.mean()
 
 
+def at_least_float32(values: torch.Tensor) -> torch.Tensor:
+    """``values`` in float32 when of lower precision (float16 under AMP), else unchanged (float64 stays)."""
+    return values.to(torch.promote_types(values.dtype, torch.float32))
+
+
 def cls1_loss(cls1: torch.Tensor, cls1_label: torch.Tensor, semantics: LossSemantics = PUBLISHED_SEMANTICS) -> torch.Tensor:
-    """0.5 * NLL(positives) + 0.5 * NLL(negatives) of the two-class logits ``cls1`` (B, 2, H, W)."""
-    log_probs = F.log_softmax(cls1.float(), dim=1)
+    """0.5 * NLL(positives) + 0.5 * NLL(negatives) of the two-class logits ``cls1`` (B, 2, H, W),
+    in the logits' precision (at least float32)."""
+    log_probs = F.log_softmax(at_least_float32(cls1), dim=1)
     drop = semantics.cls1_single_positive == "dropped"
     if semantics.cls1_pooling == "batch":
         return 0.5 * select_nll(log_probs, cls1_label, POSITIVE, drop) + 0.5 * select_nll(log_probs, cls1_label, NEGATIVE)
@@ -101,7 +111,8 @@ def cls1_loss(cls1: torch.Tensor, cls1_label: torch.Tensor, semantics: LossSeman
 
 def _promoted(values: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
     """``values`` in at least float32 and at least ``other``'s precision (float64 labels -> float64)."""
-    return values.to(torch.promote_types(torch.promote_types(values.dtype, torch.float32), other.dtype))
+    values = at_least_float32(values)
+    return values.to(torch.promote_types(values.dtype, other.dtype))
 
 
 def cls2_loss(cls2: torch.Tensor, cls2_target: torch.Tensor) -> torch.Tensor:
@@ -174,18 +185,26 @@ def weighted_mean(values: torch.Tensor, weight: torch.Tensor, eps: float = 1e-6)
     return weighted / (total + eps)
 
 
+def decode_pair(loc: torch.Tensor, loc_target: torch.Tensor, loc_decode: str):
+    """The predicted and the target boxes, both decoded in the prediction's precision (at least
+    float32): (predicted, target) corner boxes (B, 4, H, W)."""
+    loc = at_least_float32(loc)
+    return decode_boxes(loc, loc_decode), decode_boxes(loc_target.to(loc.dtype), loc_decode)
+
+
 def iou_loss(loc: torch.Tensor, loc_target: torch.Tensor, loc_weight: torch.Tensor, loc_decode: str = "clip") -> torch.Tensor:
     """Weighted mean of 1 - IoU between the decoded prediction and the decoded target boxes.
 
     ``loc``/``loc_target`` (B, 4, H, W) tanh-encoded, ``loc_weight`` (B, 1, H, W).
     """
-    iou = box_iou(decode_boxes(loc.float(), loc_decode), decode_boxes(loc_target.float(), loc_decode))
+    iou = box_iou(*decode_pair(loc, loc_target, loc_decode))
     return weighted_mean(1.0 - iou, loc_weight[:, 0])
 
 
 def giou_loss(loc: torch.Tensor, loc_target: torch.Tensor, loc_weight: torch.Tensor, loc_decode: str = "clip") -> torch.Tensor:
     """Weighted mean of 1 - GIoU, predicted corners sorted first (see the module docstring)."""
-    giou = box_giou(sort_corners(decode_boxes(loc.float(), loc_decode)), decode_boxes(loc_target.float(), loc_decode))
+    predicted, target = decode_pair(loc, loc_target, loc_decode)
+    giou = box_giou(sort_corners(predicted), target)
     return weighted_mean(1.0 - giou, loc_weight[:, 0])
 
 
