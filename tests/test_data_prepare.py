@@ -72,7 +72,7 @@ def test_got10k_and_rerun_keeps_crops(tmp_path):
     assert json.loads((out / "train.json").read_text()) == meta
 
 
-def test_lasot_coco_vid_ytbb(tmp_path):
+def test_lasot(tmp_path):
     # LaSOT: frame 2 fully occluded, frame 3 out of view
     lasot = tmp_path / "LaSOT"
     for k in range(1, 5):
@@ -85,6 +85,8 @@ def test_lasot_coco_vid_ytbb(tmp_path):
     assert set(json.loads((out / "train.json").read_text())["cat/cat-1"]["00"]) == {"000000", "000003"}
     check_cache(out, 1)
 
+
+def test_coco(tmp_path):
     # COCO: two objects in one image (two tracks), a crowd box skipped, one unreadable image
     coco = tmp_path / "coco"
     frame(coco / "train2017" / "000000000007.jpg")
@@ -107,6 +109,8 @@ def test_lasot_coco_vid_ytbb(tmp_path):
     x, y, w, h = source.track(0).boxes[0]
     np.testing.assert_allclose(green_extent(image), [x, y, x + w - 1, y + h - 1], atol=1.5)
 
+
+def test_vid(tmp_path):
     # ImageNet VID: XML per frame, two tracks in frame 0
     vid = tmp_path / "ILSVRC2015"
     video = "ILSVRC2015_VID_train_0000/ILSVRC2015_train_00000000"
@@ -128,7 +132,10 @@ def test_lasot_coco_vid_ytbb(tmp_path):
     assert (out / "crop511" / video / "000000.03.x.jpg").is_file()
     check_cache(out, 2)
 
+
+def test_ytbb(tmp_path):
     # YouTube-BB: normalised boxes in the csv, one image per (frame, object)
+    x, y, w, h = BOX
     ytbb = tmp_path / "ytbb"
     rows = []
     for k, timestamp in enumerate((1000, 2000, 3000)):

@@ -6,7 +6,6 @@ from __future__ import annotations
 import shutil
 
 import numpy as np
-import pytest
 
 from conftest import backends_of, shared_path
 from hift.cli.main import main

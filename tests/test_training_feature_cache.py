@@ -100,7 +100,7 @@ def test_a_cache_of_other_data_is_refused(tmp_path):
         Trainer(make_config(tmp_path, "feature_cache.enabled=true", "data.seed=5"))
     # the hft_rl variant trains on the rectangle cls2 label: other pairs' labels, so another cache
     with pytest.raises(ConfigError, match="feature cache built from other data"):
-        Trainer(make_config(tmp_path, "feature_cache.enabled=true", "model.variant=hft_rl"))
+        Trainer(make_config(tmp_path, "feature_cache.enabled=true", "model.variant=hft_rl", "data.cls2_label=rectangle"))
     meta = json.loads((tmp_path / "feature_cache" / "meta.json").read_text())
     assert meta["data"]["seed"] == 0 and meta["data"]["cls2_label"] == "circular"
 

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from hift.errors import ConfigError
 from hift.training.config import load_train_config
 from hift.training.loop import Trainer
 
@@ -86,7 +87,8 @@ def test_resume_mid_epoch_continues_exactly(tmp_path):
 
 @pytest.mark.parametrize("variant", ["baseline", "ot", "ft", "hft_pe", "hft_rl", "hift"])
 def test_every_ablation_variant_trains_one_step(tmp_path, variant):
-    config = make_config(tmp_path, f"model.variant={variant}", "data.samples_per_epoch=1", "epochs=1")
+    label = ["data.cls2_label=rectangle"] if variant == "hft_rl" else []  # the variant's label, stated
+    config = make_config(tmp_path, f"model.variant={variant}", "data.samples_per_epoch=1", "epochs=1", *label)
     trainer = Trainer(config)
     before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
     trainer.train(max_steps=1)
@@ -97,6 +99,13 @@ def test_every_ablation_variant_trains_one_step(tmp_path, variant):
     pair = trainer.dataset[(0, 0)]
     is_rectangle = set(np.unique(pair["cls2_target"])) <= {0.0, 1.0}
     assert is_rectangle == (variant == "hft_rl")
+
+
+def test_a_label_variant_without_its_label_is_refused_in_one_line(tmp_path):
+    """``hft_rl`` names the rectangle label: a config that sets another is refused, not overridden."""
+    with pytest.raises(ConfigError, match="hft_rl is HiFT trained with the rectangle label.*not circular"):
+        make_config(tmp_path, "model.variant=hft_rl")
+    assert make_config(tmp_path, "model.variant=hft_rl", "data.cls2_label=rectangle").data.cls2_label == "rectangle"
 
 
 def test_hift_train_command_end_to_end(tmp_path, capsys):

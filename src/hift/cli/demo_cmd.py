@@ -62,52 +62,47 @@ def short_name(source: str) -> str:
     return path.stem if path.suffix else (path.name or str(source))
 
 
-def run(args) -> int:
-    import numpy as np
-    from tqdm import tqdm
-
-    from hift.cli.common import build_hift_tracker, set_threads
-    from hift.evaluation.conventions import score_sequence
-    from hift.evaluation.report import Report, TrackerScores
-    from hift.io.atomic import write_text_atomic
-    from hift.io.frames import FrameSource
-    from hift.io.video import AnnotatedVideoWriter
-    from hift.tracking.boxes import parse_box
-    from hift.tracking.run import format_boxes, run_tracker
-
+def _open_clip(args):
+    """(frames as (index, frame) pairs, frame count, fps, frame naming, label, ground truth or
+    None, its file or None): the sample clip without ``--source``, else the source."""
     from hift.evaluation.results import warnings_to_stderr
-    from hift.io.atomic import ensure_folder
+    from hift.io.frames import FrameSource
 
-    set_threads(args.threads)
-    out = Path(args.out)
-    ground_truth, ground_truth_path = None, None
     if args.source is None:
         from hift.data.synthetic import make_sequence
 
         frames, ground_truth = make_sequence(SAMPLE_SEED, SAMPLE_FRAMES, SAMPLE_SIZE)
-        stream = list(enumerate(frames))
-        total, fps, name_of, label = len(frames), 30.0, (lambda i: f"sample frame {i}"), "sample clip"
-    else:
-        source = FrameSource(args.source)
-        if source.kind == "folder":
-            with warnings_to_stderr():
-                ground_truth, ground_truth_path = _ground_truth_beside(Path(args.source))
-        stream, total, fps, name_of, label = source, len(source), source.fps, source.name, short_name(args.source)
-    if args.init:
-        init_box = parse_box(args.init)
-    elif ground_truth is not None:
-        init_box = _init_from_ground_truth(ground_truth, ground_truth_path or "the sample clip")
-    else:
-        raise InputError("--init X,Y,W,H is required for a source without ground truth")
-    if ground_truth is not None and total and len(ground_truth) != total:
-        print(f"hift demo: warning: {len(ground_truth)} ground-truth boxes for {total} frames; not scoring",
-              file=sys.stderr)
-        ground_truth = None
+        return list(enumerate(frames)), len(frames), 30.0, (lambda i: f"sample frame {i}"), "sample clip", ground_truth, None
+    source = FrameSource(args.source)
+    ground_truth, ground_truth_path = None, None
+    if source.kind == "folder":
+        with warnings_to_stderr():
+            ground_truth, ground_truth_path = _ground_truth_beside(Path(args.source))
+    return source, len(source), source.fps, source.name, short_name(args.source), ground_truth, ground_truth_path
 
-    tracker = build_hift_tracker(args.weights, args.device, args.backend, args.param)
-    ensure_folder(out)
+
+def _initial_box(args, ground_truth, ground_truth_path):
+    """``--init``, else the first ground-truth box; without either, one line."""
+    from hift.tracking.boxes import parse_box
+
+    if args.init:
+        return parse_box(args.init)
+    if ground_truth is not None:
+        return _init_from_ground_truth(ground_truth, ground_truth_path or "the sample clip")
+    raise InputError("--init X,Y,W,H is required for a source without ground truth")
+
+
+def _track_into_video(tracker, clip, init_box, out: Path, quiet: bool):
+    """Run ``tracker`` over ``clip`` (:func:`_open_clip`), writing ``out/tracked.mp4`` with the box
+    (and the ground truth) drawn; returns (the run's result, the writer's codec note)."""
+    from tqdm import tqdm
+
+    from hift.io.video import AnnotatedVideoWriter
+    from hift.tracking.run import run_tracker
+
+    stream, total, fps, name_of, _label, ground_truth, _path = clip
     progress = tqdm(total=total or None, unit="frame", desc="hift demo", dynamic_ncols=True, file=sys.stderr,
-                    disable=args.quiet)
+                    disable=quiet)
     try:
         with AnnotatedVideoWriter(out / "tracked.mp4", fps) as writer:
             def on_frame(index, frame, box):
@@ -119,23 +114,54 @@ def run(args) -> int:
             result = run_tracker(tracker, stream, init_box, frame_name=name_of, on_frame=on_frame)
     finally:
         progress.close()  # before any error line, which would otherwise share the bar's line
+    return result, writer.codec_note
+
+
+def _add_scores(lines, result, ground_truth, label: str, out: Path) -> None:
+    """The success AUC and precision lines, and the plots written to ``out``."""
+    import numpy as np
+
+    from hift.evaluation.conventions import score_sequence
+    from hift.evaluation.plots import plot_report
+    from hift.evaluation.report import Report, TrackerScores
+
+    scores = score_sequence(np.array(result.boxes), ground_truth, "hift")
+    report = Report(label, "hift", {"hift": TrackerScores("hift", scores, result.fps, n_sequences=1)}, 1)
+    plots = plot_report(report, out)
+    lines.insert(1, f"  success AUC {scores.success_auc:.3f}, precision@20px {scores.precision_20:.3f} "
+                    f"(convention hift)")
+    lines.append(f"  plots: {', '.join(str(p) for p in plots if p.suffix == '.png')}")
+
+
+def run(args) -> int:
+    from hift.cli.common import build_hift_tracker, set_threads
+    from hift.io.atomic import ensure_folder, write_text_atomic
+    from hift.tracking.run import format_boxes
+
+    set_threads(args.threads)
+    out = Path(args.out)
+    clip = _open_clip(args)
+    total, label, ground_truth, ground_truth_path = clip[1], clip[4], clip[5], clip[6]
+    init_box = _initial_box(args, ground_truth, ground_truth_path)
+    if ground_truth is not None and total and len(ground_truth) != total:
+        print(f"hift demo: warning: {len(ground_truth)} ground-truth boxes for {total} frames; not scoring",
+              file=sys.stderr)
+        ground_truth = None
+        clip = clip[:5] + (None, None)
+
+    tracker = build_hift_tracker(args.weights, args.device, args.backend, args.param)
+    ensure_folder(out)
+    result, codec_note = _track_into_video(tracker, clip, init_box, out, args.quiet)
     if result.boxes:  # kept also when a bad frame stopped the run
         write_text_atomic(out / "boxes.txt", format_boxes(result.boxes))
     if result.error is not None:
         kept = f"; the {result.frames} frames before it are in {out / 'boxes.txt'}" if result.boxes else ""
         raise type(result.error)(f"{result.error}{kept}")
-    if writer.codec_note:
-        print(f"hift demo: note: {writer.codec_note}", file=sys.stderr)
+    if codec_note:
+        print(f"hift demo: note: {codec_note}", file=sys.stderr)
     lines = [f"hift demo: {label}: {result.frames} frames at {result.fps:.1f} FPS (tracker only)",
              f"  video: {out / 'tracked.mp4'}", f"  boxes: {out / 'boxes.txt'}"]
     if ground_truth is not None:
-        from hift.evaluation.plots import plot_report
-
-        scores = score_sequence(np.array(result.boxes), ground_truth, "hift")
-        report = Report(label, "hift", {"hift": TrackerScores("hift", scores, result.fps, n_sequences=1)}, 1)
-        plots = plot_report(report, out)
-        lines.insert(1, f"  success AUC {scores.success_auc:.3f}, precision@20px {scores.precision_20:.3f} "
-                        f"(convention hift)")
-        lines.append(f"  plots: {', '.join(str(p) for p in plots if p.suffix == '.png')}")
+        _add_scores(lines, result, ground_truth, label, out)
     print("\n".join(lines))
     return 0

@@ -133,14 +133,8 @@ def _refuse_existing_run(out_dir: Path, overwrite: bool) -> None:
         shutil.rmtree(path) if path.is_dir() and not path.is_symlink() else path.unlink()
 
 
-def run(args) -> int:
-    from hift.cli.common import set_threads
-    from hift.io.signals import StopRequest
-    from hift.training.config import check_train_config, load_train_config, resolve_config_path
-    from hift.training.distributed import cleanup, init_distributed
-    from hift.training.loop import Trainer, format_summary
-
-    set_threads(args.threads)
+def _cli_overrides(args) -> list:
+    """``--set`` values, then the options that stand for config keys (``--out``, ``--device``, ...)."""
     overrides = list(args.overrides)
     if args.out:
         overrides.append(f"out_dir={args.out}")
@@ -152,10 +146,16 @@ def run(args) -> int:
         overrides.append(f"max_steps={args.max_steps}")
     if args.quiet:
         overrides.append("log.progress=false")
+    return overrides
+
+
+def _run_config(args, overrides):
+    """(config, out_dir, where it came from, the changes of a resume) for this command, checked."""
+    from hift.training.config import check_train_config, load_train_config
+
     if args.resume is not None and args.overwrite:
         raise InputError("--resume continues the run in OUT, --overwrite replaces it: give one")
-    from hift.config import preset_path
-
+    changes = ""
     if args.resume is not None:
         config, out_dir, changes = _resumed_config(args, overrides)
         where = f"{out_dir / 'config.yaml'} with --set"
@@ -165,48 +165,81 @@ def run(args) -> int:
         config = load_train_config(args.config, overrides)
         out_dir, where = Path(config.out_dir), f"{args.config} with --set"
     check_train_config(config, where if args.overrides else where[: -len(" with --set")])
+    return config, out_dir, changes
+
+
+def _base_dir(args) -> Path:
+    """Where relative data paths start: the folder of a user's YAML file; the current directory for
+    presets and for a resumed run's own config.yaml."""
+    from hift.config import preset_path
+    from hift.training.config import resolve_config_path
+
+    config_path = resolve_config_path(args.config) if args.config else None
+    is_preset = config_path is None or config_path.resolve().parent == preset_path("cpu_smoke").resolve().parent
+    return Path.cwd() if is_preset else config_path.resolve().parent
+
+
+def _resume(trainer, args, out_dir: Path, changes: str, is_main: bool) -> bool:
+    """Restore the checkpoint of ``--resume``; False (with a note) when the run is already finished."""
+    config = trainer.config
+    checkpoint = Path(args.resume) if args.resume else trainer.checkpoint_dir / "latest.pt"
+    if not checkpoint.is_file():
+        raise InputError(f"{checkpoint}: no checkpoint to resume from")
+    trainer.resume(checkpoint)
+    goal = config.epochs * trainer.steps_per_epoch
+    if config.max_steps:
+        goal = min(goal, config.max_steps)
+    if trainer.step >= goal:
+        if is_main:
+            print(f"hift train: {out_dir} is finished: step {trainer.step} of {goal}, epoch {trainer.epoch} "
+                  f"of {config.epochs}; to train on, --resume --set epochs=N with N > {config.epochs}",
+                  file=sys.stderr)
+        return False
+    if is_main:
+        print(f"hift train: resuming {checkpoint} at step {trainer.step} (epoch {trainer.epoch}, "
+              f"batch {trainer.batch_in_epoch}) with {out_dir / 'config.yaml'}; {changes or 'no changes'}",
+              file=sys.stderr)
+    return True
+
+
+def _train(args, config, out_dir: Path, changes: str, context):
+    """Build the trainer (and resume it), train until done or stopped; returns (trainer, summary),
+    summary None when a resumed run had nothing left to do."""
+    from hift.io.signals import StopRequest
+    from hift.training.loop import Trainer
+
+    if args.resume is None and context.is_main:
+        _refuse_existing_run(out_dir, args.overwrite)
+    trainer = Trainer(config, base_dir=_base_dir(args), context=context)
+    if args.resume is not None and not _resume(trainer, args, out_dir, changes, context.is_main):
+        return trainer, None
+    trainer.stop = StopRequest()
+    with trainer.stop:
+        return trainer, trainer.train()
+
+
+def run(args) -> int:
+    from hift.cli.common import set_threads
+    from hift.training.distributed import cleanup, init_distributed
+    from hift.training.loop import format_summary
+
+    set_threads(args.threads)
+    config, out_dir, changes = _run_config(args, _cli_overrides(args))
     if args.dry_run:
         from hift.training.config import config_to_yaml
         from hift.training.schedule import format_schedule
 
         print(config_to_yaml(config) + format_schedule(config.schedule, config.epochs))
         return 0
-    # Relative data paths: from the folder of a user's YAML file, from the current directory for presets
-    # and for a resumed run's own config.yaml.
-    config_path = resolve_config_path(args.config) if args.config else None
-    is_preset = config_path is None or config_path.resolve().parent == preset_path("cpu_smoke").resolve().parent
-    base_dir = Path.cwd() if is_preset else config_path.resolve().parent
-
     context = init_distributed(config.device)
     logging.basicConfig(level=logging.INFO if context.is_main else logging.WARNING,
                         format=f"%(levelname)s [rank {context.rank}] %(name)s: %(message)s", stream=sys.stderr)
     try:
-        if args.resume is None and context.is_main:
-            _refuse_existing_run(out_dir, args.overwrite)
-        trainer = Trainer(config, base_dir=base_dir, context=context)
-        if args.resume is not None:
-            checkpoint = Path(args.resume) if args.resume else trainer.checkpoint_dir / "latest.pt"
-            if not checkpoint.is_file():
-                raise InputError(f"{checkpoint}: no checkpoint to resume from")
-            trainer.resume(checkpoint)
-            goal = config.epochs * trainer.steps_per_epoch
-            if config.max_steps:
-                goal = min(goal, config.max_steps)
-            if trainer.step >= goal:
-                if context.is_main:
-                    print(f"hift train: {out_dir} is finished: step {trainer.step} of {goal}, epoch {trainer.epoch} "
-                          f"of {config.epochs}; to train on, --resume --set epochs=N with N > {config.epochs}",
-                          file=sys.stderr)
-                return 0
-            if context.is_main:
-                print(f"hift train: resuming {checkpoint} at step {trainer.step} (epoch {trainer.epoch}, "
-                      f"batch {trainer.batch_in_epoch}) with {out_dir / 'config.yaml'}; {changes or 'no changes'}",
-                      file=sys.stderr)
-        trainer.stop = StopRequest()
-        with trainer.stop:
-            summary = trainer.train()
+        trainer, summary = _train(args, config, out_dir, changes, context)
     finally:
         cleanup(context)
+    if summary is None:
+        return 0
     if summary.get("stopped_by"):
         if context.is_main:
             print(f"hift train: interrupted by {summary['stopped_by']} at step {summary['steps']}; "

@@ -95,7 +95,36 @@ def _xml_text(node, tag):
     return found.text
 
 
+def _add_vid_frame(entries: List[Entry], xml_path: Path, image: Path) -> None:
+    """Append the boxes of one ILSVRC VID annotation file (frame = its stem) to ``entries``, object
+    by object; an empty box is left out, a malformed file raises (ParseError / ValueError) after
+    the objects before the bad one."""
+    tree = ET.parse(xml_path).getroot()
+    frame = int(xml_path.stem)
+    for obj in tree.findall("object"):
+        box = obj.find("bndbox")
+        x1, x2 = float(_xml_text(box, "xmin")), float(_xml_text(box, "xmax"))
+        y1, y2 = float(_xml_text(box, "ymin")), float(_xml_text(box, "ymax"))
+        track = int(_xml_text(obj, "trackid"))
+        if x2 > x1 and y2 > y1:
+            entries.append(Entry(frame, track, str(image), (x1, y1, x2 - x1, y2 - y1)))
+
+
+def _vid_video_entries(video_dir: Path, image_dir: Path) -> List[Entry]:
+    """Every box of one VID video (its annotation folder; images ``image_dir/NNNNNN.JPEG``); a
+    malformed annotation file is skipped with a warning."""
+    entries: List[Entry] = []
+    for xml_path in sorted(video_dir.glob("*.xml")):
+        try:
+            _add_vid_frame(entries, xml_path, image_dir / f"{xml_path.stem}.JPEG")
+        except (ET.ParseError, ValueError) as error:
+            logger.warning("%s: skipped (%s)", xml_path, error)
+    return entries
+
+
 def jobs_vid(root: Path, splits: Sequence[str] = ("train",)) -> List[Job]:
+    """One job per ILSVRC2015 VID video of ``splits`` (``Annotations/VID/<split>/...``), keyed by
+    its folder (``<split>/`` in front when several splits are given)."""
     jobs = []
     for split in splits:
         ann_root = root / "Annotations" / "VID" / split
@@ -103,21 +132,7 @@ def jobs_vid(root: Path, splits: Sequence[str] = ("train",)) -> List[Job]:
             raise InputError(f"{ann_root}: no such folder (expected the ILSVRC2015 layout)")
         for video_dir in sorted({p.parent for p in ann_root.glob("**/*.xml")}):
             rel = video_dir.relative_to(ann_root)
-            entries = []
-            for xml_path in sorted(video_dir.glob("*.xml")):
-                try:
-                    tree = ET.parse(xml_path).getroot()
-                    frame = int(xml_path.stem)
-                    for obj in tree.findall("object"):
-                        box = obj.find("bndbox")
-                        x1, x2 = float(_xml_text(box, "xmin")), float(_xml_text(box, "xmax"))
-                        y1, y2 = float(_xml_text(box, "ymin")), float(_xml_text(box, "ymax"))
-                        track = int(_xml_text(obj, "trackid"))
-                        if x2 > x1 and y2 > y1:
-                            image = root / "Data" / "VID" / split / rel / f"{xml_path.stem}.JPEG"
-                            entries.append(Entry(frame, track, str(image), (x1, y1, x2 - x1, y2 - y1)))
-                except (ET.ParseError, ValueError) as error:
-                    logger.warning("%s: skipped (%s)", xml_path, error)
+            entries = _vid_video_entries(video_dir, root / "Data" / "VID" / split / rel)
             if entries:
                 jobs.append((f"{split}/{rel.as_posix()}" if len(splits) > 1 else rel.as_posix(), entries))
     return jobs

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import base64
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence as Seq, Tuple, Union
+from typing import List, Optional, Sequence as Seq, Tuple, Union
 
 import numpy as np
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence as Seq, Tuple, Union
 
-import numpy as np
 
 from hift.errors import InputError
 from hift.evaluation import conventions as conv

@@ -9,7 +9,9 @@ Modules:
 - :mod:`~hift.training.schedule`: learning rate per epoch (warm-up, then log-spaced), backbone
   freezing with a layer learning-rate multiplier, SGD parameter groups;
 - :mod:`~hift.training.loop`: :class:`~hift.training.loop.Trainer` (steps, atomic checkpoints,
-  exact ``resume``, OPE validation by success AUC, CSV/TensorBoard logs);
+  exact ``resume``), with its parts :mod:`~hift.training.validation` (OPE by success AUC),
+  :mod:`~hift.training.logs` (CSV/TensorBoard logs), :mod:`~hift.training.run_state` (RNG
+  states, resume checks) and :mod:`~hift.training.init_weights` (initial weights);
 - :mod:`~hift.training.distributed`: plain DDP from torchrun's environment (gloo on CPU, NCCL on GPU);
 - :mod:`~hift.training.bench`: ``python -m hift.training.bench`` measures training pairs/s.
 

@@ -239,6 +239,10 @@ class TrainConfig:
     ``backbone_bn_statistics``: the backbone runs twice per chunk, template then search, each pass
     normalised by its own batch statistics; ``both_passes`` (published) updates the running
     statistics after each pass (twice per step), ``search_pass`` only after the search pass.
+
+    ``model.variant: hft_rl`` (the "+HFT+RL" ablation) is HiFT's network trained with the rectangle
+    cls2 label, so it requires ``data.cls2_label: rectangle`` (its preset sets both); any other
+    label is refused.
     """
 
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -281,6 +285,9 @@ class TrainConfig:
             raise ValueError(f"chunk_pairs must be 0 or positive, got {self.chunk_pairs}")
         if self.feature_cache.pair_epochs < 0 or self.feature_cache.shard_pairs < 1:
             raise ValueError("feature_cache.pair_epochs must be 0 or positive and shard_pairs positive")
+        if self.model.variant == "hft_rl" and self.data.cls2_label != "rectangle":
+            raise ValueError("model.variant hft_rl is HiFT trained with the rectangle label: it needs "
+                             f"data.cls2_label: rectangle, not {self.data.cls2_label} (preset hift_ablation_hft_rl)")
         if self.dtype == "float64" and (self.feature_cache.enabled or self.distillation.enabled):
             raise ValueError("dtype float64 trains the whole model from images: feature_cache and "
                              "distillation need dtype float32")
@@ -432,45 +439,56 @@ _UNIT_INTERVAL = ("optimizer.momentum",)
 _SIGNED = ("seed", "validation.seed")  # ints that may be negative
 
 
+def _config_values(node, prefix: str = ""):
+    """(dotted key, value) of every leaf of a nested config dataclass; list items by index."""
+    from dataclasses import fields, is_dataclass
+
+    for item in fields(node):
+        value = getattr(node, item.name)
+        key = f"{prefix}{item.name}"
+        if is_dataclass(value):
+            yield from _config_values(value, f"{key}.")
+        elif isinstance(value, (list, tuple)):
+            for index, entry in enumerate(value):
+                if is_dataclass(entry):
+                    yield from _config_values(entry, f"{key}.{index}.")
+                else:
+                    yield f"{key}.{index}", entry
+        else:
+            yield key, value
+
+
+def _check_validation_size(config: TrainConfig, where: str, key: str, value) -> None:
+    """validation.frames / sequences: 0 = all of a validation root's; the synthetic set (no root)
+    has to be given a size."""
+    smallest = 2 if key == "validation.frames" else 1
+    if value < smallest and (value != 0 or not config.validation.root):
+        raise ConfigError(f"{where}: {key} must be at least {smallest}"
+                          f"{' (or 0 = all, with validation.root)' if value <= 0 else ''}, got {value:g}")
+
+
+def _check_number(config: TrainConfig, where: str, key: str, value) -> None:
+    """The bounds of one numeric leaf ``key`` (see :func:`check_train_config`)."""
+    if key in _POSITIVE and value <= 0:
+        raise ConfigError(f"{where}: {key} must be positive, got {value:g}")
+    if key in _AT_LEAST and value < _AT_LEAST[key] and (not key.startswith("validation.") or config.validation.enabled):
+        raise ConfigError(f"{where}: {key} must be at least {_AT_LEAST[key]}, got {value:g}")
+    if key in _UNIT_INTERVAL and not 0 <= value <= 1:
+        raise ConfigError(f"{where}: {key} must lie in 0..1, got {value:g}")
+    if key in ("validation.frames", "validation.sequences") and config.validation.enabled:
+        _check_validation_size(config, where, key, value)
+    top = key.split(".")[0]
+    if value < 0 and top not in ("model", "data") and key not in _SIGNED:
+        raise ConfigError(f"{where}: {key} must not be negative, got {value:g}")
+
+
 def check_train_config(config: TrainConfig, where: str = "config") -> None:
     """ConfigError for a value no run can use: a NaN or infinite number anywhere, a learning rate
     that is not positive, a negative count (workers, steps, clip), a validation of no frames."""
-    from dataclasses import fields, is_dataclass
-
-    def walk(node, prefix):
-        for item in fields(node):
-            value = getattr(node, item.name)
-            key = f"{prefix}{item.name}"
-            if is_dataclass(value):
-                yield from walk(value, f"{key}.")
-            elif isinstance(value, (list, tuple)):
-                for index, entry in enumerate(value):
-                    if is_dataclass(entry):
-                        yield from walk(entry, f"{key}.{index}.")
-                    else:
-                        yield f"{key}.{index}", entry
-            else:
-                yield key, value
-
-    for key, value in walk(config, ""):
+    for key, value in _config_values(config):
         if isinstance(value, bool):
             continue
         if isinstance(value, float) and not math.isfinite(value):
             raise ConfigError(f"{where}: {key} is {value}; it must be a finite number")
-        if not isinstance(value, (int, float)):
-            continue
-        if key in _POSITIVE and value <= 0:
-            raise ConfigError(f"{where}: {key} must be positive, got {value:g}")
-        if key in _AT_LEAST and value < _AT_LEAST[key] and (not key.startswith("validation.") or config.validation.enabled):
-            raise ConfigError(f"{where}: {key} must be at least {_AT_LEAST[key]}, got {value:g}")
-        if key in _UNIT_INTERVAL and not 0 <= value <= 1:
-            raise ConfigError(f"{where}: {key} must lie in 0..1, got {value:g}")
-        if key in ("validation.frames", "validation.sequences") and config.validation.enabled:
-            # 0 = all of a validation root's; the synthetic set (no root) has to be given a size
-            smallest = 2 if key == "validation.frames" else 1
-            if value < smallest and (value != 0 or not config.validation.root):
-                raise ConfigError(f"{where}: {key} must be at least {smallest}"
-                                  f"{' (or 0 = all, with validation.root)' if value <= 0 else ''}, got {value:g}")
-        top = key.split(".")[0]
-        if value < 0 and top not in ("model", "data") and key not in _SIGNED:
-            raise ConfigError(f"{where}: {key} must not be negative, got {value:g}")
+        if isinstance(value, (int, float)):
+            _check_number(config, where, key, value)

@@ -20,30 +20,28 @@ batch). :meth:`Trainer.resume` restores all of it, so a resumed run computes the
 as an uninterrupted one: the data pairs are functions of (data seed, epoch, index) and the sampler
 restarts at the saved batch, and the DataLoader is created without touching the global RNG.
 
-Validation is one-pass evaluation (OPE) of the tracker on a small sequence set (by default a
-fixed synthetic set), scored by success AUC in the ``hift`` convention of ``hift eval``.
+The run's other parts live beside it, each in its own module (their names stay importable from
+here): :mod:`~hift.training.validation` (OPE by success AUC), :mod:`~hift.training.logs` (CSV and
+TensorBoard logs, the summary line), :mod:`~hift.training.run_state` (RNG states, resume checks),
+:mod:`~hift.training.init_weights` (initial weights).
 """
 
 from __future__ import annotations
 
 import contextlib
-import csv
-import dataclasses
 import logging
 import math
-import random
 import sys
 import time
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Tuple
 
-import numpy as np
 import torch
 
 from hift.config import to_dict
 from hift.errors import CheckpointError, ConfigError
 from hift.io.atomic import remove_stale_temporaries, write_text_atomic
-from hift.io.checkpoint import read_checkpoint, save_checkpoint, split_checkpoint, load_state_strict
+from hift.io.checkpoint import load_state_strict, read_checkpoint, save_checkpoint
 from hift.models.hift import build_model
 from hift.training.config import TrainConfig, config_to_yaml
 from hift.training.distributed import (
@@ -51,252 +49,25 @@ from hift.training.distributed import (
     seed_everything, wrap_model,
 )
 from hift.training.feature_cache import TrunkFeatureModel, cache_folder, model_inputs, prepare_feature_cache
+from hift.training.init_weights import initialise_box_output, load_initial_weights, resolve_path
+from hift.training.logs import CsvLog, RunMeter, drop_rows_after, format_summary, tensorboard_writer
 from hift.training.loss import LossSemantics, LossWeights, hift_loss
+from hift.training.run_state import STATE_KIND, gather_objects, resumable_state, rng_state, set_rng_state
 from hift.training.schedule import (
     EpochSchedule, add_weight_decay, build_optimizer, format_schedule, keep_search_pass_statistics,
     set_backbone_trainable, set_learning_rate, set_train_mode,
 )
+from hift.training.validation import SequenceValidator, success_auc
+
+# names of the run's parts, importable from here as before the split
+__all__ = [
+    "Trainer", "LOSS_KEYS", "STATE_KIND", "SequenceValidator", "success_auc", "CsvLog", "drop_rows_after",
+    "format_summary", "rng_state", "set_rng_state", "load_initial_weights", "initialise_box_output",
+]
 
 logger = logging.getLogger(__name__)
 
 LOSS_KEYS = ("total", "cls1", "cls2", "iou")
-STATE_KIND = "hift-training-state"
-
-
-# ----------------------------------------------------------------------------------------------
-# validation metric
-
-def success_auc(predicted: np.ndarray, ground_truth: np.ndarray) -> float:
-    """Success AUC of one sequence as ``hift eval`` scores it by default (the ``hift`` convention:
-    every frame is in the denominator, a frame without a valid ground-truth box fails every
-    threshold, the first frame counts), computed by :mod:`hift.evaluation.conventions` itself.
-
-    That module is pure numpy and imports nothing above ``hift.errors``: it is imported here, in
-    the one place training needs a benchmark score, so that ``best.pt`` is chosen by the number
-    ``hift eval`` would report rather than by a look-alike.
-    """
-    from hift.evaluation.conventions import score_sequence
-
-    return score_sequence(predicted, ground_truth, convention="hift").success_auc
-
-
-class SequenceValidator:
-    """OPE of the HiFT tracker on a fixed sequence set; ``validator(model, device)`` -> mean success AUC.
-
-    The set (:class:`hift.training.config.ValidationConfig`) is a fixed synthetic one by default,
-    otherwise a sequence folder. Frames of synthetic sequences are rendered once and kept in memory.
-    """
-
-    def __init__(self, config, base_dir: Optional[Path] = None):
-        self.config = config
-        self.base_dir = Path(base_dir) if base_dir is not None else Path.cwd()
-        self._sequences: Optional[List[Tuple[str, object, np.ndarray]]] = None
-
-    def sequences(self):
-        """List of (name, frames, ground truth (N, 4)); frames are arrays or a (source, keys) pair."""
-        if self._sequences is not None:
-            return self._sequences
-        cfg = self.config
-        out = []
-        if not cfg.root:
-            from hift.data.synthetic import make_sequence
-
-            for k in range(max(1, cfg.sequences)):
-                frames, boxes = make_sequence(cfg.seed + k, max(2, cfg.frames), (cfg.frame_height, cfg.frame_width))
-                out.append((f"synthetic_{k:03d}", list(frames), np.asarray(boxes, dtype=np.float64)))
-        else:
-            from hift.data.sources import SequenceFolderSource
-
-            root = Path(cfg.root).expanduser()
-            root = root if root.is_absolute() else self.base_dir / root
-            source = SequenceFolderSource(root, name="validation")
-            count = len(source) if cfg.sequences <= 0 else min(cfg.sequences, len(source))
-            for index in range(count):
-                track = source.track(index)
-                n = len(track) if cfg.frames <= 0 else min(cfg.frames, len(track))
-                out.append((track.name, (source, list(track.frames[:n])), np.asarray(track.boxes[:n], dtype=np.float64)))
-        self._sequences = out
-        return out
-
-    @staticmethod
-    def _frames(frames):
-        if isinstance(frames, tuple):
-            source, keys = frames
-            for index, key in enumerate(keys):
-                image = source.read(key)
-                if image is None:
-                    from hift.errors import FrameError
-
-                    yield index, FrameError(f"{key}: unreadable frame", index)
-                else:
-                    yield index, image
-        else:
-            yield from enumerate(frames)
-
-    def __call__(self, model: torch.nn.Module, device: torch.device) -> float:
-        from hift.tracking.run import run_tracker
-        from hift.tracking.tracker import HiFTTracker
-
-        scores = []
-        for name, frames, gt in self.sequences():
-            valid = np.flatnonzero(np.isfinite(gt).all(axis=1) & (gt[:, 2] > 0) & (gt[:, 3] > 0))
-            if valid.size == 0 or valid[0] != 0:
-                continue  # OPE starts from a visible first frame
-            tracker = HiFTTracker(model, device=str(device))
-            run = run_tracker(tracker, self._frames(frames), gt[0], skip_bad_frames=True)
-            predicted = np.asarray(run.boxes, dtype=np.float64)
-            if len(predicted) < len(gt):  # a run stopped early: missing frames count as failures
-                predicted = np.vstack([predicted, np.zeros((len(gt) - len(predicted), 4))])
-            scores.append(success_auc(predicted, gt))
-        return float(np.nanmean(scores)) if scores else float("nan")
-
-
-# ----------------------------------------------------------------------------------------------
-# RNG state
-
-
-def rng_state() -> Dict:
-    """python, numpy and torch (CPU and CUDA) generator states as plain data and tensors."""
-    version, internal, gauss = random.getstate()
-    kind, keys, pos, has_gauss, cached = np.random.get_state()
-    state = {
-        "python": [version, list(internal), gauss],
-        "numpy": [kind, torch.from_numpy(np.asarray(keys, dtype=np.int64)), int(pos), int(has_gauss), float(cached)],
-        "torch": torch.get_rng_state(),
-    }
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def set_rng_state(state: Dict) -> None:
-    version, internal, gauss = state["python"]
-    random.setstate((int(version), tuple(int(v) for v in internal), gauss))
-    kind, keys, pos, has_gauss, cached = state["numpy"]
-    np.random.set_state((kind, np.asarray(keys, dtype=np.int64).astype(np.uint32), int(pos), int(has_gauss), float(cached)))
-    torch.set_rng_state(state["torch"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def _gather_objects(value, context: DistributedContext) -> list:
-    if not context.is_distributed:
-        return [value]
-    import torch.distributed as dist
-
-    out = [None] * context.world_size
-    dist.all_gather_object(out, value)
-    return out
-
-
-# ----------------------------------------------------------------------------------------------
-# logs
-
-
-class CsvLog:
-    """Append rows to a CSV file, writing the header when the file is new (resume appends)."""
-
-    def __init__(self, path: Path, fields: Sequence[str]):
-        self.path = Path(path)
-        self.fields = list(fields)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        new = not self.path.exists() or self.path.stat().st_size == 0
-        self._file = open(self.path, "a", newline="")
-        self._writer = csv.DictWriter(self._file, fieldnames=self.fields, extrasaction="ignore")
-        if new:
-            self._writer.writeheader()
-            self._file.flush()
-
-    def write(self, row: Dict) -> None:
-        self._writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
-        self._file.flush()
-
-    def close(self) -> None:
-        self._file.close()
-
-
-def drop_rows_after(path: Path, step: int) -> int:
-    """Remove the rows of a CSV log whose ``step`` is past ``step`` (a resumed run redoes those
-    steps and logs them again); rewritten atomically. Returns how many rows were dropped."""
-    path = Path(path)
-    if not path.is_file():
-        return 0
-    with open(path, newline="") as stream:
-        reader = csv.DictReader(stream)
-        fields, rows = reader.fieldnames, list(reader)
-    if not fields or "step" not in fields:
-        return 0
-
-    def keep(row):
-        try:
-            return int(row["step"]) <= step
-        except (TypeError, ValueError):
-            return False  # a row cut off by a kill
-
-    kept = [row for row in rows if keep(row)]
-    if len(kept) == len(rows):
-        return 0
-    import io
-
-    text = io.StringIO()
-    writer = csv.DictWriter(text, fieldnames=fields, extrasaction="ignore")
-    writer.writeheader()
-    writer.writerows(kept)
-    write_text_atomic(path, text.getvalue())
-    return len(rows) - len(kept)
-
-
-def _tensorboard_writer(folder: Path):
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except Exception:  # tensorboard not installed (or broken): the CSV log is enough
-        return None
-    return SummaryWriter(str(folder))
-
-
-# ----------------------------------------------------------------------------------------------
-# initial weights
-
-
-def _resolve(path: str, base_dir: Path) -> Path:
-    p = Path(path).expanduser()
-    return p if p.is_absolute() else base_dir / p
-
-
-def load_initial_weights(model: torch.nn.Module, init_weights: str = "", init_backbone: str = "",
-                         base_dir: Path = Path(".")) -> None:
-    """Initialise ``model`` from a whole-model checkpoint and/or backbone-only weights (strict)."""
-    if init_weights:
-        path = _resolve(init_weights, base_dir)
-        state, config, released = split_checkpoint(read_checkpoint(path), path)
-        load_state_strict(model, state, path, released)
-    if init_backbone:
-        from hift.models.layout import strip_module_prefix
-
-        path = _resolve(init_backbone, base_dir)
-        data = read_checkpoint(path)
-        state = data["state_dict"] if isinstance(data.get("state_dict"), dict) else data
-        state = strip_module_prefix(state)
-        if any(k.startswith("backbone.") for k in state):
-            state = {k[len("backbone."):]: v for k, v in state.items() if k.startswith("backbone.")}
-        state = {k: (v.float() if v.is_floating_point() else v) for k, v in state.items()
-                 if isinstance(v, torch.Tensor)}
-        load_state_strict(model.backbone, state, path)
-
-
-def initialise_box_output(model: torch.nn.Module, distance: float, weight_std: float = 1e-3) -> None:
-    """Start the regression output at a valid box of ``distance`` pixels on each side of every cell
-    (bias tanh(distance / 143), weights N(0, weight_std)); see ``TrainConfig.box_init_distance``."""
-    from hift.models.grid import LOC_SCALE
-
-    conv = model.head.box_output
-    with torch.no_grad():
-        torch.nn.init.normal_(conv.weight, std=weight_std)
-        conv.bias.fill_(math.tanh(distance / LOC_SCALE))
-
-
-# ----------------------------------------------------------------------------------------------
-# trainer
 
 
 def _split(batch: Dict[str, torch.Tensor], parts: int) -> List[Dict[str, torch.Tensor]]:
@@ -307,28 +78,6 @@ def _split(batch: Dict[str, torch.Tensor], parts: int) -> List[Dict[str, torch.T
         raise ConfigError(f"local batch of {size} pairs does not split into {parts} micro-batches")
     step = size // parts
     return [{k: v[i * step:(i + 1) * step] for k, v in batch.items()} for i in range(parts)]
-
-
-@dataclasses.dataclass
-class _RunMeter:
-    """What one call of :meth:`Trainer.train` measures: its start, the pairs/s rate (a running
-    average over steps), the last step's values and whether it was stopped."""
-
-    start_step: int
-    start_time: float = dataclasses.field(default_factory=time.perf_counter)
-    tick: float = 0.0
-    rate: float = float("nan")
-    last: Dict[str, float] = dataclasses.field(default_factory=dict)
-    stopped: bool = False
-
-    def record(self, losses: Dict[str, float], lr: float, batch_size: int) -> Dict[str, float]:
-        """The values of the step that just ended (losses, ``lr``, ``pairs_per_s``)."""
-        now = time.perf_counter()
-        step_rate = batch_size / max(now - self.tick, 1e-9)
-        self.tick = now
-        self.rate = step_rate if not math.isfinite(self.rate) else 0.9 * self.rate + 0.1 * step_rate
-        self.last = {**losses, "lr": lr, "pairs_per_s": self.rate}
-        return self.last
 
 
 class Trainer:
@@ -392,7 +141,7 @@ class Trainer:
             from hift.training.distill import DISTILL_KEYS, Distiller
 
             distill = config.distillation
-            teacher = str(_resolve(distill.teacher_weights, self.base_dir)) if distill.teacher_weights else ""
+            teacher = str(resolve_path(distill.teacher_weights, self.base_dir)) if distill.teacher_weights else ""
             self.distiller = Distiller(teacher, distill.score_weight, distill.box_weight, self.device)
             self.loss_keys = LOSS_KEYS + DISTILL_KEYS
         self.loss_semantics = LossSemantics(config.loss.cls1_pooling, config.loss.cls1_single_positive,
@@ -408,9 +157,6 @@ class Trainer:
         config, ctx = self.config, self.context
         self.local_batch = config.local_batch_size(ctx.world_size)
         data_config = config.data
-        if config.model.variant == "hft_rl" and data_config.cls2_label != "rectangle":
-            # the "+HFT+RL" ablation is HiFT trained with the rectangle label: one key selects it
-            data_config = dataclasses.replace(data_config, cls2_label="rectangle")
         self.dataset = dataset if dataset is not None else build_pair_dataset(data_config, self.base_dir)
         self.dataset_source = self.dataset  # the crops' dataset, also when a feature cache serves the steps
         if config.feature_cache.enabled:
@@ -453,7 +199,7 @@ class Trainer:
 
     def training_state(self) -> Dict:
         """Everything besides the model that a checkpoint holds (collective: call on every rank)."""
-        rng = _gather_objects(rng_state(), self.context)
+        rng = gather_objects(rng_state(), self.context)
         return {
             "kind": STATE_KIND,
             "train_config": to_dict(self.config),
@@ -482,13 +228,7 @@ class Trainer:
         """Continue the run saved in ``path`` (a checkpoint this trainer wrote)."""
         path = Path(path)
         data = read_checkpoint(path)
-        if data.get("kind") != STATE_KIND:
-            raise CheckpointError(f"{path}: holds no training state (a model-only checkpoint cannot be resumed; "
-                                  "start a new run instead)")
-        state, model_config, _ = split_checkpoint(data, path)
-        ignore = {"backbone_pretrained": None}  # only says how a fresh model is initialised
-        if {**to_dict(model_config), **ignore} != {**to_dict(self.config.model), **ignore}:
-            raise CheckpointError(f"{path}: the checkpoint's model config differs from this run's model section")
+        state = resumable_state(data, path, self.config.model)
         load_state_strict(self.model, state, path)
         scheduler = data["scheduler"]
         if scheduler.get("epochs") == self.config.epochs:
@@ -603,7 +343,7 @@ class Trainer:
                             "skipped_images", "skipped_steps", "time"])
         self._validation_csv = CsvLog(self.out_dir / "validation.csv", ["epoch", "step", "success_auc", "best_auc"])
         if self.config.log.tensorboard:
-            self._tensorboard = _tensorboard_writer(self.out_dir / "tensorboard")
+            self._tensorboard = tensorboard_writer(self.out_dir / "tensorboard")
 
     def _close_logs(self) -> None:
         for log in (self._csv, self._validation_csv):
@@ -650,7 +390,7 @@ class Trainer:
         """
         max_steps = self.config.max_steps if max_steps is None else max_steps
         progress = self._start_run(max_steps)
-        meter = _RunMeter(start_step=self.step)
+        meter = RunMeter(start_step=self.step)
         try:
             while self.epoch < self.config.epochs and not meter.stopped:
                 self._run_epoch(max_steps, progress, meter)
@@ -692,7 +432,7 @@ class Trainer:
             self._restored_rng = None
         return lr, iterator
 
-    def _run_epoch(self, max_steps: int, progress, meter: "_RunMeter") -> None:
+    def _run_epoch(self, max_steps: int, progress, meter: RunMeter) -> None:
         """The batches of the current epoch from ``batch_in_epoch`` on, then its end (or the
         checkpoint of a stop)."""
         epoch = self.epoch
@@ -712,7 +452,7 @@ class Trainer:
         elif meter.stopped:
             self.save_checkpoint(self.checkpoint_dir / "latest.pt")
 
-    def _run_batch(self, batch: Dict, epoch: int, lr: float, progress, meter: "_RunMeter") -> None:
+    def _run_batch(self, batch: Dict, epoch: int, lr: float, progress, meter: RunMeter) -> None:
         """One step on ``batch``, then its bookkeeping: counters, history, logs, ``on_step``, the
         periodic checkpoint."""
         skipped = batch.pop("skipped", None)
@@ -733,7 +473,7 @@ class Trainer:
         if every and self.step % every == 0 and self.batch_in_epoch < self.steps_per_epoch:
             self.save_checkpoint(self.checkpoint_dir / "latest.pt")
 
-    def _run_summary(self, meter: "_RunMeter") -> Dict:
+    def _run_summary(self, meter: RunMeter) -> Dict:
         elapsed = time.perf_counter() - meter.start_time
         steps_run = self.step - meter.start_step
         return {
@@ -792,16 +532,3 @@ class Trainer:
                 for key in (*self.loss_keys, "lr", "pairs_per_s", "grad_norm"):
                     self._tensorboard.add_scalar(f"train/{key}", values[key], self.step)
                 self._tensorboard.add_scalar("train/skipped_images", self.skipped_images, self.step)
-
-
-def format_summary(summary: Dict) -> str:
-    """The one summary line printed at the end of ``hift train``."""
-    best = summary.get("best_auc")
-    parts = [f"hift train: {summary['steps']} steps ({summary['steps_run']} this run), epoch {summary['epoch']}",
-             f"loss {summary['loss']:.4f}", f"{summary['pairs_per_s']:.1f} pairs/s",
-             f"best val AUC {best:.3f}" if best is not None else "no validation",
-             f"{summary['skipped_images']} unreadable images skipped",
-             f"checkpoint {summary['checkpoint']}"]
-    if summary.get("skipped_steps"):
-        parts.insert(3, f"{summary['skipped_steps']} non-finite steps skipped")
-    return ", ".join(parts)
