@@ -117,6 +117,36 @@ def test_empty_selections_give_zero_terms_with_a_graph():
     assert outputs["loc"].grad is not None and float(outputs["loc"].grad.abs().sum()) == 0.0
 
 
+@pytest.mark.parametrize("box_loss", ["iou", "giou"])
+def test_loss_precision_follows_the_outputs_never_a_fixed_type(box_loss):
+    """float64 outputs: every term float64 (cls1 and box decoding included); float32 outputs with
+    the published float64 labels: cls1 float32, the BCE and the weighted IoU mean float64;
+    float16 (AMP) outputs: every term at least float32."""
+    outputs, batch = _random_batch(5)
+    terms = L.hift_loss(outputs, batch, box_loss=box_loss)
+    assert {k: v.dtype for k, v in terms.items()} == dict.fromkeys(terms, torch.float64)
+    predicted, target = L.decode_pair(outputs["loc"], batch["loc_target"].float(), "replace")
+    assert predicted.dtype == target.dtype == torch.float64
+    single = L.hift_loss({k: v.float() for k, v in outputs.items()}, batch, box_loss=box_loss)
+    assert single["cls1"].dtype == torch.float32
+    assert single["cls2"].dtype == single["iou"].dtype == torch.float64
+    assert float(single["cls1"]) == pytest.approx(float(terms["cls1"]), rel=1e-6)
+    half = L.hift_loss({k: v.half() for k, v in outputs.items()}, {k: v.half() for k, v in batch.items()},
+                       box_loss=box_loss)
+    assert all(v.dtype == torch.float32 for v in half.values())
+
+
+def test_float64_training_refuses_what_computes_in_float32():
+    base = ["device=cpu", "correlation=exact", "dtype=float64"]
+    assert load_train_config("cpu_smoke", base).dtype == "float64"
+    with pytest.raises(ConfigError, match="dtype float64 needs correlation: exact"):
+        load_train_config("cpu_smoke", ["dtype=float64", "correlation=fft"])
+    with pytest.raises(ConfigError, match="feature_cache and distillation need dtype float32"):
+        load_train_config("cpu_smoke", base + ["distillation.enabled=true"])
+    with pytest.raises(ConfigError, match="dtype"):
+        load_train_config("cpu_smoke", ["dtype=float16"])
+
+
 def test_iou_of_a_perfect_prediction_is_one_and_an_inverted_box_gets_no_gradient():
     _, batch = _random_batch(3)
     weight = torch.ones_like(batch["loc_weight"])
@@ -125,7 +155,7 @@ def test_iou_of_a_perfect_prediction_is_one_and_an_inverted_box_gets_no_gradient
     assert L.iou_loss(batch["loc_target"], batch["loc_target"], weight).item() == pytest.approx(-1e-6, abs=1e-7)
     inverted = (-batch["loc_target"].abs() - 0.1).requires_grad_(True)  # left + right < 0 everywhere
     loss = L.iou_loss(inverted, batch["loc_target"], weight)
-    assert loss.item() == pytest.approx((1.0 - 1e-6) * cells / (cells + 1e-6), abs=1e-7)  # 1 - IoU is float32
+    assert loss.item() == pytest.approx((1.0 - 1e-6) * cells / (cells + 1e-6), abs=1e-7)  # float64 here; the bound also holds in float32
     loss.backward()
     assert float(inverted.grad.abs().sum()) == 0.0  # an inverted box gets no gradient from 1 - IoU
     inverted.grad = None

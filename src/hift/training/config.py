@@ -233,8 +233,8 @@ class TrainConfig:
 
     ``dtype``: the floating type of the model, its inputs and so of the whole step (losses, box
     decoding, gradients, clipping, SGD): ``float32`` for training, ``float64`` to check the step
-    against a float64 reference without float32 rounding (CPU; no AMP, feature cache or
-    distillation).
+    against a float64 reference without float32 rounding (CPU; with ``correlation: exact``, no
+    AMP, feature cache or distillation).
 
     ``backbone_bn_statistics``: the backbone runs twice per chunk, template then search, each pass
     normalised by its own batch statistics; ``both_passes`` (published) updates the running
@@ -291,6 +291,8 @@ class TrainConfig:
         if self.dtype == "float64" and (self.feature_cache.enabled or self.distillation.enabled):
             raise ValueError("dtype float64 trains the whole model from images: feature_cache and "
                              "distillation need dtype float32")
+        if self.dtype == "float64" and self.correlation == "fft":
+            raise ValueError("dtype float64 needs correlation: exact (the FFT correlation computes in float32)")
         bad = [layer for layer in self.schedule.backbone_train_layers if not 1 <= layer <= 5]
         if bad:
             raise ValueError(f"schedule.backbone_train_layers: layer {bad[0]} is not in 1..5")
