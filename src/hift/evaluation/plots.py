@@ -9,6 +9,8 @@ convention named under the title. matplotlib is imported only here and only when
 
 from __future__ import annotations
 
+import numpy as np
+
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence as Seq, Tuple, Union
 
