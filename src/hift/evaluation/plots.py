@@ -9,10 +9,10 @@ convention named under the title. matplotlib is imported only here and only when
 
 from __future__ import annotations
 
-import numpy as np
-
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence as Seq, Tuple, Union
+
+import numpy as np
 
 
 from hift.errors import InputError
