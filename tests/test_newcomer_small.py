@@ -94,11 +94,11 @@ def test_export_without_the_onnx_extra_fails_before_loading_the_model(tmp_path, 
 def test_training_bar_pairs_per_second_is_the_summarys(monkeypatch):
     """The bar's pairs/s: the pairs of this run over its seconds so far, the summary's definition
     (slow steps such as a validation count as they do in the summary)."""
-    from hift.training import loop
+    from hift.training import logs
 
     clock = iter([100.0, 101.0, 102.0, 112.0, 113.0])
-    monkeypatch.setattr(loop.time, "perf_counter", lambda: next(clock))
-    meter = loop._RunMeter(start_step=0, start_time=loop.time.perf_counter())  # starts at 100 s
+    monkeypatch.setattr(logs.time, "perf_counter", lambda: next(clock))
+    meter = logs.RunMeter(start_step=0, start_time=logs.time.perf_counter())  # starts at 100 s
     rates = [meter.record({"total": 1.0}, 0.01, 4)["pairs_per_s"] for _ in range(4)]
     assert rates == pytest.approx([4 / 1, 8 / 2, 12 / 12, 16 / 13])
     summary_rate = 4 * 4 / (113.0 - meter.start_time)  # _run_summary's steps_run * batch / elapsed
