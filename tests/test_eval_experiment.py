@@ -89,16 +89,16 @@ def test_nan_first_ground_truth_is_a_clear_error(tmp_path):
 
 
 def test_hift_tracker_branch_uses_the_checkpoint_builder(tmp_path, monkeypatch, capsys):
-    import hift.cli.common as common
+    import hift.factory as factory
 
     make_folder_benchmark(tmp_path / "data", {"a": np.array([[4, 5, 10, 8]] * 4, float)})
     calls = []
 
-    def fake_builder(weights, device="auto", backend="fused", params=None):
+    def fake_builder(weights, backend="fused", device="auto", params=None, threads=None):
         calls.append((weights, device, backend, params))
         return StubTracker()
 
-    monkeypatch.setattr(common, "build_hift_tracker", fake_builder)
+    monkeypatch.setattr(factory, "build_tracker", fake_builder)
     assert main(["test", "--dataset", "folder", "--root", str(tmp_path / "data"), "--tracker", "hift",
                  "--weights", "model.pth", "--device", "cpu", "--results", str(tmp_path / "res"),
                  "--name", "HiFT-mine", "--quiet", "--param", "lr=0.2"]) == 0

@@ -148,7 +148,8 @@ def _track(tracker, frames):
 
 
 def test_template_update_blends_the_first_template_with_the_latest(checkpoint, frames):
-    tracker = HiFTTracker.from_checkpoint(checkpoint, device="cpu", template_update=0.25, template_update_every=2)
+    tracker = HiFTTracker.from_checkpoint(checkpoint, device="cpu", backend="eager", template_update=0.25,
+                                          template_update_every=2)
     torch_backend = tracker.backend
     tracker.backend = spy = _Spy(torch_backend)
     _track(tracker, frames)
@@ -161,7 +162,7 @@ def test_template_update_blends_the_first_template_with_the_latest(checkpoint, f
         assert torch.allclose(blended, 0.75 * a + 0.25 * b, atol=1e-6)
         assert not torch.allclose(blended, a, atol=1e-4)  # the update changed the template
 
-    fixed = HiFTTracker.from_checkpoint(checkpoint, device="cpu")  # published: the template never changes
+    fixed = HiFTTracker.from_checkpoint(checkpoint, device="cpu", backend="eager")  # published: the template never changes
     fixed.backend = spy = _Spy(fixed.backend)
     _track(fixed, frames)
     assert spy.blends == [] and fixed.backend.inner.template_features is fixed.backend.inner.first_template_features

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 
 from hift.errors import InputError
-
-BACKENDS = ("eager", "fused", "onnxruntime", "int8")
+from hift.factory import BACKEND_NAMES as BACKENDS
 
 
 def _backbones():
@@ -50,27 +49,33 @@ def add_parser(subparsers):
     return parser
 
 
+def _peer(args):
+    """(label, maker) of ``--peer`` (a missing model file fails now), or None."""
+    if not args.peer:
+        return None
+    from hift.cli.peer_options import TRACKERS, peer_files
+    from hift.factory import build_peer
+
+    files = peer_files(args)
+    build_peer(args.peer, files, args.threads)  # fail early on a missing model file
+    label = f"{args.peer}: {TRACKERS[args.peer]}" + (f", {files.nano3_backend}" if args.peer == "nano3" else "")
+    return label, lambda: build_peer(args.peer, files, args.threads)
+
+
 def run(args) -> int:
     from hift.cli.common import set_threads
     from hift.deploy.bench import format_report, run_bench, write_json
+    from hift.factory import build_tracker
 
     if args.frames < 2:
         raise InputError(f"--frames must be at least 2, got {args.frames}")
     if args.repeats < 1:
         raise InputError(f"--repeats must be at least 1, got {args.repeats}")
     set_threads(args.threads)
-    peer = None
-    if args.peer:
-        from hift.cli.peer_options import TRACKERS, peer_files
-        from hift.tracking.peers import create_peer
-
-        files = peer_files(args)
-        create_peer(args.peer, files, args.threads)  # fail early on a missing model file
-        label = f"{args.peer}: {TRACKERS[args.peer]}" + (f", {files.nano3_backend}" if args.peer == "nano3" else "")
-        peer = (label, lambda: create_peer(args.peer, files, args.threads))
-    result = run_bench(weights=args.weights, backend=args.backend, device=args.device, frames=args.frames,
-                       repeats=args.repeats, backbone=args.backbone, peer=peer, threads=args.threads,
-                       compare=args.compare, published=args.published, progress=not args.quiet)
+    result = run_bench(build_tracker, weights=args.weights, backend=args.backend, device=args.device,
+                       frames=args.frames, repeats=args.repeats, backbone=args.backbone, peer=_peer(args),
+                       threads=args.threads, compare=args.compare, published=args.published,
+                       progress=not args.quiet)
     print(format_report(result))
     if args.json:
         write_json(args.json, result)

@@ -66,7 +66,8 @@ def run(args) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from hift.cli.common import build_hift_tracker, set_threads
+    from hift.cli.common import set_threads
+    from hift.factory import build_tracker
     from hift.evaluation.conventions import score_sequence
     from hift.evaluation.report import Report, TrackerScores
     from hift.io.atomic import write_text_atomic
@@ -104,7 +105,7 @@ def run(args) -> int:
               file=sys.stderr)
         ground_truth = None
 
-    tracker = build_hift_tracker(args.weights, args.device, args.backend, args.param)
+    tracker = build_tracker(args.weights, backend=args.backend, device=args.device, params=args.param)
     ensure_folder(out)
     progress = tqdm(total=total or None, unit="frame", desc="hift demo", dynamic_ncols=True, file=sys.stderr,
                     disable=args.quiet)

@@ -32,7 +32,7 @@ def add_parser(subparsers):
 def run(args) -> int:
     from pathlib import Path
 
-    from hift.cli.common import resolve_weights
+    from hift.factory import resolve_weights
     from hift.deploy.onnx_export import export_onnx
     from hift.io.checkpoint import load_model
 
@@ -73,7 +73,7 @@ def run(args) -> int:
 
 
 def _export_checkpoint(args) -> int:
-    from hift.cli.common import parse_params, resolve_weights
+    from hift.factory import parse_params, resolve_weights
     from hift.io.checkpoint import read_checkpoint, save_inference_copy
     from hift.tracking.tracker import tracker_params_from_checkpoint
 

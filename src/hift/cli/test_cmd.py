@@ -8,7 +8,6 @@ import sys
 import threading
 from pathlib import Path
 
-from hift.errors import InputError
 from hift.tracking.peers import TRACKERS
 
 
@@ -49,40 +48,6 @@ def add_parser(subparsers):
     return parser
 
 
-class TrackerMaker:
-    """Makes the tracker of ``hift test`` for each sequence, in this process or in a worker (it
-    pickles without the tracker, which each process builds once for hift)."""
-
-    def __init__(self, args):
-        self.tracker = args.tracker
-        self.weights, self.device, self.backend, self.param = args.weights, args.device, args.backend, args.param
-        from hift.cli.peer_options import peer_files
-
-        self.files, self.threads = peer_files(args), args.threads
-        if self.tracker != "hift" and (args.weights or args.param):
-            raise InputError(f"--{'weights' if args.weights else 'param'} is for --tracker hift, not {args.tracker}")
-        self._network = None
-
-    def __getstate__(self):
-        return {**self.__dict__, "_network": None}
-
-    def __call__(self):
-        if self.tracker in ("hift", "nano3"):
-            if self._network is None:  # one network; init() restarts the tracker on each sequence
-                self._network = self._build()
-            return self._network
-        return self._build()
-
-    def _build(self):
-        if self.tracker == "hift":
-            from hift.cli.common import build_hift_tracker
-
-            return build_hift_tracker(self.weights, self.device, self.backend, self.param)
-        from hift.tracking.peers import create_peer
-
-        return create_peer(self.tracker, self.files, self.threads)
-
-
 class _Terminated(KeyboardInterrupt):
     """SIGTERM, raised where Ctrl-C would be, so that the run unwinds the same way."""
 
@@ -104,41 +69,72 @@ def _terminate_as_interrupt():
         signal.signal(signal.SIGTERM, previous)
 
 
-def run(args) -> int:
-    from hift.cli.common import load_benchmark_for, set_threads
+def _tracker_maker(args):
+    """The factory's :class:`hift.factory.TrackerMaker` for ``--tracker`` and its options."""
+    from hift.cli.peer_options import peer_files
+    from hift.factory import TrackerMaker
+
+    return TrackerMaker(args.tracker, args.weights, args.backend, args.device, args.param, peer_files(args),
+                        args.threads)
+
+
+def _benchmark_of(args):
+    """The benchmark to run (``--shard`` applied), None when the shard holds no sequences."""
+    from hift.cli.common import load_benchmark_for
+    from hift.evaluation.parallel import parse_shard, shard_benchmark
+
+    shard = parse_shard(args.shard) if args.shard else None
+    benchmark = load_benchmark_for(args.dataset, args.root, args.sequences, args.segments, frames=True)
+    if shard is not None:
+        benchmark = shard_benchmark(benchmark, *shard)
+        if not benchmark.sequences:
+            print(f"hift test: shard {args.shard} of {benchmark.name} holds no sequences", file=sys.stdout)
+            return None
+    return benchmark
+
+
+def _check_threads(args) -> None:
+    """A bad ``--workers`` or ``--threads`` fails now; too many threads for the cores is a warning."""
+    from hift.cli.common import set_threads
+    from hift.evaluation.parallel import threads_per_worker, usable_cores
+
+    threads = threads_per_worker(args.workers, args.threads)
+    if args.workers > 1 and args.workers * threads > usable_cores():
+        print(f"hift test: warning: {args.workers} workers x {threads} threads on {usable_cores()} cores: "
+              "they will slow each other down", file=sys.stderr)
+    if args.workers == 1:
+        set_threads(args.threads)
+
+
+def _run_recorded(args, make_tracker, benchmark, name: str):
+    """Run the benchmark into RESULTS/<dataset>/<name>, the run's record written beside it."""
     from hift.evaluation.experiment import run_benchmark
-    from hift.evaluation.parallel import parse_shard, shard_benchmark, threads_per_worker, usable_cores
+    from hift.evaluation.run_record import check_record, make_record, write_record
+
+    folder = Path(args.results) / benchmark.name / name
+    record = make_record(args.tracker, args.weights, args.param, args.backend)
+    check_record(folder, record, args.resume)
+    with _terminate_as_interrupt():
+        try:
+            return run_benchmark(make_tracker, benchmark, args.results, name, resume=args.resume,
+                                 progress=not args.quiet, workers=args.workers, threads=args.threads)
+        finally:
+            write_record(folder, record)
+
+
+def run(args) -> int:
     from hift.evaluation.results import warnings_to_stderr
 
     with warnings_to_stderr():
-        threads = threads_per_worker(args.workers, args.threads)  # a bad --workers or --threads fails now
-        if args.workers > 1 and args.workers * threads > usable_cores():
-            print(f"hift test: warning: {args.workers} workers x {threads} threads on {usable_cores()} cores: "
-                  "they will slow each other down", file=sys.stderr)
-        shard = parse_shard(args.shard) if args.shard else None
-        if args.workers == 1:
-            set_threads(args.threads)
-        benchmark = load_benchmark_for(args.dataset, args.root, args.sequences, args.segments, frames=True)
-        if shard is not None:
-            benchmark = shard_benchmark(benchmark, *shard)
-            if not benchmark.sequences:
-                print(f"hift test: shard {args.shard} of {benchmark.name} holds no sequences", file=sys.stdout)
-                return 0
-        make_tracker = TrackerMaker(args)
+        _check_threads(args)
+        benchmark = _benchmark_of(args)
+        if benchmark is None:
+            return 0
+        make_tracker = _tracker_maker(args)
         make_tracker()  # a missing model or peer fails now, in this process
         name = args.name or args.tracker
-        from hift.evaluation.run_record import check_record, make_record, write_record
-
-        folder, record = Path(args.results) / benchmark.name / name, make_record(args.tracker, args.weights,
-                                                                                 args.param, args.backend)
-        check_record(folder, record, args.resume)
         try:
-            with _terminate_as_interrupt():
-                try:
-                    summary = run_benchmark(make_tracker, benchmark, args.results, name, resume=args.resume,
-                                            progress=not args.quiet, workers=args.workers, threads=args.threads)
-                finally:
-                    write_record(folder, record)
+            summary = _run_recorded(args, make_tracker, benchmark, name)
         except KeyboardInterrupt as interrupt:
             if getattr(args, "debug", False):
                 raise

@@ -73,123 +73,181 @@ def _check_outputs(args) -> None:
         require_gui("--show")
 
 
-def run(args) -> int:
-    from tqdm import tqdm
-
-    from hift.cli.common import build_hift_tracker, set_threads
-    from hift.errors import HiftError
-    from hift.io.atomic import is_standard_output, write_text_atomic
-    from hift.io.frames import FrameSource
-    from hift.io.signals import Interrupted, StopRequest
-    from hift.io.overlay import write_overlaid
-    from hift.io.video import AnnotatedVideoWriter
-    from hift.tracking.boxes import parse_box
-    from hift.tracking.run import format_boxes, run_tracker
-
-    set_threads(args.threads)
-    init_box = parse_box(args.init) if args.init else None
-    _check_outputs(args)
-    boxes_to_stdout = not args.out or is_standard_output(args.out)
-    source = FrameSource(args.source)
-    frames = iter(source)
+def _first_frame(source, frames):
+    """The first (index, frame) of ``frames``; no frame, or one that does not decode, is an InputError."""
     first = next(frames, None)
     if first is None:
-        raise InputError(f"{args.source}: no frames")
+        raise InputError(f"{source}: no frames")
     if isinstance(first[1], Exception):
         raise InputError(str(first[1]))
-    if init_box is None:
-        init_box = _select_box(first[1])
-    tracker = build_hift_tracker(args.weights, args.device, args.backend, args.param)
+    return first
 
-    writer = AnnotatedVideoWriter(args.save_video, source.fps) if args.save_video else None
-    window = None
-    if args.show:
-        from hift.io.display import LiveWindow
 
-        window = LiveWindow(f"hift track: {args.source}")
-    progress = tqdm(total=len(source) or None, unit="frame", desc="hift track", dynamic_ncols=True,
-                    file=sys.stderr, disable=args.quiet)
-    done = []  # boxes of the frames handled, kept whatever ends the run
-    drawn = []  # whether each frame in ``done`` went into the video (a skipped bad frame does not)
-    reader_gone = []  # standard output was closed by its reader
+class _Outputs:
+    """Where each tracked frame goes: standard output or ``--out``, the video, the window, the bar.
+    ``done`` keeps the boxes of the frames handled, whatever ends the run."""
 
-    def on_frame(index, frame, box):
-        if writer is not None and frame is not None:
-            write_overlaid(writer, args.overlay, tracker, frame, box)
-        done.append(tuple(box))
-        drawn.append(frame is not None)
-        if boxes_to_stdout and not reader_gone:
-            progress.clear()
-            try:
-                sys.stdout.write(format_boxes([box]))
-                sys.stdout.flush()
-            except BrokenPipeError:  # `hift track ... | head`: the reader has what it wanted
-                reader_gone.append(True)
-                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        progress.update(1)
-        if window is not None and frame is not None:
-            window.show(frame, box)
+    def __init__(self, args, tracker, source):
+        import sys
+
+        from tqdm import tqdm
+
+        from hift.io.atomic import is_standard_output
+        from hift.io.video import AnnotatedVideoWriter
+
+        self.args, self.tracker = args, tracker
+        self.to_stdout = not args.out or is_standard_output(args.out)
+        self.writer = AnnotatedVideoWriter(args.save_video, source.fps) if args.save_video else None
+        self.window = None
+        if args.show:
+            from hift.io.display import LiveWindow
+
+            self.window = LiveWindow(f"hift track: {args.source}")
+        self.progress = tqdm(total=len(source) or None, unit="frame", desc="hift track", dynamic_ncols=True,
+                             file=sys.stderr, disable=args.quiet)
+        self.done = []  # boxes of the frames handled
+        self.drawn = []  # whether each frame in ``done`` went into the video (a skipped bad frame does not)
+        self.reader_gone = False  # standard output was closed by its reader
+
+    @property
+    def where(self) -> str:
+        return "standard output" if self.to_stdout else self.args.out
+
+    def on_frame(self, index, frame, box) -> None:
+        from hift.io.overlay import write_overlaid
+
+        if self.writer is not None and frame is not None:
+            write_overlaid(self.writer, self.args.overlay, self.tracker, frame, box)
+        self.done.append(tuple(box))
+        self.drawn.append(frame is not None)
+        if self.to_stdout and not self.reader_gone:
+            self._print_box(box)
+        self.progress.update(1)
+        if self.window is not None and frame is not None:
+            self.window.show(frame, box)
+
+    def _print_box(self, box) -> None:
+        from hift.tracking.run import format_boxes
+
+        self.progress.clear()
+        try:
+            sys.stdout.write(format_boxes([box]))
+            sys.stdout.flush()
+        except BrokenPipeError:  # `hift track ... | head`: the reader has what it wanted
+            self.reader_gone = True
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+    def wants_more(self, stop) -> bool:
+        return not (stop.requested or self.reader_gone or (self.window is not None and self.window.closed_by_user))
+
+    def keep_boxes(self) -> None:
+        """Write the boxes done to ``--out`` (standard output has them already)."""
+        from hift.io.atomic import write_text_atomic
+        from hift.tracking.run import format_boxes
+
+        if self.done and not self.to_stdout:
+            write_text_atomic(self.args.out, format_boxes(self.done))
+
+    def close(self) -> None:
+        self.progress.close()
+        if self.window is not None:
+            self.window.close()
+
+    def finish_video(self) -> str:
+        """Close the video when it holds exactly the frames of the boxes kept, else drop it; the note
+        for the summary."""
+        writer = self.writer
+        if writer is None:
+            return ""
+        if writer.frames == sum(self.drawn) and writer.frames:
+            writer.close()
+            if writer.codec_note:
+                print(f"hift track: note: {writer.codec_note}", file=sys.stderr)
+            return f"; video of those frames in {self.args.save_video}"
+        writer.discard()  # stopped between drawing a frame and keeping its box
+        return "; no video written (it would not match the boxes)" if writer.frames else ""
+
+
+def _track(args, tracker, source, first, frames, outputs, init_box):
+    """(run result or None, the signal that stopped the run or None)."""
+    from hift.io.signals import Interrupted, StopRequest
+    from hift.tracking.run import run_tracker
+
+    stop = StopRequest()
 
     def all_frames():
         yield first
         for item in frames:
-            if stop.requested or reader_gone or (window is not None and window.closed_by_user):
+            if not outputs.wants_more(stop):
                 return
             yield item
 
-    interrupted, result = None, None
-    stop = StopRequest()
     with stop:
         try:
             result = run_tracker(tracker, all_frames(), init_box, skip_bad_frames=args.skip_bad_frames,
-                                 frame_name=source.name, on_frame=on_frame)
+                                 frame_name=source.name, on_frame=outputs.on_frame)
         except Interrupted as error:  # a second signal: stop inside the frame
-            interrupted = error.signum
+            return None, error.signum
         except BaseException:  # a failure of the tracker itself: keep the boxes, drop the video
-            if writer is not None:
-                writer.discard()
-            if done and not boxes_to_stdout:
-                write_text_atomic(args.out, format_boxes(done))
+            if outputs.writer is not None:
+                outputs.writer.discard()
+            outputs.keep_boxes()
             raise
         finally:
-            progress.close()
+            outputs.close()
             source.close()
-            if window is not None:
-                window.close()
-        stopped = interrupted or stop.signum
-    video_note = ""
-    if writer is not None:
-        if writer.frames == sum(drawn) and writer.frames:
-            writer.close()
-            video_note = f"; video of those frames in {args.save_video}"
-            if writer.codec_note:
-                print(f"hift track: note: {writer.codec_note}", file=sys.stderr)
-        else:  # stopped between drawing a frame and keeping its box
-            writer.discard()
-            video_note = "; no video written (it would not match the boxes)" if writer.frames else ""
-    where = "standard output" if boxes_to_stdout else args.out
-    if done and not boxes_to_stdout:
-        write_text_atomic(args.out, format_boxes(done))
-    summary_stream = sys.stderr if boxes_to_stdout else sys.stdout
-    if stopped:
-        import signal
+        return result, stop.signum
 
-        name = signal.Signals(stopped).name
-        print(f"hift track: interrupted by {name} after {len(done)} frames (the first frame and {max(len(done) - 1, 0)} "
-              f"tracked): their {len(done)} boxes are in {where}{video_note}", file=sys.stderr)
-        return 130 if stopped == signal.SIGINT else 143
+
+def _report_interrupted(outputs, stopped: int, video_note: str) -> int:
+    import signal
+
+    done = len(outputs.done)
+    print(f"hift track: interrupted by {signal.Signals(stopped).name} after {done} frames (the first frame and "
+          f"{max(done - 1, 0)} tracked): their {done} boxes are in {outputs.where}{video_note}", file=sys.stderr)
+    return 130 if stopped == signal.SIGINT else 143
+
+
+def _report(args, source, result, outputs, video_note: str) -> int:
+    from hift.errors import HiftError
+
     summary = (f"hift track: {result.frames} frames, {result.tracker_seconds:.2f} s, {result.fps:.1f} FPS "
                f"(tracker only; {result.frames / max(result.wall_seconds, 1e-9):.1f} FPS with decoding and writing)")
     if result.skipped:
         summary += f", {len(result.skipped)} bad frames skipped (first: {source.name(result.skipped[0])})"
     if source.warning:
         print(f"hift track: warning: {source.warning}", file=sys.stderr)
-    if reader_gone:
+    if outputs.reader_gone:
         return 0
-    if window is not None and window.closed_by_user:
+    if outputs.window is not None and outputs.window.closed_by_user:
         summary += ", stopped in the window"
-    print(summary + ("" if boxes_to_stdout else f"; boxes in {args.out}") + video_note, file=summary_stream)
+    print(summary + ("" if outputs.to_stdout else f"; boxes in {args.out}") + video_note,
+          file=sys.stderr if outputs.to_stdout else sys.stdout)
     if result.error is not None:
-        kept = f"; results of the {result.frames} frames before it are in {where}{video_note}" if done else ""
+        kept = f"; results of the {result.frames} frames before it are in {outputs.where}{video_note}" if outputs.done else ""
         raise HiftError(f"{result.error}{kept}")
     return 0
+
+
+def run(args) -> int:
+    from hift.cli.common import set_threads
+    from hift.factory import build_tracker
+    from hift.io.frames import FrameSource
+    from hift.tracking.boxes import parse_box
+
+    set_threads(args.threads)
+    init_box = parse_box(args.init) if args.init else None
+    _check_outputs(args)
+    source = FrameSource(args.source)
+    frames = iter(source)
+    first = _first_frame(args.source, frames)
+    if init_box is None:
+        init_box = _select_box(first[1])
+    tracker = build_tracker(args.weights, backend=args.backend, device=args.device, params=args.param)
+    outputs = _Outputs(args, tracker, source)
+    result, stopped = _track(args, tracker, source, first, frames, outputs, init_box)
+    video_note = outputs.finish_video()
+    outputs.keep_boxes()
+    if stopped:
+        return _report_interrupted(outputs, stopped, video_note)
+    return _report(args, source, result, outputs, video_note)

@@ -14,8 +14,9 @@ Patches are uint8 (H, W, 3) BGR; outputs are float32 numpy arrays (2, h, w), (1,
 from __future__ import annotations
 
 import tempfile
+from functools import partial
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple, Union
+from typing import Callable, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 import torch
@@ -23,58 +24,9 @@ import torch
 from hift.deploy.onnx_export import LAYOUT_VERSION, SEARCH_FEATURE_NAMES
 from hift.errors import HiftError, InputError
 from hift.tracking.backend import TrackerBackend
-from hift.tracking.crop import patch_to_tensor_layout
+from hift.tracking.eager import EagerBackend
 
-BACKENDS = ("eager", "fused", "onnxruntime", "int8")
 DEFAULT_BACKEND = "fused"
-
-
-class EagerBackend(TrackerBackend):
-    """The network in plain PyTorch; the template features are computed once per ``set_template``."""
-
-    name = "eager"
-    offers_template_update = True
-    offers_search_features = True
-
-    def __init__(self, model: torch.nn.Module, device: Union[str, torch.device] = "cpu"):
-        self.device = torch.device(device)
-        self.model = model.to(self.device).eval()
-        self.feature_origin = model.search_feature_origin
-        self.feature_stride = model.feature_stride
-        self.template_features = self.first_template_features = None
-
-    def _tensor(self, patch: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(patch_to_tensor_layout(patch)).to(self.device)
-
-    def _template_features(self, patch: np.ndarray):
-        return self.model.extract(self._tensor(patch))
-
-    @torch.inference_mode()
-    def set_template(self, template_patch: np.ndarray) -> None:
-        self.template_features = self.first_template_features = self._template_features(template_patch)
-
-    @torch.inference_mode()
-    def blend_template(self, template_patch: np.ndarray, weight: float) -> None:
-        latest = self._template_features(template_patch)
-        self.template_features = [(1 - weight) * first + weight * new
-                                  for first, new in zip(self.first_template_features, latest)]
-
-    @torch.inference_mode()
-    def features(self, search_patch: np.ndarray):
-        return self.model.extract(self._tensor(search_patch))
-
-    @torch.inference_mode()
-    def predict_with_features(self, search_patch: np.ndarray):
-        if self.template_features is None:
-            raise RuntimeError("set_template() before predict()")
-        with self.timer.stage("backbone"):
-            features = self.features(search_patch)
-        with self.timer.stage("head"):
-            return tuple(output[0].float().cpu().numpy() for output in self._head(features)), features
-
-    def _head(self, features) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        outputs = self.model.head_forward(features, self.template_features)
-        return outputs["cls1"], outputs["cls2"], outputs["loc"]
 
 
 class FusedBackend(EagerBackend):
@@ -330,15 +282,27 @@ def load_exported(directory: Union[str, Path], int8: bool = False, threads: Opti
     return backend, manifest.get("tracker_params")
 
 
-def make_backend(name: str, model: torch.nn.Module, device: Union[str, torch.device] = "cpu") -> TrackerBackend:
-    """The backend called ``name`` (one of :data:`BACKENDS`) running ``model`` on ``device``."""
-    device = torch.device(device)
-    if name == "eager":
-        return EagerBackend(model, device)
-    if name == "fused":
-        return FusedBackend(model, device)
-    if name in ("onnxruntime", "int8"):
-        if device.type != "cpu":
-            raise InputError(f"the {name} backend runs on the CPU only here (use --device cpu)")
-        return make_onnx_backend(model, int8=name == "int8")
-    raise InputError(f"unknown backend {name!r} (known: {', '.join(BACKENDS)})")
+def _onnx_on_cpu(name: str, model: torch.nn.Module, device: torch.device, threads: Optional[int]) -> TrackerBackend:
+    if device.type != "cpu":
+        raise InputError(f"the {name} backend runs on the CPU only here (use --device cpu)")
+    return make_onnx_backend(model, int8=name == "int8", threads=threads)
+
+
+#: backend name -> builder(model, device, threads)
+BACKEND_BUILDERS: Dict[str, Callable[[torch.nn.Module, torch.device, Optional[int]], TrackerBackend]] = {
+    "eager": lambda model, device, threads: EagerBackend(model, device),
+    "fused": lambda model, device, threads: FusedBackend(model, device),
+    "onnxruntime": partial(_onnx_on_cpu, "onnxruntime"),
+    "int8": partial(_onnx_on_cpu, "int8"),
+}
+BACKENDS = tuple(BACKEND_BUILDERS)
+
+
+def make_backend(name: str, model: torch.nn.Module, device: Union[str, torch.device] = "cpu",
+                 threads: Optional[int] = None) -> TrackerBackend:
+    """The backend called ``name`` (one of :data:`BACKENDS`) running ``model`` on ``device``;
+    ``threads``: onnxruntime's intra-op threads (default: torch's thread count)."""
+    builder = BACKEND_BUILDERS.get(name)
+    if builder is None:
+        raise InputError(f"unknown backend {name!r} (known: {', '.join(BACKENDS)})")
+    return builder(model, torch.device(device), threads)

@@ -141,43 +141,46 @@ def int8_support(isa: List[str]) -> str:
 
 
 def time_tracker(tracker, frames: np.ndarray, init_box) -> Tuple[float, Dict[str, float], List]:
-    """Init on frame 0, update on the rest: (fps over the updates, ms per update of each stage, boxes)."""
-    from hift.tracking.timing import StageTimer
+    """Init on frame 0, update on the rest (:func:`hift.tracking.run.run_tracker`): (fps over the
+    updates, ms per update of each stage, boxes of the updates)."""
+    from hift.tracking.timing import NO_TIMING, StageTimer
 
     timer = StageTimer()
     tracker.timer = tracker.backend.timer = timer
     try:
-        tracker.init(frames[0], init_box)
-        timer.reset()
-        boxes = []
-        total = 0.0
-        for frame in frames[1:]:
-            start = time.perf_counter()
-            box, _ = tracker.update(frame)
-            total += time.perf_counter() - start
-            boxes.append(box)
+        run = _run_all(tracker, frames, init_box, on_first=timer.reset)
     finally:
-        from hift.tracking.timing import NO_TIMING
-
         tracker.timer = tracker.backend.timer = NO_TIMING
     updates = len(frames) - 1
+    total = float(sum(run.seconds[1:]))
     seconds = dict(timer.seconds)
     stages = {name: 1e3 * seconds.get(name, 0.0) / updates for name in STAGES if name != "post"}
     network = 1e3 * seconds.get("network", 0.0) / updates
     if "backbone" not in seconds:  # a backend that runs as one call: split below (ONNX) or all head
         stages["head"] = network
     stages["post"] = max(0.0, 1e3 * total / updates - sum(stages.values()))
-    return updates / total, stages, boxes
+    return updates / total, stages, run.boxes[1:]
 
 
 def time_peer(frames: np.ndarray, init_box, make_peer) -> float:
     """fps of a peer tracker (``make_peer()``: init/update) over the updates of the same sequence."""
-    tracker = make_peer()
-    tracker.init(frames[0], init_box)
-    start = time.perf_counter()
-    for frame in frames[1:]:
-        tracker.update(frame)
-    return (len(frames) - 1) / (time.perf_counter() - start)
+    run = _run_all(make_peer(), frames, init_box)
+    return (len(frames) - 1) / float(sum(run.seconds[1:]))
+
+
+def _run_all(tracker, frames: np.ndarray, init_box, on_first: Callable[[], None] = lambda: None):
+    """The run of ``tracker`` over every frame (``on_first`` called once the tracker is initialised);
+    a frame that stops the run is an error here: the sequence is generated."""
+    from hift.tracking.run import run_tracker
+
+    def on_frame(index, frame, box):
+        if index == 0:
+            on_first()
+
+    run = run_tracker(tracker, enumerate(frames), init_box, on_frame=on_frame)
+    if run.error is not None:
+        raise run.error
+    return run
 
 
 def spread(values: List[float]) -> Dict[str, float]:
@@ -254,13 +257,6 @@ def load_bench_model(weights: Optional[str], backbone: Optional[str] = None):
     return model, None, f"random weights of the published architecture on {backbone} ({note})"
 
 
-def _make_tracker(name: str, model, params, device):
-    from hift.deploy.backends import make_backend
-    from hift.tracking.tracker import HiFTTracker
-
-    return HiFTTracker(params=params, backend=make_backend(name, model, device))
-
-
 def _onnx_split(backend, params, sequence, init_box, threads) -> float:
     """Backbone share of the ONNX search graph, profiled on the template and search crops of frames 0 and 1."""
     from hift.tracking.crop import context_size, crop_patch
@@ -278,15 +274,17 @@ def _onnx_split(backend, params, sequence, init_box, threads) -> float:
     return onnx_backbone_share(backend.search_path, feeds, threads)
 
 
-def run_bench(weights: Optional[str] = None, backend: str = "fused", device: str = "cpu", frames: int = 100,
-              repeats: int = 3, backbone: Optional[str] = None, peer: Optional[Tuple[str, Callable]] = None,
-              threads: Optional[int] = None, compare: Optional[str] = None, published: bool = False,
-              progress: bool = True) -> dict:
-    """Run the benchmark; returns the result dict (the JSON schema plus details)."""
-    from tqdm import tqdm
+def run_bench(make_tracker: Callable, weights: Optional[str] = None, backend: str = "fused", device: str = "cpu",
+              frames: int = 100, repeats: int = 3, backbone: Optional[str] = None,
+              peer: Optional[Tuple[str, Callable]] = None, threads: Optional[int] = None,
+              compare: Optional[str] = None, published: bool = False, progress: bool = True) -> dict:
+    """Run the benchmark; returns the result dict (the JSON schema plus details).
 
+    ``make_tracker(model, backend=, device=, params=)`` builds each timed tracker
+    (:func:`hift.build_tracker`, which sits above this layer, is what ``hift bench`` passes)."""
+    from hift.tracking.device import resolve_device
     from hift.tracking.params import TrackerParams
-    from hift.tracking.tracker import resolve_device, tracker_params_from_checkpoint
+    from hift.tracking.tracker import tracker_params_from_checkpoint
 
     threads = threads or torch.get_num_threads()
     torch_device = resolve_device(device)
@@ -295,23 +293,43 @@ def run_bench(weights: Optional[str] = None, backend: str = "fused", device: str
     params = TrackerParams() if published or data is None else tracker_params_from_checkpoint(data)
     sequence, ground_truth, generator = bench_sequence(frames + 1)
     init_box = tuple(float(v) for v in ground_truth[0])
-    machine = machine_info()
-
     gflop = count_gflop_per_frame(model)
     names = [backend] + ([compare] if compare and compare != backend else [])
-    trackers = {name: _make_tracker(name, model, params, torch_device) for name in names}
+    trackers = {name: make_tracker(model, backend=name, device=str(torch_device), params=params) for name in names}
     shares = {name: _onnx_split(tracker.backend, params, sequence, init_box, threads)
               for name, tracker in trackers.items() if name in ("onnxruntime", "int8")}
     warm = sequence[:min(len(sequence), 4)]
     for tracker in trackers.values():  # first use: the fused backend measures its convolutions here
         time_tracker(tracker, warm, init_box)
-    runs: Dict[str, list] = {name: [] for name in names}
+    runs, peer_runs, peaks = _timed_runs(trackers, sequence, init_box, repeats, peer, progress,
+                                         torch_device.type == "cpu")
+    peak = statistics.median(peaks) if peaks else float("nan")
+    entries = {name: _summary(name, runs[name], shares.get(name), gflop, peak, trackers[name].backend)
+               for name in names}
+    result = _result(entries[backend], params, gflop, peak, peaks, threads, frames, repeats, torch_device,
+                     weights_description, f"{generator}, {sequence.shape[2]}x{sequence.shape[1]}, {frames} updates")
+    if compare and compare != backend:
+        other = entries[compare]
+        result["compare"] = {**other, "ratio": result["fps"] / other["fps"]["median"]}
+    if peer is not None:
+        result["peer"] = {"name": peer[0], "fps": spread(peer_runs), "fps_runs": peer_runs,
+                          "ratio": result["fps"] / statistics.median(peer_runs)}
+    return result
+
+
+def _timed_runs(trackers: Dict[str, object], sequence: np.ndarray, init_box, repeats: int,
+                peer: Optional[Tuple[str, Callable]], progress: bool, gemm_peaks: bool):
+    """(runs per backend name, peer fps per repeat, GEMM peaks), the backends interleaved run by
+    run so that the load on the machine falls on every backend alike."""
+    from tqdm import tqdm
+
+    runs: Dict[str, list] = {name: [] for name in trackers}
     peer_runs: List[float] = []
-    bar = tqdm(total=repeats * (len(names) + (peer is not None)), desc="hift bench", unit="run",
-               disable=not progress, leave=False)
     peaks: List[float] = []
-    for _ in range(repeats):  # interleaved, so that the load on the machine falls on every backend alike
-        if torch_device.type == "cpu":
+    bar = tqdm(total=repeats * (len(trackers) + (peer is not None)), desc="hift bench", unit="run",
+               disable=not progress, leave=False)
+    for _ in range(repeats):
+        if gemm_peaks:
             peaks.append(gemm_peak_gflops())
         for name, tracker in trackers.items():
             runs[name].append(time_tracker(tracker, sequence, init_box))
@@ -320,55 +338,46 @@ def run_bench(weights: Optional[str] = None, backend: str = "fused", device: str
             peer_runs.append(time_peer(sequence, init_box, peer[1]))
             bar.update()
     bar.close()
-    peak = statistics.median(peaks) if peaks else float("nan")
+    return runs, peer_runs, peaks
 
-    def summary(name):
-        fps_runs = [fps for fps, _, _ in runs[name]]
-        stages = {stage: spread([run[1][stage] for run in runs[name]]) for stage in STAGES}
-        if name in shares:
-            network = [run[1]["head"] for run in runs[name]]
-            stages["backbone"] = spread([shares[name] * v for v in network])
-            stages["head"] = spread([(1 - shares[name]) * v for v in network])
-        fps = spread(fps_runs)
-        entry = {"backend": name, "fps": fps, "fps_runs": fps_runs, "stages_ms": stages,
-                 "nominal_gflops": gflop * fps["median"], "roofline_ratio": gflop * fps["median"] / peak}
-        algorithms = getattr(trackers[name].backend, "conv_algorithms", None)
-        if algorithms:
-            entry["conv_algorithms"] = [{k: v for k, v in e.items() if k != "measured"} for e in algorithms]
-        return entry
 
-    main = summary(backend)
+def _summary(name: str, runs: list, share: Optional[float], gflop: float, peak: float, backend) -> dict:
+    """One backend's figures over its runs; ``share``: the backbone's part of one ONNX call."""
+    fps_runs = [fps for fps, _, _ in runs]
+    stages = {stage: spread([run[1][stage] for run in runs]) for stage in STAGES}
+    if share is not None:
+        network = [run[1]["head"] for run in runs]
+        stages["backbone"] = spread([share * v for v in network])
+        stages["head"] = spread([(1 - share) * v for v in network])
+    fps = spread(fps_runs)
+    entry = {"backend": name, "fps": fps, "fps_runs": fps_runs, "stages_ms": stages,
+             "nominal_gflops": gflop * fps["median"], "roofline_ratio": gflop * fps["median"] / peak}
+    algorithms = getattr(backend, "conv_algorithms", None)
+    if algorithms:
+        entry["conv_algorithms"] = [{k: v for k, v in e.items() if k != "measured"} for e in algorithms]
+    return entry
+
+
+def _result(main: dict, params, gflop: float, peak: float, peaks: List[float], threads: int, frames: int,
+            repeats: int, device, weights_description: str, sequence_description: str) -> dict:
+    """The result dict of the main backend's summary ``main``."""
+    from hift.tracking.params import TrackerParams
+
+    machine = machine_info()
     result = {
-        "backend": backend,
-        "threads": threads,
-        "fps": main["fps"]["median"],
-        "fps_spread": main["fps"],
+        "backend": main["backend"], "threads": threads, "fps": main["fps"]["median"], "fps_spread": main["fps"],
         "fps_runs": main["fps_runs"],
         "stages_ms": {stage: value["median"] for stage, value in main["stages_ms"].items()},
-        "stages_ms_spread": main["stages_ms"],
-        "gflop_per_frame": gflop,
-        "nominal_gflops": main["nominal_gflops"],
-        "peak_gflops": peak,
-        "peak_gflops_runs": peaks,
-        "roofline_ratio": main["roofline_ratio"],
+        "stages_ms_spread": main["stages_ms"], "gflop_per_frame": gflop, "nominal_gflops": main["nominal_gflops"],
+        "peak_gflops": peak, "peak_gflops_runs": peaks, "roofline_ratio": main["roofline_ratio"],
         "tracker_params": "published" if params == TrackerParams() else params.__dict__.copy(),
-        "frames": frames,
-        "repeats": repeats,
-        "device": str(torch_device),
-        "weights": weights_description,
-        "sequence": f"{generator}, {sequence.shape[2]}x{sequence.shape[1]}, {frames} updates",
-        "machine": machine,
+        "frames": frames, "repeats": repeats, "device": str(device), "weights": weights_description,
+        "sequence": sequence_description, "machine": machine,
     }
     if "conv_algorithms" in main:
         result["conv_algorithms"] = main["conv_algorithms"]
-    if backend == "int8":
+    if main["backend"] == "int8":
         result["int8_support"] = int8_support(machine["isa"])
-    if compare and compare != backend:
-        other = summary(compare)
-        result["compare"] = {**other, "ratio": main["fps"]["median"] / other["fps"]["median"]}
-    if peer is not None:
-        result["peer"] = {"name": peer[0], "fps": spread(peer_runs), "fps_runs": peer_runs,
-                          "ratio": main["fps"]["median"] / statistics.median(peer_runs)}
     return result
 
 

@@ -29,7 +29,7 @@ def make_record(tracker: str, weights: Optional[str] = None, params=(), backend:
     """The record of a run of ``tracker``; the weights are named by content (a moved file is the same)."""
     record: Dict = {"tracker": tracker}
     if tracker == "hift":
-        from hift.cli.common import parse_params, resolve_weights
+        from hift.factory import parse_params, resolve_weights
 
         path = resolve_weights(weights)
         record.update(weights=Path(path).name, weights_sha256=_file_digest(path) if Path(path).is_file() else "",

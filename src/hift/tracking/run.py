@@ -14,10 +14,12 @@ from hift.tracking.boxes import check_init_box
 
 @dataclass
 class TrackRun:
-    """Boxes (x, y, w, h) per frame, the first being the init box; scores (None for frame 0)."""
+    """Boxes (x, y, w, h) per frame, the first being the init box; scores (None for frame 0);
+    seconds of the tracker's ``init``/``update`` per frame (0 for a skipped frame)."""
 
     boxes: List[Tuple[float, float, float, float]] = field(default_factory=list)
     scores: List[Optional[float]] = field(default_factory=list)
+    seconds: List[float] = field(default_factory=list)
     tracker_seconds: float = 0.0
     wall_seconds: float = 0.0
     skipped: List[int] = field(default_factory=list)
@@ -61,6 +63,7 @@ def run_tracker(tracker, frames: Iterable[Tuple[int, Union[np.ndarray, FrameErro
             run.skipped.append(index)
             run.boxes.append(run.boxes[-1])
             run.scores.append(None)
+            run.seconds.append(0.0)
             if on_frame is not None:
                 on_frame(index, None, run.boxes[-1])
             continue
@@ -73,7 +76,8 @@ def run_tracker(tracker, frames: Iterable[Tuple[int, Union[np.ndarray, FrameErro
             score = None
         else:
             box, score = tracker.update(frame)
-        run.tracker_seconds += time.perf_counter() - tick
+        run.seconds.append(time.perf_counter() - tick)
+        run.tracker_seconds += run.seconds[-1]
         run.boxes.append(tuple(box))
         run.scores.append(score)
         if on_frame is not None:

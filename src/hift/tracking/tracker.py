@@ -15,6 +15,7 @@ import torch
 from hift.models.grid import OFFSET as GRID_OFFSET, STRIDE as GRID_STRIDE, decode_loc_to_center_boxes
 from hift.tracking.backend import TrackerBackend
 from hift.tracking.crop import context_size, crop_patch
+from hift.tracking.device import resolve_device
 from hift.tracking.locator import Choice, OnlineFilterLocator
 from hift.tracking.params import TrackerParams
 from hift.tracking.scoring import combined_score, cosine_window, scale_ratio_penalty, windowed_score
@@ -40,32 +41,6 @@ def tracker_params_from_checkpoint(data: Mapping[str, Any], where: str = "<check
     return TrackerParams().with_overrides(dict(stored), where)
 
 
-def load_for_tracking(path, device: str = "auto", overrides: Optional[Mapping[str, Any]] = None,
-                      where: str = "tracker parameters") -> Tuple[torch.nn.Module, TrackerParams, torch.device]:
-    """(model in eval mode, tracker parameters, device) of a checkpoint file read once: the
-    parameters it stores (else the published ones) with ``overrides`` applied, checked before the
-    network is built; ``where`` names the overrides in errors."""
-    from hift.io.checkpoint import model_from_checkpoint, read_checkpoint
-
-    torch_device = resolve_device(device)
-    data = read_checkpoint(path)
-    params = tracker_params_from_checkpoint(data, str(path)).with_overrides(overrides or {}, where)
-    return model_from_checkpoint(data, path, torch_device), params, torch_device
-
-
-def resolve_device(device: str = "auto") -> torch.device:
-    """``auto`` -> CUDA when present, else CPU; ``cpu``; ``cuda`` (an error when absent)."""
-    from hift.errors import InputError
-
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError("device 'cuda' requested but no CUDA device is available (use --device cpu)")
-    if device not in ("cpu",) and not device.startswith("cuda"):
-        raise InputError(f"unknown device {device!r} (use auto, cpu or cuda)")
-    return torch.device(device)
-
-
 class HiFTTracker:
     """Two-method tracker: ``init(frame, box)`` then ``update(frame) -> (box, score)``.
 
@@ -82,7 +57,7 @@ class HiFTTracker:
         if backend is None:
             if model is None:
                 raise ValueError("HiFTTracker needs a model or a backend")
-            from hift.deploy.backends import EagerBackend
+            from hift.tracking.eager import EagerBackend
 
             backend = EagerBackend(model, resolve_device(device))
         self.backend = backend
@@ -96,17 +71,19 @@ class HiFTTracker:
         self.size = None
 
     @classmethod
-    def from_checkpoint(cls, path=None, device: str = "auto", **param_overrides) -> "HiFTTracker":
+    def from_checkpoint(cls, path=None, device: str = "auto", backend: str = "fused",
+                        **param_overrides) -> "HiFTTracker":
         """The tracker of a checkpoint file (default: the model shipped with hift) with the tracker
-        parameters stored in it, then ``param_overrides`` (e.g. ``window_influence=0.5``)."""
+        parameters stored in it, then ``param_overrides`` (e.g. ``window_influence=0.5``), run by
+        ``backend`` (default fused, as the CLI): :func:`hift.build_tracker` builds it."""
+        import hift  # the factory sits above this layer: reached through the package's entry point
+
         from hift.errors import InputError
         from hift.io.checkpoint import default_weights_path
 
-        path = path or default_weights_path()
-        if path is None:
+        if path is None and default_weights_path() is None:
             raise InputError("no checkpoint given and this installation ships no default model")
-        model, params, torch_device = load_for_tracking(path, device, param_overrides)
-        return cls(model, params, device=str(torch_device))
+        return hift.build_tracker(path, backend=backend, device=device, params=dict(param_overrides))
 
     @staticmethod
     def _as_bgr(frame: np.ndarray) -> np.ndarray:

@@ -134,15 +134,15 @@ class SequenceValidator:
             yield from enumerate(frames)
 
     def __call__(self, model: torch.nn.Module, device: torch.device) -> float:
+        from hift.factory import build_tracker
         from hift.tracking.run import run_tracker
-        from hift.tracking.tracker import HiFTTracker
 
         scores = []
         for name, frames, gt in self.sequences():
             valid = np.flatnonzero(np.isfinite(gt).all(axis=1) & (gt[:, 2] > 0) & (gt[:, 3] > 0))
             if valid.size == 0 or valid[0] != 0:
                 continue  # OPE starts from a visible first frame
-            tracker = HiFTTracker(model, device=str(device))
+            tracker = build_tracker(model, backend="eager", device=str(device))
             run = run_tracker(tracker, self._frames(frames), gt[0], skip_bad_frames=True)
             predicted = np.asarray(run.boxes, dtype=np.float64)
             if len(predicted) < len(gt):  # a run stopped early: missing frames count as failures
