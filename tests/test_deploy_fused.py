@@ -198,7 +198,7 @@ def test_the_head_runs_as_a_trace_with_the_module_outputs(model, reference_run):
     rng = np.random.default_rng(1)
     search = rng.integers(0, 256, (287, 287, 3), dtype=np.uint8)
     with torch.inference_mode():
-        features = backend.features(search)
+        features = [torch.from_numpy(level) for level in backend.features(search)]
         got = traced(*features, *backend.template_features)
         want = backend.model.head_forward(features, backend.template_features)
     assert fuse.output_error(got, (want["cls1"], want["cls2"], want["loc"])) <= fuse.TRACE_TOLERANCE
@@ -216,8 +216,8 @@ def test_fused_backend_returns_float32_numpy_of_the_protocol_shapes(model, refer
     frames, outputs = reference_run
     backend = make_backend("fused", model, "cpu")
     assert backend.offers_template_update and backend.offers_search_features
-    backend.set_template(np.ascontiguousarray(frames[0][:127, :127]))
-    cls1, cls2, loc = backend.predict(np.ascontiguousarray(np.resize(frames[1], (287, 287, 3))))
+    backend.set_template(backend.template(np.ascontiguousarray(frames[0][:127, :127])))
+    cls1, cls2, loc, _ = backend.predict(np.ascontiguousarray(np.resize(frames[1], (287, 287, 3))))
     assert (cls1.shape, cls2.shape, loc.shape) == ((2, 11, 11), (1, 11, 11), (4, 11, 11))
     assert cls1.dtype == cls2.dtype == loc.dtype == np.float32
 
@@ -240,12 +240,12 @@ def _assert_fused_matches_eager(model):
     search = rng.integers(0, 256, (287, 287, 3), dtype=np.uint8)
     expected, fused = EagerBackend(model), FusedBackend(model)
     for backend in (expected, fused):
-        backend.set_template(template)
-    want, want_features = expected.predict_with_features(search)
-    got, got_features = fused.predict_with_features(search)
+        backend.set_template(backend.template(template))
+    *want, want_features = expected.predict(search, with_features=True)
+    *got, got_features = fused.predict(search, with_features=True)
     for a, b in zip(got, want):
         assert _close(a, b, 1e-3), np.abs(a - b).max()
-    for a, b in zip(got_features, want_features):
+    for a, b in ((torch.from_numpy(a), torch.from_numpy(b)) for a, b in zip(got_features, want_features)):
         assert torch.allclose(a, b, rtol=1e-3, atol=1e-3 * float(b.abs().max()))
     return fused
 

@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hift.cli.main import main
-from hift.tracking.backend import TrackerBackend
+from hift.tracking.backend import Prediction, TrackerBackend
 from hift.tracking.tracker import HiFTTracker
 
 
@@ -150,14 +150,18 @@ class RandomOutputBackend(TrackerBackend):
     def __init__(self, seed):
         self.rng = np.random.default_rng(seed)
 
-    def set_template(self, patch):
+    def template(self, patch):
         assert patch.shape == (127, 127, 3) and patch.dtype == np.uint8
+        return []
 
-    def predict_with_features(self, patch):
+    def set_template(self, features):
+        pass
+
+    def predict(self, patch, with_features=False):
         assert patch.shape == (287, 287, 3) and patch.dtype == np.uint8
         scale = self.rng.choice([0.1, 1.0, 30.0])
-        return tuple((self.rng.standard_normal(shape) * scale).astype(np.float32)
-                     for shape in ((2, 11, 11), (1, 11, 11), (4, 11, 11))), None
+        return Prediction(*((self.rng.standard_normal(shape) * scale).astype(np.float32)
+                            for shape in ((2, 11, 11), (1, 11, 11), (4, 11, 11))))
 
 
 def _check_updates(tracker, rng, height, width, box, updates=3):

@@ -5,7 +5,7 @@ import numpy as np
 import torch
 
 from hift.tracking.backend import TrackerBackend
-from hift.tracking.locator import FEATURE_STRIDE, Choice, OnlineFilterLocator
+from hift.tracking.locator import FEATURE_STRIDE, Choice, NetworkLocator, OnlineFilterLocator
 from hift.tracking.params import TrackerParams
 from hift.tracking.template import BlendedTemplate, FixedTemplate
 from hift.tracking.tracker import HiFTTracker
@@ -25,7 +25,7 @@ def test_locator_moves_to_the_shifted_target_and_takes_the_size_of_that_cell():
     locator = OnlineFilterLocator(params, feature_origin=None)
     scale = 0.5  # crop pixels per frame pixel
     center, size = np.array([100.0, 80.0]), np.array([96.0, 96.0])  # the blob: 48 crop pixels
-    locator.start(_blob_levels(15, 15), center, size, scale)  # blob centred on the 36 x 36 map
+    locator.start(lambda: (_blob_levels(15, 15), scale), center, size)  # blob centred on the 36 x 36 map
     boxes = np.tile(np.arange(121, dtype=np.float64), (4, 1))  # a box per cell, numbered
     network = Choice(60, boxes[:, 60] / scale, 0.9)
     choice = locator.locate(_blob_levels(15, 19), boxes, scale, network)  # 4 cells to the right
@@ -37,7 +37,7 @@ def test_locator_moves_to_the_shifted_target_and_takes_the_size_of_that_cell():
 
 def test_locator_without_a_peak_keeps_the_network_choice_and_learns_nothing():
     locator = OnlineFilterLocator(TrackerParams(online_filter=1), feature_origin=None)
-    locator.start(_blob_levels(15, 15), np.array([50.0, 50.0]), np.array([20.0, 20.0]), 1.0)
+    locator.start(lambda: (_blob_levels(15, 15), 1.0), np.array([50.0, 50.0]), np.array([20.0, 20.0]))
     numerator = locator.filter.numerator.clone()
     network = Choice(7, np.array([1.0, 2.0, 3.0, 4.0]), 0.8)
     blank = [torch.zeros(1, 4, 36, 36)]
@@ -48,27 +48,30 @@ def test_locator_without_a_peak_keeps_the_network_choice_and_learns_nothing():
 
 
 class _Recorder(TrackerBackend):
+    """Records (template crop shape, weight) per blend: its template features are ones and the
+    first template zeros, so that the blend it is handed holds the weight."""
+
     name = "recorder"
-    offers_template_update = True
 
     def __init__(self):
-        self.blends = []
+        self.blends, self._crops = [], []
 
-    def set_template(self, patch):
-        pass
+    def template(self, patch):
+        self._crops.append(patch.shape)
+        return [np.ones((1, 2, 3, 3))]
 
-    def predict_with_features(self, patch):
+    def set_template(self, features):
+        self.blends.append((self._crops[-1], float(features[0].flat[0])))
+
+    def predict(self, patch, with_features=False):
         raise AssertionError("not used")
-
-    def blend_template(self, patch, weight):
-        self.blends.append((patch.shape, weight))
 
 
 def test_blended_template_blends_every_n_frames_and_fixed_never():
     frame = np.zeros((120, 160, 3), np.uint8)
     args = (frame, np.array([80.0, 60.0]), np.array([30.0, 20.0]), np.zeros(3))
     blended, backend = BlendedTemplate(TrackerParams(template_update=0.3, template_update_every=4)), _Recorder()
-    blended.start()
+    blended.start([np.zeros((1, 2, 3, 3))])
     for _ in range(9):
         blended.after_update(backend, *args)
     assert backend.blends == [((127, 127, 3), 0.3)] * 2  # after frames 4 and 8
@@ -83,4 +86,4 @@ def test_published_parameters_compose_no_additions():
 
     tracker = HiFTTracker(build_model().eval(), TrackerParams(), device="cpu")
     tracker.init(np.zeros((120, 160, 3), np.uint8), (60, 50, 30, 20))
-    assert tracker.locator is None and isinstance(tracker.template_policy, FixedTemplate)
+    assert isinstance(tracker.locator, NetworkLocator) and isinstance(tracker.template_policy, FixedTemplate)

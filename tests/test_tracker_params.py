@@ -13,6 +13,7 @@ from hift.io.checkpoint import read_checkpoint, save_checkpoint
 from hift.models.hift import build_model
 from hift.tracking.tracker import HiFTTracker, TrackerParams, tracker_params_from_checkpoint
 from hift.tracking.backend import TrackerBackend
+from hift.tracking.template import blend_features
 
 
 @pytest.fixture(scope="module")
@@ -121,23 +122,23 @@ def test_param_is_refused_for_peer_trackers(tmp_path, capsys):
 
 
 class _Spy(TrackerBackend):
-    """A backend wrapper that records the template crops it is asked to blend."""
+    """A backend wrapper that records the template crops it runs and the templates it is given."""
 
     name = "spy"
-    offers_template_update = True
 
     def __init__(self, inner):
-        self.inner, self.blends = inner, []
+        self.inner, self.crops, self.templates = inner, [], []
 
-    def set_template(self, patch):
-        self.inner.set_template(patch)
+    def template(self, patch):
+        self.crops.append(patch.copy())
+        return self.inner.template(patch)
 
-    def predict_with_features(self, patch):
-        return self.inner.predict_with_features(patch)
+    def set_template(self, features):
+        self.templates.append([np.array(level) for level in features])
+        self.inner.set_template(features)
 
-    def blend_template(self, patch, weight):
-        self.blends.append((patch.copy(), weight))
-        self.inner.blend_template(patch, weight)
+    def predict(self, patch, with_features=False):
+        return self.inner.predict(patch, with_features)
 
 
 def _track(tracker, frames):
@@ -153,19 +154,19 @@ def test_template_update_blends_the_first_template_with_the_latest(checkpoint, f
     torch_backend = tracker.backend
     tracker.backend = spy = _Spy(torch_backend)
     _track(tracker, frames)
-    assert [weight for _, weight in spy.blends] == [0.25, 0.25]  # after updates 2 and 4 of 5
-    assert spy.blends[-1][0].shape == (127, 127, 3)
-    first = torch_backend.first_template_features
-    with torch.inference_mode():
-        latest = torch_backend.model.extract(torch_backend._tensor(spy.blends[-1][0]))
-    for blended, a, b in zip(torch_backend.template_features, first, latest):
-        assert torch.allclose(blended, 0.75 * a + 0.25 * b, atol=1e-6)
-        assert not torch.allclose(blended, a, atol=1e-4)  # the update changed the template
+    assert len(spy.crops) == len(spy.templates) == 3  # the first template, then blends after updates 2 and 4 of 5
+    assert spy.crops[-1].shape == (127, 127, 3)
+    first = spy.templates[0]
+    latest = torch_backend.template(spy.crops[-1])
+    for blended, a, b, used in zip(spy.templates[-1], first, latest, torch_backend.template_features):
+        assert np.allclose(blended, 0.75 * a + 0.25 * b, atol=1e-6)
+        assert not np.allclose(blended, a, atol=1e-4)  # the update changed the template
+        assert torch.equal(used, torch.from_numpy(blended))  # and the backend runs with it
 
     fixed = HiFTTracker.from_checkpoint(checkpoint, device="cpu", backend="eager")  # published: the template never changes
     fixed.backend = spy = _Spy(fixed.backend)
     _track(fixed, frames)
-    assert spy.blends == [] and fixed.backend.inner.template_features is fixed.backend.inner.first_template_features
+    assert len(spy.crops) == len(spy.templates) == 1
 
 
 def test_backends_blend_templates_alike(checkpoint, tmp_path):
@@ -177,10 +178,11 @@ def test_backends_blend_templates_alike(checkpoint, tmp_path):
     search = rng.integers(0, 256, (287, 287, 3), dtype=np.uint8)
     outputs = {}
     for name, backend in backends_of(model, tmp_path):
-        backend.set_template(first)
-        before = backend.predict(search)
-        backend.blend_template(latest, 0.4)
-        outputs[name] = backend.predict(search)
+        first_features = backend.template(first)
+        backend.set_template(first_features)
+        before = backend.predict(search)[:3]
+        backend.set_template(blend_features(first_features, backend.template(latest), 0.4))
+        outputs[name] = backend.predict(search)[:3]
         assert not np.allclose(outputs[name][0], before[0], atol=1e-4)
     for name in ("fused", "onnxruntime"):
         for got, want in zip(outputs[name], outputs["eager"]):
@@ -195,10 +197,15 @@ def test_tracker_extensions_need_a_backend_that_can_do_them(parameter, needle, f
     class PlainBackend(TrackerBackend):
         name = "plain"
 
-        def set_template(self, patch):
+        offers_template_update = False
+
+        def template(self, patch):
+            raise AssertionError("not reached")
+
+        def set_template(self, features):
             pass
 
-        def predict_with_features(self, patch):
+        def predict(self, patch, with_features=False):
             raise AssertionError("not reached")
 
     name, value = parameter.split("=")

@@ -8,7 +8,8 @@ that ``hift.models`` defines:
 - ``int8``: the same graphs after post-training static int8 quantization (opt-in: it changes the
   arithmetic; see :mod:`hift.deploy.quantize`).
 
-Patches are uint8 (H, W, 3) BGR; outputs are float32 numpy arrays (2, h, w), (1, h, w), (4, h, w).
+Each implements the contract of :mod:`hift.tracking.backend` (numpy in, numpy out). The eager
+backend itself lives in :mod:`hift.tracking.eager`; :data:`BACKEND_BUILDERS` names them all.
 """
 
 from __future__ import annotations
@@ -23,10 +24,8 @@ import torch
 
 from hift.deploy.onnx_export import LAYOUT_VERSION, SEARCH_FEATURE_NAMES
 from hift.errors import HiftError, InputError
-from hift.tracking.backend import TrackerBackend
+from hift.tracking.backend import Prediction, TrackerBackend
 from hift.tracking.eager import EagerBackend
-
-DEFAULT_BACKEND = "fused"
 
 
 class FusedBackend(EagerBackend):
@@ -59,15 +58,20 @@ class FusedBackend(EagerBackend):
         buffer[0].copy_(torch.from_numpy(np.ascontiguousarray(patch)))  # uint8 -> float32, host -> device
         return buffer.permute(0, 3, 1, 2)
 
-    def _template_features(self, patch: np.ndarray):
+    def _template_levels(self, patch: np.ndarray):
         # once per target, by the network as it is (BatchNorm unfolded, direct kernels): an error
         # there would be a bias shared by every frame, unlike the per-frame rounding of the search
-        return self.template_model.extract(super()._tensor(patch))
+        return self.template_model.extract(EagerBackend._tensor(self, patch))
+
+    def _search_levels(self, patch: np.ndarray):
+        return self.model.extract(self._tensor(patch))
 
     def _tune_for(self, search_patch: np.ndarray) -> None:
         size = search_patch.shape[:2]
         if not self.tune or size in self._tuned_sizes or self.device.type != "cpu":
             return
+        if self.template_features is None:
+            raise RuntimeError("set_template() before the first search crop (tuning times the head too)")
         from hift.deploy.fuse import trace_head, tune_convolutions
 
         image = self._tensor(search_patch)
@@ -77,20 +81,21 @@ class FusedBackend(EagerBackend):
             features = self.model.extract(image)
         self._traced_heads[_shapes(features)] = trace_head(self.model, features, self.template_features)
 
-    def features(self, search_patch: np.ndarray):
-        self._tune_for(search_patch)
-        return super().features(search_patch)
-
     def _head(self, features) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         traced = self._traced_heads.get(_shapes(features))
         return super()._head(features) if traced is None else traced(*features, *self.template_features)
 
-    def predict_with_features(self, search_patch: np.ndarray):
+    # tuning runs outside inference mode (the trace it makes is used in inference mode after)
+    def features(self, search_patch: np.ndarray):
+        self._tune_for(search_patch)
+        return super().features(search_patch)
+
+    def predict(self, search_patch: np.ndarray, with_features: bool = False):
         if self.template_features is None:
             raise RuntimeError("set_template() before predict()")
         with self.timer.stage("tuning"):
             self._tune_for(search_patch)
-        return super().predict_with_features(search_patch)
+        return super().predict(search_patch, with_features)
 
 
 def _shapes(tensors) -> tuple:
@@ -124,14 +129,18 @@ def session_options(threads: Optional[int] = None):
 class OnnxRuntimeBackend(TrackerBackend):
     """Runs the template graph once per target and the search graph per frame with onnxruntime.
 
-    The template features stay as onnxruntime values between frames (no numpy round trip), bound
-    with an IOBinding together with the reused search input buffer."""
+    The graphs are those :func:`hift.deploy.onnx_export.export_onnx` writes: the search graph
+    also outputs the crop's backbone levels (``SEARCH_FEATURE_NAMES``). ``feature_origin`` and
+    ``feature_stride`` place them on the crop (the model's, or the exported folder's manifest).
+    The template features are bound once per ``set_template`` with an IOBinding, together with
+    the reused search input buffer."""
 
     name = "onnxruntime"
-    offers_template_update = True
+    offers_search_features = True
 
     def __init__(self, template_path: Union[str, Path], search_path: Union[str, Path], threads: Optional[int] = None,
-                 providers=None):
+                 providers=None, *, feature_origin: Optional[float] = None, feature_stride: int = 8,
+                 directory: Optional[Union[str, Path]] = None):
         ort = _require_onnxruntime()
         options = session_options(threads)
         providers = providers or ["CPUExecutionProvider"]
@@ -141,14 +150,19 @@ class OnnxRuntimeBackend(TrackerBackend):
         except Exception as error:  # onnxruntime raises its own exception types
             raise HiftError(f"{search_path}: onnxruntime cannot load the graph ({str(error).splitlines()[0][:160]})") from None
         self.template_path, self.search_path = Path(template_path), Path(search_path)
+        self.directory = Path(directory) if directory is not None else self.search_path.parent
+        self.feature_origin, self.feature_stride = feature_origin, int(feature_stride)
         self.feature_names = [o.name for o in self.template_session.get_outputs()]
         self.output_names = [o.name for o in self.search_session.get_outputs()]
-        # graphs without the search levels (exported by other tools) cannot feed the online filter
-        self.offers_search_features = all(name in self.output_names for name in SEARCH_FEATURE_NAMES)
+        missing = [name for name in ("cls1", "cls2", "loc", *SEARCH_FEATURE_NAMES) if name not in self.output_names]
+        if missing:
+            raise InputError(f"{search_path}: the search graph lacks the outputs {', '.join(missing)} "
+                             "(graphs of `hift export --format onnx` have them)")
         self.search_input = self.search_session.get_inputs()[0].name
         self.template_input = self.template_session.get_inputs()[0].name
         self._buffers = {}
         self._binding = None
+        self._bound = None  # the template arrays the binding views: kept alive while bound
 
     def _input(self, patch: np.ndarray) -> np.ndarray:
         height, width = patch.shape[:2]
@@ -158,38 +172,34 @@ class OnnxRuntimeBackend(TrackerBackend):
         np.copyto(buffer[0], patch.transpose(2, 0, 1), casting="unsafe")
         return buffer
 
-    def set_template(self, template_patch: np.ndarray) -> None:
-        ort = _require_onnxruntime()
-        features = self.template_session.run_with_ort_values(
-            self.feature_names, {self.template_input: ort.OrtValue.ortvalue_from_numpy(self._input(template_patch))})
-        self._first_features = features  # OrtValues; read back only if the template is blended
-        self._bind_template(features)
+    def template(self, patch: np.ndarray) -> List[np.ndarray]:
+        return [np.asarray(level, dtype=np.float32) for level in
+                self.template_session.run(self.feature_names, {self.template_input: self._input(patch)})]
 
-    def blend_template(self, template_patch: np.ndarray, weight: float) -> None:
-        """Template = (1 - weight) x the first template's features + weight x ``template_patch``'s."""
+    def set_template(self, features) -> None:
         ort = _require_onnxruntime()
-        latest = self.template_session.run(self.feature_names, {self.template_input: self._input(template_patch)})
-        # the bound values view these arrays: keep them alive while they are bound
-        self._blended = [((1 - weight) * first.numpy() + weight * new).astype(np.float32)
-                         for first, new in zip(self._first_features, latest)]
-        self._bind_template([ort.OrtValue.ortvalue_from_numpy(array) for array in self._blended])
-
-    def _bind_template(self, features) -> None:
+        self._bound = [np.ascontiguousarray(level, dtype=np.float32) for level in features]
         self._binding = self.search_session.io_binding()
-        for name, value in zip(self.feature_names, features):
-            self._binding.bind_ortvalue_input(name, value)
+        for name, array in zip(self.feature_names, self._bound):
+            self._binding.bind_ortvalue_input(name, ort.OrtValue.ortvalue_from_numpy(array))
         for name in self.output_names:
             self._binding.bind_output(name, "cpu")
 
-    def predict_with_features(self, search_patch: np.ndarray):
+    def predict(self, search_patch: np.ndarray, with_features: bool = False) -> Prediction:
         if self._binding is None:
             raise RuntimeError("set_template() before predict()")
-        buffer = self._input(search_patch)
-        self._binding.bind_cpu_input(self.search_input, buffer)
+        self._binding.bind_cpu_input(self.search_input, self._input(search_patch))
         self.search_session.run_with_iobinding(self._binding)
         outputs = dict(zip(self.output_names, self._binding.copy_outputs_to_cpu()))
-        features = [outputs[name] for name in SEARCH_FEATURE_NAMES] if self.offers_search_features else None
-        return tuple(outputs[k][0] for k in ("cls1", "cls2", "loc")), features
+        features = [outputs[name] for name in SEARCH_FEATURE_NAMES] if with_features else None
+        return Prediction(outputs["cls1"][0], outputs["cls2"][0], outputs["loc"][0], features)
+
+
+class Int8Backend(OnnxRuntimeBackend):
+    """The same graphs after post-training static int8 quantization of the search graph
+    (:mod:`hift.deploy.quantize`); the template graph stays float32."""
+
+    name = "int8"
 
 
 def _onnx_cache_dir() -> Path:
@@ -241,12 +251,9 @@ def make_onnx_backend(model: torch.nn.Module, int8: bool = False, directory: Opt
             quantize_search_graph(model, search_path, int8_path, template_path=template_path,
                                   frames=calibration_frames)
         search_path = int8_path
-    backend = OnnxRuntimeBackend(template_path, search_path, threads)
-    backend.name = "int8" if int8 else "onnxruntime"
-    backend.feature_origin = model.search_feature_origin
-    backend.feature_stride = model.feature_stride
-    backend.directory = directory
-    return backend
+    backend_class = Int8Backend if int8 else OnnxRuntimeBackend
+    return backend_class(template_path, search_path, threads, feature_origin=model.search_feature_origin,
+                         feature_stride=model.feature_stride, directory=directory)
 
 
 def is_exported_folder(path) -> bool:
@@ -274,11 +281,9 @@ def load_exported(directory: Union[str, Path], int8: bool = False, threads: Opti
         if not path.is_file():
             hint = " (hift export --format onnx DIR --int8 writes it)" if int8 and path == search else ""
             raise InputError(f"{path}: not found in the exported folder{hint}")
-    backend = OnnxRuntimeBackend(template, search, threads)
-    backend.name = "int8" if int8 else "onnxruntime"
-    backend.feature_origin = manifest.get("search_feature_origin")
-    backend.feature_stride = manifest.get("feature_stride", 8)
-    backend.directory = directory
+    backend_class = Int8Backend if int8 else OnnxRuntimeBackend
+    backend = backend_class(template, search, threads, feature_origin=manifest.get("search_feature_origin"),
+                            feature_stride=manifest.get("feature_stride", 8), directory=directory)
     return backend, manifest.get("tracker_params")
 
 

@@ -36,6 +36,14 @@ def to_bgr_uint8(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(image)
 
 
+def as_bgr(frame: np.ndarray) -> np.ndarray:
+    """``frame`` itself when it is BGR uint8 (H, W, 3) already, else :func:`to_bgr_uint8` of it:
+    what the trackers apply to every frame they are given."""
+    if frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8:
+        return frame
+    return to_bgr_uint8(frame)
+
+
 def read_image(path: Union[str, Path]) -> np.ndarray:
     """Read one image file as BGR uint8; a file that will not decode raises FrameError."""
     path = Path(path)

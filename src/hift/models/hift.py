@@ -14,7 +14,8 @@ Ablation variants (``ModelConfig.variant``), the rows of the paper's ablation ta
 
 from __future__ import annotations
 
-from typing import Dict, List, Optional
+from functools import partial
+from typing import Callable, Dict, List, NamedTuple, Optional
 
 import torch
 from torch import nn
@@ -54,6 +55,75 @@ class PositionEmbedding(nn.Module):
         return grid.permute(2, 0, 1)[None]
 
 
+def _no_transformer(config: ModelConfig) -> Optional[nn.Module]:
+    return None
+
+
+def _hierarchical_transformer(config: ModelConfig, modulation: bool) -> nn.Module:
+    return HierarchicalFeatureTransformer(
+        config.d_model, config.num_heads, config.num_encoder_layers, config.num_decoder_layers,
+        config.feedforward_dim, config.dropout, config.modulation_hidden, config.modulation_layout,
+        use_modulation=modulation,
+    )
+
+
+def _object_query_transformer(config: ModelConfig) -> nn.Module:
+    return ObjectQueryTransformer(config.d_model, config.num_heads, config.num_encoder_layers,
+                                  config.num_decoder_layers, config.feedforward_dim, config.dropout)
+
+
+def _sum_levels(model: "HiFT", high: torch.Tensor, middle: torch.Tensor, low: torch.Tensor) -> torch.Tensor:
+    """The baseline: the three down-sampled correlation maps summed, no transformer."""
+    return high + middle + low
+
+
+def _object_queries(model: "HiFT", high: torch.Tensor, middle: torch.Tensor, low: torch.Tensor) -> torch.Tensor:
+    """A standard transformer with learned object queries over the summed levels."""
+    batch, channels, height, width = low.shape
+    position = model.position(height, width)
+    source = map_to_sequence(high + middle + low)
+    output = model.transformer(source, map_to_sequence(position.expand(batch, -1, -1, -1)))
+    return output.permute(1, 2, 0).reshape(batch, channels, height, width)
+
+
+def _hierarchical(model: "HiFT", high: torch.Tensor, middle: torch.Tensor, low: torch.Tensor,
+                  position_on_low: bool = False) -> torch.Tensor:
+    """The feature-map transformer over the three levels, the position encoding on the high and
+    middle maps (and on the low one with ``position_on_low``)."""
+    batch, channels, height, width = low.shape
+    position = model.position(height, width)
+    low_input = low + position if position_on_low else low
+    output = model.transformer(map_to_sequence(high + position), map_to_sequence(middle + position),
+                               map_to_sequence(low_input))
+    return output.permute(1, 2, 0).reshape(batch, channels, height, width)
+
+
+class Variant(NamedTuple):
+    """An ablation variant: the transformer it builds from the config (None: none) and how it fuses
+    the three down-sampled correlation maps (B, C, H, W) into the heads' input (B, C, H, W)."""
+
+    transformer: Callable[[ModelConfig], Optional[nn.Module]]
+    fuse: Callable[..., torch.Tensor]
+
+
+#: ``ModelConfig.variant`` -> Variant (see the module docstring for what each is)
+VARIANTS: Dict[str, Variant] = {
+    "baseline": Variant(_no_transformer, _sum_levels),
+    "ot": Variant(_object_query_transformer, _object_queries),
+    "ft": Variant(partial(_hierarchical_transformer, modulation=False), _hierarchical),
+    "hft_pe": Variant(partial(_hierarchical_transformer, modulation=True), partial(_hierarchical, position_on_low=True)),
+    "hft_rl": Variant(partial(_hierarchical_transformer, modulation=True), _hierarchical),
+    "hift": Variant(partial(_hierarchical_transformer, modulation=True), _hierarchical),
+}
+
+
+def variant_of(name: str) -> Variant:
+    """The variant called ``name``; an unknown name is a ValueError listing the known ones."""
+    if name not in VARIANTS:
+        raise ValueError(f"unknown model variant {name!r} (known: {', '.join(VARIANTS)})")
+    return VARIANTS[name]
+
+
 class HiFT(nn.Module):
     """HiFT network. ``extract`` runs the backbone; ``head`` the rest on (search, template) features."""
 
@@ -69,18 +139,8 @@ class HiFT(nn.Module):
         self.downsample_middle = _downsample(middle_channels, d_model, stride)
         self.downsample_low = _downsample(low_channels, d_model, stride)
         self.position = PositionEmbedding(d_model, config.position_table_size)
-        self.transformer = None
-        if config.variant in ("hift", "ft", "hft_pe", "hft_rl"):
-            self.transformer = HierarchicalFeatureTransformer(
-                d_model, config.num_heads, config.num_encoder_layers, config.num_decoder_layers,
-                config.feedforward_dim, config.dropout, config.modulation_hidden, config.modulation_layout,
-                use_modulation=config.variant != "ft",
-            )
-        elif config.variant == "ot":
-            self.transformer = ObjectQueryTransformer(
-                d_model, config.num_heads, config.num_encoder_layers, config.num_decoder_layers,
-                config.feedforward_dim, config.dropout,
-            )
+        self.variant = variant_of(config.variant)
+        self.transformer = self.variant.transformer(config)
         self.head = HiFTHead(d_model, config.head_groups)
         # The FFT form of the correlation when gradients flow (faster backward on a CPU, equal to
         # rounding); False keeps the exact grouped convolution in training too (the training
@@ -110,22 +170,7 @@ class HiFT(nn.Module):
             for downsample, search, template in zip(
                 (self.downsample_high, self.downsample_middle, self.downsample_low), search_features, template_features)
         )
-        batch, channels, height, width = low.shape
-        variant = self.config.variant
-        if variant == "baseline":
-            fused = high + middle + low
-        else:
-            position = self.position(height, width)
-            if variant == "ot":
-                source = map_to_sequence(high + middle + low)
-                position_sequence = map_to_sequence(position.expand(batch, -1, -1, -1))
-                output = self.transformer(source, position_sequence)
-            else:
-                low_input = low + position if variant == "hft_pe" else low
-                output = self.transformer(
-                    map_to_sequence(high + position), map_to_sequence(middle + position), map_to_sequence(low_input)
-                )
-            fused = output.permute(1, 2, 0).reshape(batch, channels, height, width)
+        fused = self.variant.fuse(self, high, middle, low)
         return self.head(fused)
 
     @property

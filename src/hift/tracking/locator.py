@@ -1,7 +1,7 @@
-"""Where the target is on a search crop: the network's choice, and a locator that may override it.
+"""Locator policies: where the target is on a search crop, given the network's choice.
 
-Not in the published tracker, whose choice is the best cell of the windowed, penalised score.
-:class:`OnlineFilterLocator` (``TrackerParams.online_filter``) locates the target with the online
+The published tracker keeps the network's choice, the best cell of the windowed, penalised score
+(:class:`NetworkLocator`, the null policy). :class:`OnlineFilterLocator` (``TrackerParams.online_filter``) locates the target with the online
 correlation filter of :mod:`hift.tracking.online` on the search crop's backbone features; the
 network's box at the grid cell nearest to the filter's peak gives the size, and that cell's
 score and penalty the size-smoothing rate. Where the filter finds no peak worth the name, the
@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -38,9 +38,30 @@ class Choice:
     confidence: float  # what update() returns as the score
 
 
+# what a locator's start() calls for the first frame: (backbone levels of its search crop, scale)
+FirstSearch = Callable[[], Tuple[List[np.ndarray], float]]
+
+
+class NetworkLocator:
+    """The published policy: the network's choice stands; needs no backbone features."""
+
+    needs_features = False
+
+    def start(self, first_search: FirstSearch, center: np.ndarray, size: np.ndarray) -> None:
+        pass
+
+    def locate(self, levels: Optional[Sequence], boxes: np.ndarray, scale: float, network: Choice) -> Choice:
+        return network
+
+    def learn(self, crop_center: np.ndarray, center: np.ndarray, size: np.ndarray, scale: float) -> None:
+        pass
+
+
 class OnlineFilterLocator:
     """Locates with a correlation filter fitted on the first frame and updated on each frame it
     located the target in."""
+
+    needs_features = True
 
     def __init__(self, params: TrackerParams, feature_origin: Optional[float], feature_stride: int = FEATURE_STRIDE):
         self.params = params
@@ -49,8 +70,9 @@ class OnlineFilterLocator:
         self.filter = CorrelationFilter(params.online_lambda, params.online_lr, params.online_mask)
         self._located_features = None  # this frame's features, when the filter located the target
 
-    def start(self, levels: Sequence, center: np.ndarray, size: np.ndarray, scale: float) -> None:
+    def start(self, first_search: FirstSearch, center: np.ndarray, size: np.ndarray) -> None:
         """Fit the filter on the backbone levels of the first frame's search crop (centred on the target)."""
+        levels, scale = first_search()
         self._learn(stack_levels(levels), center, center, size, scale)
 
     def locate(self, levels: Sequence, boxes: np.ndarray, scale: float, network: Choice) -> Choice:
@@ -92,3 +114,10 @@ class OnlineFilterLocator:
         if self.feature_origin is None:
             return (np.array([shape[1], shape[0]], dtype=np.float64) - 1) / 2
         return np.full(2, ((self.params.instance_size - 1) / 2 - self.feature_origin) / self.stride)
+
+
+def locator_for(params: TrackerParams, feature_origin: Optional[float], feature_stride: int = FEATURE_STRIDE):
+    """The policy ``params`` ask for: the online filter when ``online_filter``, else the network's choice."""
+    if params.online_filter:
+        return OnlineFilterLocator(params, feature_origin, feature_stride)
+    return NetworkLocator()

@@ -19,16 +19,19 @@ trained: its BatchNorm has seen no batch).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional, Sequence, Tuple, Union
+from typing import List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
 from hift.errors import InputError
+from hift.io.frames import as_bgr
+from hift.tracking.backend import Prediction, TrackerBackend, as_numpy_levels
 from hift.tracking.base import Box
+from hift.tracking.crop import context_size, crop_patch, patch_to_tensor_layout
+from hift.tracking.device import resolve_device
 from hift.tracking.peers import NANO3_BACKENDS as BACKENDS
 from hift.tracking.peers import NANO3_ENV, NANO3_WEIGHTS, model_file
-from hift.tracking.crop import context_size, crop_patch, patch_to_tensor_layout
-from hift.tracking.scoring import cosine_window, scale_ratio_penalty, softmax_foreground, windowed_score
+from hift.tracking.scoring import best_cell, cosine_window, smoothed_step, softmax_foreground
 
 EXEMPLAR_SIZE = 127
 INSTANCE_SIZE = 255
@@ -63,15 +66,16 @@ def decode_boxes(distances: np.ndarray) -> np.ndarray:
     return np.stack([(x1 + x2) / 2, (y1 + y2) / 2, x2 - x1, y2 - y1])
 
 
-class TorchNetwork:
-    """The network in PyTorch: template features once, then (logits, distances) per search crop."""
+class NanoTrackBackend(TrackerBackend):
+    """The network in PyTorch behind the backend contract: template features once, then class
+    logits (``cls1``, (2, 15, 15)) and distances (``loc``, (4, 15, 15)) per search crop; NanoTrack
+    has one classification branch, so ``cls2`` is empty (0, 15, 15)."""
 
     name = "torch"
+    feature_stride = STRIDE
 
     def __init__(self, model, device: str = "cpu"):
         import torch
-
-        from hift.tracking.tracker import resolve_device
 
         self.torch = torch
         self.device = resolve_device(device)
@@ -81,21 +85,27 @@ class TorchNetwork:
     def _tensor(self, patch: np.ndarray):
         return self.torch.from_numpy(patch_to_tensor_layout(patch)).to(self.device)
 
-    def _features(self, patch: np.ndarray):
+    def _trunk(self, patch: np.ndarray):
         return self.model.features(self._tensor(patch))  # the trunk only (see hift.models.nanotrack)
 
-    def set_template(self, patch: np.ndarray) -> None:
+    def template(self, patch: np.ndarray) -> List[np.ndarray]:
         with self.torch.inference_mode():
-            self.template_features = self._features(patch)
+            return as_numpy_levels([self._trunk(patch)])
 
-    def predict(self, patch: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        """(class logits (2, 15, 15), distances (4, 15, 15)) of a 255 x 255 search crop."""
+    def set_template(self, features: Sequence[np.ndarray]) -> None:
+        self.template_features = self.torch.as_tensor(np.asarray(features[0], dtype=np.float32)).to(self.device)
+
+    def predict(self, search_patch: np.ndarray, with_features: bool = False) -> Prediction:
         with self.torch.inference_mode():
-            logits, distances = self.model.head(self.template_features, self._features(patch))
-        return logits[0].float().cpu().numpy(), distances[0].float().cpu().numpy()
+            logits, distances = self.model.head(self.template_features, self._trunk(search_patch))
+        return _prediction(logits[0].float().cpu().numpy(), distances[0].float().cpu().numpy())
 
 
-class OnnxNetwork(TorchNetwork):
+def _prediction(logits: np.ndarray, distances: np.ndarray) -> Prediction:
+    return Prediction(logits, np.zeros((0, *logits.shape[1:]), np.float32), distances)
+
+
+class NanoTrackOnnxBackend(NanoTrackBackend):
     """The authors' fixed-size ONNX graphs in onnxruntime for the search crop; the template's
     features from the PyTorch trunk (the backbone graph takes 255 x 255 crops only)."""
 
@@ -123,21 +133,21 @@ class OnnxNetwork(TorchNetwork):
         self.backbone, self.head = sessions
         self.template_array = None
 
-    def set_template(self, patch: np.ndarray) -> None:
-        super().set_template(patch)
-        self.template_array = self.template_features.cpu().numpy()
+    def set_template(self, features: Sequence[np.ndarray]) -> None:
+        self.template_array = np.ascontiguousarray(features[0], dtype=np.float32)
 
-    def predict(self, patch: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        (search,) = self.backbone.run(None, {self.backbone.get_inputs()[0].name: patch_to_tensor_layout(patch)})
+    def predict(self, search_patch: np.ndarray, with_features: bool = False) -> Prediction:
+        (search,) = self.backbone.run(None, {self.backbone.get_inputs()[0].name: patch_to_tensor_layout(search_patch)})
         names = [i.name for i in self.head.get_inputs()]
         logits, distances = self.head.run(None, {names[0]: self.template_array, names[1]: search})
-        return logits[0], distances[0]
+        return _prediction(logits[0], distances[0])
 
 
 class NanoTrackV3Tracker:
     """NanoTrack v3 with its authors' tracker; ``init(frame, box)``, ``update(frame) -> (box, score)``.
 
     Frames are BGR uint8 (H, W, 3) (others are converted); boxes (x, y, w, h), 0-based.
+    ``network`` is its :class:`~hift.tracking.backend.TrackerBackend`.
     """
 
     name = "nano3"
@@ -152,21 +162,14 @@ class NanoTrackV3Tracker:
         path = model_file(weights, default_weights_path(), NANO3_WEIGHTS, "nano3", "--nano3-dir", NANO3_ENV,
                           "NanoTrack v3 weights")
         model = nanotrack_v3_from_state(read_nanotrack_v3_state(path), str(path))
-        self.network = TorchNetwork(model, device) if backend == "torch" else OnnxNetwork(model, path.parent, threads)
+        self.network = (NanoTrackBackend(model, device) if backend == "torch"
+                        else NanoTrackOnnxBackend(model, path.parent, threads))
         self.window = cosine_window(OUTPUT_SIZE)
         self.center = None
         self.size = None
 
-    @staticmethod
-    def _as_bgr(frame: np.ndarray) -> np.ndarray:
-        if frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8:
-            return frame
-        from hift.io.frames import to_bgr_uint8
-
-        return to_bgr_uint8(frame)
-
     def init(self, frame: np.ndarray, box: Sequence[float]) -> None:
-        frame = self._as_bgr(frame)
+        frame = as_bgr(frame)
         x, y, w, h = (float(v) for v in box)
         if not (w > 0 and h > 0):
             raise InputError(f"nano3: cannot start on a box of size {w}x{h}")
@@ -174,30 +177,24 @@ class NanoTrackV3Tracker:
         self.size = np.array([w, h])
         self.channel_average = np.mean(frame, axis=(0, 1))
         side = round(context_size(w, h, CONTEXT_AMOUNT))
-        self.network.set_template(crop_patch(frame, self.center, EXEMPLAR_SIZE, side, self.channel_average))
+        patch = crop_patch(frame, self.center, EXEMPLAR_SIZE, side, self.channel_average)
+        self.network.set_template(self.network.template(patch))
 
     def update(self, frame: np.ndarray) -> Tuple[Box, float]:
         if self.center is None:
             raise InputError("nano3: update() before init()")
-        frame = self._as_bgr(frame)
-        frame_height, frame_width = frame.shape[:2]
+        frame = as_bgr(frame)
         side = context_size(self.size[0], self.size[1], CONTEXT_AMOUNT)
         scale = EXEMPLAR_SIZE / side
         search = crop_patch(frame, self.center, INSTANCE_SIZE, round(side * INSTANCE_SIZE / EXEMPLAR_SIZE),
                             self.channel_average)
-        logits, distances = self.network.predict(search)
-        score = softmax_foreground(logits)
-        boxes = decode_boxes(distances)
-        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-            penalty = scale_ratio_penalty(boxes[2], boxes[3], self.size[0] * scale, self.size[1] * scale, PENALTY_K)
-            ranked = windowed_score(score, penalty, self.window, WINDOW_INFLUENCE)
-        best = int(np.argmax(np.where(np.isnan(ranked), -np.inf, ranked)))
-        box = boxes[:, best] / scale
-        lr = penalty[best] * score[best] * LR
-        cx = min(max(box[0] + self.center[0], 0.0), frame_width)
-        cy = min(max(box[1] + self.center[1], 0.0), frame_height)
-        width = max(MIN_SIZE, min(self.size[0] * (1 - lr) + box[2] * lr, frame_width))
-        height = max(MIN_SIZE, min(self.size[1] * (1 - lr) + box[3] * lr, frame_height))
-        self.center = np.array([cx, cy])
-        self.size = np.array([width, height])
-        return (float(cx - width / 2), float(cy - height / 2), float(width), float(height)), float(score[best])
+        prediction = self.network.predict(search)
+        score = softmax_foreground(prediction.cls1)
+        boxes = decode_boxes(prediction.loc)
+        best, penalty = best_cell(score, boxes, self.size * scale, self.window, WINDOW_INFLUENCE, PENALTY_K)
+        rate = penalty[best] * score[best] * LR
+        self.center, self.size = smoothed_step(self.center, self.size, boxes[:, best] / scale, rate,
+                                               frame.shape[:2], MIN_SIZE)
+        width, height = self.size
+        return ((float(self.center[0] - width / 2), float(self.center[1] - height / 2), float(width),
+                 float(height)), float(score[best]))

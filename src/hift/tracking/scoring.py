@@ -51,3 +51,29 @@ def scale_ratio_penalty(pred_width, pred_height, target_width, target_height, pe
 def windowed_score(score, penalty, window, window_influence: float):
     """penalty * score * (1 - influence) + window * influence."""
     return penalty * score * (1 - window_influence) + window * window_influence
+
+
+def best_cell(score: np.ndarray, boxes: np.ndarray, target_size_on_crop, window: np.ndarray,
+              window_influence: float, penalty_k: float):
+    """(index of the best cell, scale/ratio penalty per cell): the published choice, the cell of the
+    best penalised, windowed score. ``boxes``: (4, cells) cx, cy, w, h in crop pixels;
+    ``target_size_on_crop``: the current (w, h) in crop pixels."""
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        penalty = scale_ratio_penalty(boxes[2], boxes[3], target_size_on_crop[0], target_size_on_crop[1], penalty_k)
+        ranked = windowed_score(score, penalty, window, window_influence)
+    # A cell whose predicted box has negative extent gets a NaN penalty (sqrt of a negative); the
+    # published argmax would pick it. Rank such cells last; finite cases are unchanged.
+    return int(np.argmax(np.where(np.isnan(ranked), -np.inf, ranked))), penalty
+
+
+def smoothed_step(center: np.ndarray, size: np.ndarray, box: np.ndarray, rate: float, frame_shape,
+                  min_size: float):
+    """(new centre, new size) of the tracker step: the centre moved by ``box``'s offset (dx, dy), the
+    size smoothed towards ``box``'s (w, h) at ``rate``; the centre clipped to the frame, each side
+    to [min_size, the frame's side]. ``frame_shape``: (height, width)."""
+    frame_height, frame_width = frame_shape[:2]
+    cx = max(0.0, min(box[0] + center[0], frame_width))
+    cy = max(0.0, min(box[1] + center[1], frame_height))
+    width = max(min_size, min(size[0] * (1 - rate) + box[2] * rate, frame_width))
+    height = max(min_size, min(size[1] * (1 - rate) + box[3] * rate, frame_height))
+    return np.array([cx, cy]), np.array([width, height])

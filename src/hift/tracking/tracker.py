@@ -16,10 +16,11 @@ from hift.models.grid import OFFSET as GRID_OFFSET, STRIDE as GRID_STRIDE, decod
 from hift.tracking.backend import TrackerBackend
 from hift.tracking.crop import context_size, crop_patch
 from hift.tracking.device import resolve_device
-from hift.tracking.locator import Choice, OnlineFilterLocator
+from hift.io.frames import as_bgr
+from hift.tracking.locator import Choice, NetworkLocator, locator_for
 from hift.tracking.params import TrackerParams
-from hift.tracking.scoring import combined_score, cosine_window, scale_ratio_penalty, windowed_score
-from hift.tracking.template import BlendedTemplate, FixedTemplate
+from hift.tracking.scoring import best_cell, combined_score, cosine_window, smoothed_step
+from hift.tracking.template import FixedTemplate, template_policy_for
 from hift.tracking.timing import NO_TIMING
 
 
@@ -63,7 +64,7 @@ class HiFTTracker:
         self.backend = backend
         self.params = params or TrackerParams()
         self.timer = NO_TIMING  # hift bench sets a StageTimer
-        self.locator: Optional[OnlineFilterLocator] = None
+        self.locator = NetworkLocator()
         self.template_policy = FixedTemplate()
         self._score_map: Optional[ScoreMap] = None
         self.window = None
@@ -85,16 +86,8 @@ class HiFTTracker:
             raise InputError("no checkpoint given and this installation ships no default model")
         return hift.build_tracker(path, backend=backend, device=device, params=dict(param_overrides))
 
-    @staticmethod
-    def _as_bgr(frame: np.ndarray) -> np.ndarray:
-        if frame.ndim == 2 or (frame.ndim == 3 and frame.shape[2] != 3) or frame.dtype != np.uint8:
-            from hift.io.frames import to_bgr_uint8
-
-            return to_bgr_uint8(frame)
-        return frame
-
     def init(self, frame: np.ndarray, box: Sequence[float]) -> None:
-        frame = self._as_bgr(frame)
+        frame = as_bgr(frame)
         x, y, w, h = (float(v) for v in box)
         p = self.params
         self._require(p.template_update > 0, "template_update", self.backend.offers_template_update,
@@ -106,16 +99,20 @@ class HiFTTracker:
         # The first frame's rounded template side is reused for the search crop of large targets.
         self.template_side = round(context_size(w, h, p.context_amount))
         self.channel_mean = np.mean(frame, axis=(0, 1))
-        self.backend.set_template(crop_patch(frame, self.center, p.exemplar_size, self.template_side,
-                                             self.channel_mean))
+        features = self.backend.template(crop_patch(frame, self.center, p.exemplar_size, self.template_side,
+                                                    self.channel_mean))
+        self.backend.set_template(features)
         self.window = None
         self._score_map = None
-        self.template_policy = BlendedTemplate(p) if p.template_update > 0 else FixedTemplate()
-        self.template_policy.start()
-        self.locator = OnlineFilterLocator(p, self.backend.feature_origin, self.backend.feature_stride) if p.online_filter else None
-        if self.locator is not None:
-            search, scale = self._search_crop(frame)
-            self.locator.start(self.backend.features(search), self.center, self.size, scale)
+        self.template_policy = template_policy_for(p)
+        self.template_policy.start(features)
+        self.locator = locator_for(p, self.backend.feature_origin, self.backend.feature_stride)
+        self.locator.start(lambda: self._first_search_levels(frame), self.center, self.size)
+
+    def _first_search_levels(self, frame: np.ndarray):
+        """(backbone levels of the search crop around the target, crop pixels per frame pixel)."""
+        search, scale = self._search_crop(frame)
+        return self.backend.features(search), scale
 
     def _require(self, wanted, parameter: str, offered: bool, ability: str) -> None:
         if wanted and not offered:
@@ -142,31 +139,26 @@ class HiFTTracker:
 
     def update(self, frame: np.ndarray) -> Tuple[Tuple[float, float, float, float], float]:
         """The published step (the network's best cell, a smoothed size), with the locator and the
-        template policy where the parameters ask for them."""
+        template policy the parameters ask for."""
         if self.center is None:
             raise RuntimeError("call init() before update()")
-        frame = self._as_bgr(frame)
-        p = self.params
+        frame = as_bgr(frame)
         search, scale = self._search_crop(frame)
         with self.timer.stage("network"):
-            if self.locator is None:
-                (cls1, cls2, loc), levels = self.backend.predict(search), None
-            else:
-                (cls1, cls2, loc), levels = self.backend.predict_with_features(search)
+            prediction = self.backend.predict(search, with_features=self.locator.needs_features)
         with self.timer.stage("post"):
-            boxes = decode_loc_to_center_boxes(loc)  # (4, cells): cx, cy offsets, w, h in crop pixels
-            score, penalty, choice = self._network_choice(cls1, cls2, boxes, scale)
-        if self.locator is not None:
-            with self.timer.stage("locator"):
-                choice = self.locator.locate(levels, boxes, scale, choice)
+            boxes = decode_loc_to_center_boxes(prediction.loc)  # (4, cells): cx, cy offsets, w, h in crop pixels
+            score, penalty, choice = self._network_choice(prediction.cls1, prediction.cls2, boxes, scale)
+        with self.timer.stage("locator"):
+            choice = self.locator.locate(prediction.features, boxes, scale, choice)
         with self.timer.stage("post"):
             crop_center = self.center
-            rate = penalty[choice.cell] * score[choice.cell] * p.lr
-            self._move_to(choice.box, rate, frame.shape[:2])
+            rate = penalty[choice.cell] * score[choice.cell] * self.params.lr
+            self.center, self.size = smoothed_step(self.center, self.size, choice.box, rate, frame.shape[:2],
+                                                   self.params.min_size)
             self._score_map = self._map_of(score, crop_center, scale, choice.confidence)
-        if self.locator is not None:
-            with self.timer.stage("locator"):
-                self.locator.learn(crop_center, self.center, self.size, scale)
+        with self.timer.stage("locator"):
+            self.locator.learn(crop_center, self.center, self.size, scale)
         with self.timer.stage("template"):
             self.template_policy.after_update(self.backend, frame, self.center, self.size, self.channel_mean)
         width, height = self.size
@@ -180,12 +172,7 @@ class HiFTTracker:
         score = combined_score(cls1, cls2, p.cls1_weight, p.cls2_weight)
         if self.window is None or self.window.size != score.size:
             self.window = cosine_window(int(math.isqrt(score.size)))
-        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-            penalty = scale_ratio_penalty(boxes[2], boxes[3], self.size[0] * scale, self.size[1] * scale, p.penalty_k)
-            ranked = windowed_score(score, penalty, self.window, p.window_influence)
-        # A cell whose predicted box has negative extent gets a NaN penalty (sqrt of a negative);
-        # the published argmax would pick it. Rank such cells last; finite cases are unchanged.
-        best = int(np.argmax(np.where(np.isnan(ranked), -np.inf, ranked)))
+        best, penalty = best_cell(score, boxes, self.size * scale, self.window, p.window_influence, p.penalty_k)
         return score, penalty, Choice(best, boxes[:, best] / scale, float(score[best]))
 
     def _map_of(self, score: np.ndarray, crop_center: np.ndarray, scale: float, confidence: float) -> ScoreMap:
@@ -194,15 +181,3 @@ class HiFTTracker:
         left = (GRID_OFFSET - GRID_STRIDE / 2 - (self.params.instance_size - 1) / 2) / scale
         return ScoreMap(score.reshape(grid, grid), (float(crop_center[0] + left), float(crop_center[1] + left),
                                                     float(side), float(side)), float(confidence))
-
-    def _move_to(self, box: np.ndarray, rate: float, frame_shape) -> None:
-        """New centre at ``box``'s offset; size smoothed towards ``box``'s at ``rate``; both clipped
-        to the frame."""
-        frame_height, frame_width = frame_shape
-        p = self.params
-        cx = max(0.0, min(box[0] + self.center[0], frame_width))
-        cy = max(0.0, min(box[1] + self.center[1], frame_height))
-        width = max(p.min_size, min(self.size[0] * (1 - rate) + box[2] * rate, frame_width))
-        height = max(p.min_size, min(self.size[1] * (1 - rate) + box[3] * rate, frame_height))
-        self.center = np.array([cx, cy])
-        self.size = np.array([width, height])
