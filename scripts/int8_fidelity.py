@@ -25,6 +25,7 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 from hift.deploy import quantize as q
 from hift.deploy.onnx_export import export_onnx
 from hift.io.checkpoint import default_weights_path, load_model
+from hift.io.ground_truth import read_boxes
 from hift.tracking.crop import context_size, crop_patch
 
 HELD_OUT = ("Biker", "S0310", "BMX3", "Gull1")  # splits/nanotrack_v3_selection_sequences.txt
@@ -36,7 +37,7 @@ def held_out_crops(root: Path, per_sequence: int = 12):
     for name in HELD_OUT:
         folder = root / name
         images = sorted((folder / "img").iterdir())
-        boxes = q._read_groundtruth(folder / "groundtruth.txt")
+        boxes = read_boxes(folder / "groundtruth.txt", warn_nan=False)
         first = cv2.imread(str(images[0]))
         x, y, w, h = boxes[0]
         mean = np.mean(first, axis=(0, 1))

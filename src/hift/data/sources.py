@@ -147,32 +147,12 @@ _SPLIT = re.compile(r"[,\s]+")
 
 
 def read_box_lines(path: Path) -> np.ndarray:
-    """A ground-truth text file, one box per line (comma, tab or space separated; ``nan`` allowed).
+    """A ground-truth text file, one box per line (comma, tab or space separated; ``nan`` allowed),
+    read by :func:`hift.io.ground_truth.read_ground_truth`: boxes with w <= 0 or h <= 0 become NaN
+    rows (absent). Returns (N, 4) float64."""
+    from hift.io.ground_truth import read_ground_truth
 
-    Boxes with w <= 0 or h <= 0 become NaN rows (absent). Returns (N, 4) float64.
-    """
-    try:
-        text = path.read_text()
-    except OSError as error:
-        raise InputError(f"{path}: cannot read ground truth ({error.strerror or error})") from None
-    rows = []
-    for number, line in enumerate(text.splitlines(), 1):
-        line = line.strip()
-        if not line:
-            continue
-        parts = [p for p in _SPLIT.split(line) if p]
-        try:
-            values = [float(p) for p in parts[:4]]
-        except ValueError:
-            raise InputError(f"{path}:{number}: not a box: {line[:60]!r}") from None
-        if len(values) != 4:
-            raise InputError(f"{path}:{number}: expected 4 values x,y,w,h, got {len(values)}")
-        rows.append(values)
-    boxes = np.array(rows, dtype=np.float64).reshape(-1, 4)
-    with np.errstate(invalid="ignore"):
-        bad = ~((boxes[:, 2] > 0) & (boxes[:, 3] > 0))
-    boxes[bad] = np.nan
-    return boxes
+    return read_ground_truth(path)
 
 
 def read_flags(path: Path, count: int) -> np.ndarray:

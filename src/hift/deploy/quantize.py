@@ -47,21 +47,13 @@ def default_data_root() -> Path:
     return Path(__file__).resolve().parents[3].parent / "shared" / "data"
 
 
-def _read_groundtruth(path: Path) -> np.ndarray:
-    rows = []
-    for line in path.read_text().splitlines():
-        line = line.strip()
-        if line:
-            rows.append([float(v) for v in line.replace("\t", ",").replace(" ", ",").split(",") if v != ""][:4])
-    return np.array(rows, dtype=np.float64)
-
-
 def calibration_crops(root: Optional[Union[str, Path]] = None, frames: int = DEFAULT_CALIBRATION_FRAMES,
                       exemplar_size: int = 127, instance_size: int = 287
                       ) -> List[Tuple[np.ndarray, np.ndarray]]:
     """(template patch, search patch) uint8 pairs from real sequences, ``frames`` in all."""
     import cv2
 
+    from hift.io.ground_truth import read_boxes
     from hift.tracking.crop import context_size, crop_patch
 
     root = Path(root) if root else default_data_root()
@@ -76,7 +68,7 @@ def calibration_crops(root: Optional[Union[str, Path]] = None, frames: int = DEF
     pairs = []
     for folder in sequences:
         images = sorted((folder / "img").iterdir())
-        boxes = _read_groundtruth(folder / "groundtruth.txt")
+        boxes = read_boxes(folder / "groundtruth.txt", warn_nan=False)
         count = min(len(images), len(boxes))
         if count < 2:
             continue

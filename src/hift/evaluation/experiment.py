@@ -14,7 +14,6 @@ script: the clock covers ``init``/``update`` only, not reading the frame.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, List, Optional, Sequence as Seq, Tuple, Union
@@ -27,6 +26,7 @@ from hift.evaluation.results import parse_boxes, result_path, time_path, write_b
 from hift.io.atomic import remove_stale_temporaries as remove_stale_files
 from hift.io.frames import read_image
 from hift.tracking.base import Box, Tracker
+from hift.tracking.run import run_tracker
 
 
 def axis_aligned_init_box(region: Seq[float]) -> Box:
@@ -88,34 +88,19 @@ def remove_stale_temporaries(result_file: Path) -> List[Path]:
 
 def track_sequence(tracker: Tracker, sequence: Sequence,
                    on_frame: Optional[Callable[[], None]] = None) -> Tuple[List[Box], List[float]]:
-    """Run ``tracker`` over ``sequence``: its boxes (first = init box) and seconds per frame."""
+    """Run ``tracker`` over ``sequence`` (:func:`hift.tracking.run.run_tracker`): its boxes
+    (first = init box) and seconds per frame. A frame of another size than the first stops the run
+    with a FrameError (some peers would fail deep inside OpenCV, others go on blindly)."""
     if len(sequence.frame_paths) != len(sequence):
         raise InputError(f"{sequence.name}: {len(sequence.frame_paths)} frames for {len(sequence)} ground-truth boxes")
-    init_box = first_box(sequence)
-    boxes: List[Box] = []
-    seconds: List[float] = []
-    first_shape = None
-    for index, path in enumerate(sequence.frame_paths):
-        frame = read_image(path)
-        if first_shape is None:
-            first_shape = frame.shape[:2]
-        elif frame.shape[:2] != first_shape:  # some peers would fail deep inside OpenCV, others go on blindly
-            raise FrameError(f"{path}: frame is {frame.shape[1]}x{frame.shape[0]}, the first frame "
-                             f"{first_shape[1]}x{first_shape[0]}", index)
-        tic = time.perf_counter()
-        try:
-            if index == 0:
-                tracker.init(frame, init_box)
-                box = init_box
-            else:
-                box, _score = tracker.update(frame)
-        except HiftError as error:  # name the frame the tracker failed on
-            raise type(error)(f"{path}: {error}") from None
-        seconds.append(time.perf_counter() - tic)
-        boxes.append(tuple(float(v) for v in box))  # type: ignore[arg-type]
-        if on_frame is not None:
-            on_frame()
-    return boxes, seconds
+    paths = sequence.frame_paths
+    frames = ((index, read_image(path)) for index, path in enumerate(paths))
+    run = run_tracker(tracker, frames, first_box(sequence), frame_name=lambda index: str(paths[index]),
+                      on_frame=None if on_frame is None else (lambda index, frame, box: on_frame()),
+                      check_init=False, name_failures=True)
+    if run.error is not None:
+        raise run.error
+    return [tuple(float(v) for v in box) for box in run.boxes], run.seconds
 
 
 @dataclass

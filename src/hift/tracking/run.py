@@ -8,7 +8,7 @@ from typing import Callable, Iterable, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from hift.errors import FrameError
+from hift.errors import FrameError, HiftError
 from hift.tracking.boxes import check_init_box
 
 
@@ -35,15 +35,23 @@ class TrackRun:
         return self.frames / self.tracker_seconds if self.tracker_seconds > 0 else float("nan")
 
 
+OnFrame = Callable[[int, Optional[np.ndarray], Tuple[float, ...]], None]
+
+
 def run_tracker(tracker, frames: Iterable[Tuple[int, Union[np.ndarray, FrameError]]], init_box: Sequence[float],
                 skip_bad_frames: bool = False, frame_name: Callable[[int], str] = str,
-                on_frame: Optional[Callable[[int, Optional[np.ndarray], Tuple[float, ...]], None]] = None) -> TrackRun:
-    """Init ``tracker`` on the first frame with ``init_box`` and update it on every later frame.
+                on_frame: Optional[OnFrame] = None, check_init: bool = True,
+                name_failures: bool = False) -> TrackRun:
+    """Init ``tracker`` on the first frame with ``init_box`` and update it on every later frame:
+    the one frame loop of ``hift track``, ``hift test``, ``hift bench`` and training validation.
 
     A frame that does not decode, or whose size differs from the first frame's, stops the run:
     ``run.error`` holds the reason and ``run.boxes`` what was tracked before it. With
     ``skip_bad_frames`` such a frame repeats the last box instead and its index is counted in
     ``run.skipped``, and ``on_frame`` gets None for its frame. The first frame must be good.
+    ``check_init``: check ``init_box`` against the first frame as a user-given ``--init`` (off
+    where the caller checked it already); ``name_failures``: a HiftError of the tracker itself is
+    raised again with ``frame_name`` of its frame in front.
     """
     run = TrackRun()
     start = time.perf_counter()
@@ -68,14 +76,20 @@ def run_tracker(tracker, frames: Iterable[Tuple[int, Union[np.ndarray, FrameErro
                 on_frame(index, None, run.boxes[-1])
             continue
         tick = time.perf_counter()
-        if first_shape is None:
-            first_shape = frame.shape[:2]
-            box = tuple(float(v) for v in init_box)
-            check_init_box(box, frame.shape)
-            tracker.init(frame, box)
-            score = None
-        else:
-            box, score = tracker.update(frame)
+        try:
+            if first_shape is None:
+                first_shape = frame.shape[:2]
+                box = tuple(float(v) for v in init_box)
+                if check_init:
+                    check_init_box(box, frame.shape)
+                tracker.init(frame, box)
+                score = None
+            else:
+                box, score = tracker.update(frame)
+        except HiftError as error:
+            if not name_failures:
+                raise
+            raise type(error)(f"{frame_name(index)}: {error}") from None
         run.seconds.append(time.perf_counter() - tick)
         run.tracker_seconds += run.seconds[-1]
         run.boxes.append(tuple(box))
