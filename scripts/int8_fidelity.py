@@ -79,7 +79,7 @@ def main() -> None:
     paths = export_onnx(model, out)
     prepared = out / "prepared.onnx"
     quant_pre_process(str(paths["search"]), str(prepared), skip_symbolic_shape=True)
-    root = q.default_data_root() / "train" / "sequences"
+    root = q.calibration_data_root() / "train" / "sequences"
     pairs = held_out_crops(root)
     reference = [foreground(c) for c in outputs(paths["template"], paths["search"], pairs)]
     graph = onnx.load(str(prepared)).graph

@@ -1,11 +1,25 @@
 """Shared test fixtures. Data in ../shared is optional: tests that need it skip with a reason."""
 
+import os
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
+
+# The library finds the peers' model files and the int8 calibration frames through these
+# variables only (it never looks beside the checkout); the tests point them at ../shared, also
+# for the commands they run in subprocesses. A variable the caller set is kept.
+SHARED_ENVIRONMENT = {
+    "HIFT_NANOTRACK_DIR": SHARED / "peers" / "nanotrack_v2",
+    "HIFT_NANOTRACK_V3_DIR": SHARED / "peers" / "nanotrack_v3",
+    "HIFT_VITTRACK_DIR": SHARED / "peers" / "vittrack",
+    "HIFT_CALIBRATION_DATA": SHARED / "data",
+}
+for _name, _folder in SHARED_ENVIRONMENT.items():
+    if _folder.is_dir():
+        os.environ.setdefault(_name, str(_folder))
 
 
 def shared_path(*parts: str) -> Path:

@@ -78,9 +78,13 @@ def test_nano_follows_a_real_target():
 
 
 def test_nano_default_folder_and_env(monkeypatch, tmp_path):
-    shared_path("peers", "nanotrack_v2")
-    monkeypatch.delenv(peers.NANO_ENV, raising=False)
+    folder = shared_path("peers", "nanotrack_v2")
+    monkeypatch.setenv(peers.NANO_ENV, str(folder))  # conftest points the variable at ../shared
     assert peers.default_nanotrack_dir().name == "nanotrack_v2"
+    monkeypatch.delenv(peers.NANO_ENV)  # no variable: no default (the library never looks beside the checkout)
+    assert peers.default_nanotrack_dir() is None
+    with pytest.raises(InputError, match=f"set \\${peers.NANO_ENV}"):
+        peers.create_peer("nano")
     monkeypatch.setenv(peers.NANO_ENV, str(tmp_path))
     with pytest.raises(InputError, match="no ONNX file"):
         peers.create_peer("nano")

@@ -23,7 +23,7 @@ def add_parser(subparsers):
     add_tracker_param_argument(parser)
     parser.add_argument("--int8", action="store_true", help="also write the int8 search graph (search_int8.onnx)")
     parser.add_argument("--calibration-data", metavar="DIR",
-                        help="data root with train/sequences for int8 calibration (default <repo>/../shared/data)")
+                        help="data root with train/sequences for int8 calibration (default: $HIFT_CALIBRATION_DATA)")
     parser.add_argument("--calibration-frames", type=int, default=48, help="calibration crops (default 48)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     return parser

@@ -14,8 +14,7 @@ def tracker_lines(names=None) -> str:
 def add_peer_arguments(parser) -> None:
     """``--nano-dir/--nano-backbone/--nano-head``, ``--nano3-dir/--nano3-backend`` and ``--vit-dir``."""
     group = parser.add_argument_group(
-        "peer model files", "default for each: its environment variable, else ../shared/peers/<folder> beside "
-        "the checkout when present")
+        "peer model files", "default for each: its environment variable")
     group.add_argument("--nano-dir", metavar="DIR", help=f"nano: folder with {NANO_BACKBONE} and {NANO_NECKHEAD} "
                        f"(${NANO_ENV}; nanotrack_v2/)")
     group.add_argument("--nano-backbone", metavar="ONNX", help="nano: the backbone ONNX file (default: in --nano-dir)")

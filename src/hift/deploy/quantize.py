@@ -21,7 +21,7 @@ vectors; its accuracy is measured on DTB70 instead (see the issue notes).
   full-range weights; with them the full range is used (on the same crops, 90% against 85%;
   everything quantized, 40% against 33%).
 - Calibration: MinMax over real crops, made like the tracker makes them: for each sequence in
-  ``../shared/data/train/sequences`` a template from its first frame's ground truth, and search
+  ``<data root>/train/sequences`` (``--calibration-data``, else ``$HIFT_CALIBRATION_DATA``) a template from its first frame's ground truth, and search
   crops of later frames around the ground truth, with the ground-truth size (so the crops look like
   the ones tracking produces). Deterministic (frames taken at a fixed stride).
 """
@@ -42,9 +42,19 @@ QUANTIZATION_VERSION = 2
 INT8_DOT_PRODUCT_FLAGS = ("amx_int8", "avx512_vnni", "avx_vnni")
 
 
-def default_data_root() -> Path:
-    """``<repo>/../shared/data`` of the checkout this package runs from."""
-    return Path(__file__).resolve().parents[3].parent / "shared" / "data"
+#: where the int8 calibration frames are when no folder is given (a data root holding train/sequences)
+CALIBRATION_ENV = "HIFT_CALIBRATION_DATA"
+
+
+def calibration_data_root(root: Optional[Union[str, Path]] = None) -> Path:
+    """``root``, else ``$HIFT_CALIBRATION_DATA``; an InputError saying how to give one when neither is set."""
+    import os
+
+    root = root or os.environ.get(CALIBRATION_ENV)
+    if not root:
+        raise InputError("int8 calibration needs real frames: pass --calibration-data DIR (or set "
+                         f"${CALIBRATION_ENV}) holding train/sequences/<name>/img + groundtruth.txt")
+    return Path(root)
 
 
 def calibration_crops(root: Optional[Union[str, Path]] = None, frames: int = DEFAULT_CALIBRATION_FRAMES,
@@ -56,7 +66,7 @@ def calibration_crops(root: Optional[Union[str, Path]] = None, frames: int = DEF
     from hift.io.ground_truth import read_boxes
     from hift.tracking.crop import context_size, crop_patch
 
-    root = Path(root) if root else default_data_root()
+    root = calibration_data_root(root)
     sequence_root = root / "train" / "sequences"
     if not sequence_root.is_dir():
         raise InputError(f"{sequence_root}: calibration frames not found (int8 needs real frames; "

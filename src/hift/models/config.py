@@ -20,7 +20,7 @@ class ModelConfig:
     backbone: Literal["alexnet", "efficientnet_lite0", "nanotrack_v3_mobilenet"] = "alexnet"
     backbone_pretrained: bool = False
     # Pretrained file of a backbone that takes one from a path (nanotrack_v3_mobilenet:
-    # nanotrackv3_state_dict.pt; empty = $HIFT_NANOTRACK_V3_DIR or ../shared/peers/nanotrack_v3).
+    # nanotrackv3_state_dict.pt; empty = $HIFT_NANOTRACK_V3_DIR).
     backbone_weights: str = ""
     # Width of the backbone's adjust neck (0 = the backbone's default; alexnet has none).
     backbone_adjust_channels: int = 0

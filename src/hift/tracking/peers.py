@@ -6,8 +6,7 @@ of tracker names that ``hift test``, ``hift bench --peer`` and the docs use (:da
 opencv-contrib. A peer missing from the installed OpenCV is an InputError saying which.
 ``nano3`` is NanoTrack v3 in this project's code (:mod:`hift.tracking.nanotrack_v3`).
 
-Model files (each an option of :class:`PeerFiles`, else an environment variable, else
-``<checkout>/../shared/peers/<folder>`` when present):
+Model files (each an option of :class:`PeerFiles`, else an environment variable):
 
 - ``nano``: NanoTrack v2's two ONNX files for ``cv2.TrackerNano`` (``$HIFT_NANOTRACK_DIR``, nanotrack_v2/);
 - ``nano3``: ``nanotrackv3_state_dict.pt`` (``$HIFT_NANOTRACK_V3_DIR``, nanotrack_v3/);
@@ -75,7 +74,7 @@ VIT_ENV = "HIFT_VITTRACK_DIR"
 
 @dataclass(frozen=True)
 class PeerFiles:
-    """Where the peers' model files are; None: the environment variable, else the shared folder."""
+    """Where the peers' model files are; None: the environment variable."""
 
     nano_dir: PathLike = None
     nano_backbone: PathLike = None
@@ -85,16 +84,10 @@ class PeerFiles:
     vit_dir: PathLike = None  # folder of vitTracker.onnx, or the file itself
 
 
-def _shared_peer_dir(folder: str) -> Optional[Path]:
-    checkout = Path(__file__).resolve().parents[3]  # src/hift/tracking/peers.py -> checkout
-    candidate = checkout.parent / "shared" / "peers" / folder
-    return candidate if candidate.is_dir() else None
-
-
 def default_nanotrack_dir() -> Optional[Path]:
-    """``$HIFT_NANOTRACK_DIR`` if set, else ``<checkout>/../shared/peers/nanotrack_v2`` if present."""
+    """``$HIFT_NANOTRACK_DIR`` if set, else None."""
     env = os.environ.get(NANO_ENV)
-    return Path(env) if env else _shared_peer_dir("nanotrack_v2")
+    return Path(env) if env else None
 
 
 def nanotrack_paths(backbone: PathLike = None, neckhead: PathLike = None,
@@ -133,7 +126,7 @@ def model_file(given: PathLike, default: PathLike, file_name: str, peer: str, op
 def vittrack_path(net: PathLike = None) -> Path:
     """Resolve VitTrack's ``vitTracker.onnx`` (a file, or a folder holding it)."""
     env = os.environ.get(VIT_ENV)
-    return model_file(net, Path(env) if env else _shared_peer_dir("vittrack"), VIT_NET, "vit", "--vit-dir", VIT_ENV)
+    return model_file(net, Path(env) if env else None, VIT_NET, "vit", "--vit-dir", VIT_ENV)
 
 
 def _factory(name: str) -> Callable:

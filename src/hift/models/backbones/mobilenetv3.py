@@ -119,14 +119,9 @@ class MobileNetV3Trunk(nn.Module):
 
 
 def default_weights_path() -> Optional[Path]:
-    """``$HIFT_NANOTRACK_V3_DIR/nanotrackv3_state_dict.pt`` if the variable is set, else
-    ``<checkout>/../shared/peers/nanotrack_v3/nanotrackv3_state_dict.pt`` if present."""
+    """``$HIFT_NANOTRACK_V3_DIR/nanotrackv3_state_dict.pt`` if the variable is set, else None."""
     env = os.environ.get(WEIGHTS_ENV)
-    if env:
-        return Path(env) / WEIGHTS_FILE
-    checkout = Path(__file__).resolve().parents[4]  # src/hift/models/backbones/<file> -> checkout
-    candidate = checkout.parent / "shared" / "peers" / "nanotrack_v3" / WEIGHTS_FILE
-    return candidate if candidate.is_file() else None
+    return Path(env) / WEIGHTS_FILE if env else None
 
 
 def read_nanotrack_v3_state(path: Union[None, str, Path] = None) -> Dict[str, torch.Tensor]:
