@@ -25,7 +25,7 @@ from typing import List, Optional, Tuple
 import cv2
 import numpy as np
 
-from hift.data.sources import Source, Track
+from hift.data.track import Source, Track
 
 TWO_PI = 2.0 * math.pi
 

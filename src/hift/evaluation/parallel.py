@@ -98,7 +98,7 @@ def _start_worker(make_tracker: Callable, threads: int, messages, counter) -> No
 def _track_in_worker(sequence: Sequence):
     """Track one sequence in a worker; errors come back as (kind, message, frame index), because
     an exception class with its own constructor may not survive the trip between processes."""
-    from hift.evaluation.experiment import track_sequence
+    from hift.evaluation.sequence_run import track_sequence
 
     messages, number = _worker["messages"], _worker["number"]
     pending, last = [0], [time.monotonic()]

@@ -29,8 +29,8 @@ from hift.tracking.backend import Prediction, TrackerBackend, as_numpy_levels
 from hift.tracking.base import Box
 from hift.tracking.crop import context_size, crop_patch, patch_to_tensor_layout
 from hift.tracking.device import resolve_device
-from hift.tracking.peers import NANO3_BACKENDS as BACKENDS
-from hift.tracking.peers import NANO3_ENV, NANO3_WEIGHTS, model_file
+from hift.tracking.peer_files import NANO3_BACKENDS as BACKENDS
+from hift.tracking.peer_files import NANO3_ENV, NANO3_WEIGHTS, model_file
 from hift.tracking.scoring import best_cell, cosine_window, smoothed_step, softmax_foreground
 
 EXEMPLAR_SIZE = 127

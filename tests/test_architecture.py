@@ -1,0 +1,111 @@
+"""The package's layering, read from the source with ast: every import counts, at module level or
+inside a function (a late import is still a dependency)."""
+
+import ast
+from pathlib import Path
+from typing import Dict, List, Set
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parents[1] / "src" / "hift"
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(PACKAGE.parent).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def _modules() -> Dict[str, Path]:
+    return {_module_name(path): path for path in sorted(PACKAGE.rglob("*.py"))}
+
+
+MODULES = _modules()
+
+
+def _imported(module: str, path: Path) -> Set[str]:
+    """The hift modules ``module`` imports anywhere in its file; ``from pkg import name`` counts as
+    ``pkg.name`` where that is a module, else as ``pkg``."""
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package.split(".")
+                anchor = anchor[:len(anchor) - (node.level - 1)]
+                base = ".".join(anchor + ([base] if base else []))
+            for alias in node.names:
+                found.add(f"{base}.{alias.name}" if f"{base}.{alias.name}" in MODULES else base)
+    return {name for name in found if name in MODULES and name != module}
+
+
+GRAPH: Dict[str, Set[str]] = {name: _imported(name, path) for name, path in MODULES.items()}
+
+
+def _in_layer(module: str, layers) -> bool:
+    return any(module == layer or module.startswith(layer + ".") for layer in layers)
+
+
+def _offenders(importers, imported) -> List[str]:
+    return sorted(f"{module} imports {target}" for module, targets in GRAPH.items() if _in_layer(module, importers)
+                  for target in targets if _in_layer(target, imported))
+
+
+def test_the_walk_sees_the_package():
+    # a walk that found nothing would pass every rule below
+    assert len(MODULES) > 50 and "hift.tracking.tracker" in MODULES
+    assert "hift.tracking.backend" in GRAPH["hift.tracking.tracker"]
+    assert "hift.deploy.backends" in GRAPH["hift.factory"]
+
+
+@pytest.mark.parametrize("layer", ["hift.evaluation", "hift.tracking", "hift.training", "hift.models",
+                                   "hift.data", "hift.io"])
+def test_library_layers_do_not_import_the_cli(layer):
+    assert _offenders([layer], ["hift.cli"]) == []
+
+
+def test_tracking_and_models_import_neither_deploy_nor_the_factory():
+    assert _offenders(["hift.tracking", "hift.models"], ["hift.deploy", "hift.factory"]) == []
+
+
+def _cycles() -> List[List[str]]:
+    """The strongly connected components of more than one module (Tarjan's algorithm)."""
+    index: Dict[str, int] = {}
+    low: Dict[str, int] = {}
+    stack: List[str] = []
+    on_stack: Set[str] = set()
+    components: List[List[str]] = []
+
+    def visit(node: str) -> None:
+        index[node] = low[node] = len(index)
+        stack.append(node)
+        on_stack.add(node)
+        for target in sorted(GRAPH[node]):
+            if target not in index:
+                visit(target)
+                low[node] = min(low[node], low[target])
+            elif target in on_stack:
+                low[node] = min(low[node], index[target])
+        if low[node] == index[node]:
+            component = []
+            while True:
+                member = stack.pop()
+                on_stack.discard(member)
+                component.append(member)
+                if member == node:
+                    break
+            if len(component) > 1:
+                components.append(sorted(component))
+
+    for name in sorted(GRAPH):
+        if name not in index:
+            visit(name)
+    return sorted(components)
+
+
+def test_no_import_cycles_between_modules():
+    assert _cycles() == []
