@@ -74,37 +74,32 @@ def test_tracking_and_models_import_neither_deploy_nor_the_factory():
 
 def _cycles() -> List[List[str]]:
     """The strongly connected components of more than one module (Tarjan's algorithm)."""
-    index: Dict[str, int] = {}
-    low: Dict[str, int] = {}
-    stack: List[str] = []
-    on_stack: Set[str] = set()
-    components: List[List[str]] = []
-
-    def visit(node: str) -> None:
-        index[node] = low[node] = len(index)
-        stack.append(node)
-        on_stack.add(node)
-        for target in sorted(GRAPH[node]):
-            if target not in index:
-                visit(target)
-                low[node] = min(low[node], low[target])
-            elif target in on_stack:
-                low[node] = min(low[node], index[target])
-        if low[node] == index[node]:
-            component = []
-            while True:
-                member = stack.pop()
-                on_stack.discard(member)
-                component.append(member)
-                if member == node:
-                    break
-            if len(component) > 1:
-                components.append(sorted(component))
-
+    state = {"index": {}, "low": {}, "stack": [], "on_stack": set(), "components": []}
     for name in sorted(GRAPH):
-        if name not in index:
-            visit(name)
-    return sorted(components)
+        if name not in state["index"]:
+            _visit(name, state)
+    return sorted(state["components"])
+
+
+def _visit(node: str, state: dict) -> None:
+    index, low, stack, on_stack = state["index"], state["low"], state["stack"], state["on_stack"]
+    index[node] = low[node] = len(index)
+    stack.append(node)
+    on_stack.add(node)
+    for target in sorted(GRAPH[node]):
+        if target not in index:
+            _visit(target, state)
+            low[node] = min(low[node], low[target])
+        elif target in on_stack:
+            low[node] = min(low[node], index[target])
+    if low[node] != index[node]:
+        return
+    component = []
+    while not component or component[-1] != node:
+        component.append(stack.pop())
+        on_stack.discard(component[-1])
+    if len(component) > 1:
+        state["components"].append(sorted(component))
 
 
 def test_no_import_cycles_between_modules():

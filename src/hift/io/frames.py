@@ -110,23 +110,27 @@ class FrameSource:
                 raise InputError(f"{text}: the stream cannot be opened (address, network, or an OpenCV build "
                                  "without FFmpeg?)")
         else:
-            path = Path(text)
-            if path.is_dir():
-                self.kind = "folder"
-                self.files = list_frames(frames_folder(path))
-            elif path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES:
-                self.kind = "image"
-                self.files = [path]
-            elif path.is_file():
-                self.kind = "video"
-                self.capture = cv2.VideoCapture(str(path))
-                ok = self.capture.isOpened()
-                if ok:  # decode the first frame now, to refuse a file that is no video; kept for iteration
-                    ok, self._first = self.capture.read()
-                if not ok:
-                    raise InputError(f"{path}: not a readable video")
-            else:
-                raise InputError(f"{path}: no such file or folder")
+            self._open_path(Path(text))
+
+    def _open_path(self, path: Path) -> None:
+        """A folder of frames, one image or a video file; anything else is an InputError."""
+        if path.is_dir():
+            self.kind = "folder"
+            self.files = list_frames(frames_folder(path))
+            return
+        if not path.is_file():
+            raise InputError(f"{path}: no such file or folder")
+        if path.suffix.lower() in IMAGE_SUFFIXES:
+            self.kind = "image"
+            self.files = [path]
+            return
+        self.kind = "video"
+        self.capture = cv2.VideoCapture(str(path))
+        ok = self.capture.isOpened()
+        if ok:  # decode the first frame now, to refuse a file that is no video; kept for iteration
+            ok, self._first = self.capture.read()
+        if not ok:
+            raise InputError(f"{path}: not a readable video")
 
     def __len__(self) -> int:
         if self.files is not None:

@@ -49,34 +49,35 @@ def parse_boxes(text: str, source: str = "<text>", values_per_line: int = 4,
     lines = text.splitlines()
     while lines and not lines[-1].strip():
         lines.pop()
-    rows: List[List[float]] = []
-    nan_lines: List[int] = []
-    for number, line in enumerate(lines, start=1):
-        stripped = line.strip().strip("[]")
-        if not stripped:
-            raise InputError(f"{source}:{number}: blank line between boxes")
-        fields = [f for f in _SEPARATORS.split(stripped) if f]
-        if len(fields) != values_per_line:
-            raise InputError(
-                f"{source}:{number}: expected {values_per_line} numbers (x,y,w,h), "
-                f"got {len(fields)}: {line.strip()[:60]!r}")
-        try:
-            row = [float(f) for f in fields]
-        except ValueError:
-            raise InputError(f"{source}:{number}: not a number in {line.strip()[:60]!r}") from None
-        if any(math.isinf(v) for v in row):
-            raise InputError(f"{source}:{number}: infinite value in {line.strip()[:60]!r}")
-        if any(math.isnan(v) for v in row):
-            if not allow_nan:
-                raise InputError(f"{source}:{number}: NaN value in {line.strip()[:60]!r}")
-            nan_lines.append(number)
-        rows.append(row)
+    rows = [_parse_line(line, number, source, values_per_line, allow_nan) for number, line in enumerate(lines, start=1)]
+    nan_lines = [number for number, row in enumerate(rows, start=1) if any(math.isnan(v) for v in row)]
     if not rows:
         raise InputError(f"{source}: no boxes in this file")
     if nan_lines and warn_nan:
         warnings.warn(ResultWarning(
             f"{source}:{nan_lines[0]}: {len(nan_lines)} line(s) with NaN values, scored as failed frames"))
     return _absurd_as_nan(np.asarray(rows, dtype=np.float64), source)
+
+
+def _parse_line(line: str, number: int, source: str, values_per_line: int, allow_nan: bool) -> List[float]:
+    """The values of one box line; anything but ``values_per_line`` finite numbers (or NaN, when
+    allowed) is an InputError naming ``source:number``."""
+    stripped = line.strip().strip("[]")
+    if not stripped:
+        raise InputError(f"{source}:{number}: blank line between boxes")
+    fields = [f for f in _SEPARATORS.split(stripped) if f]
+    if len(fields) != values_per_line:
+        raise InputError(f"{source}:{number}: expected {values_per_line} numbers (x,y,w,h), "
+                         f"got {len(fields)}: {line.strip()[:60]!r}")
+    try:
+        row = [float(f) for f in fields]
+    except ValueError:
+        raise InputError(f"{source}:{number}: not a number in {line.strip()[:60]!r}") from None
+    if any(math.isinf(v) for v in row):
+        raise InputError(f"{source}:{number}: infinite value in {line.strip()[:60]!r}")
+    if not allow_nan and any(math.isnan(v) for v in row):
+        raise InputError(f"{source}:{number}: NaN value in {line.strip()[:60]!r}")
+    return row
 
 
 ABSURD = 1e12

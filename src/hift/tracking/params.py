@@ -77,25 +77,35 @@ class TrackerParams:
         """Ranges that keep the tracker meaningful (weights and rates in [0, 1], sizes positive)."""
         from hift.errors import InputError
 
+        self._check_ranges(where)
+        for name, fixed in (("exemplar_size", FIXED_EXEMPLAR_SIZE), ("instance_size", FIXED_INSTANCE_SIZE)):
+            if getattr(self, name) != fixed:
+                raise InputError(f"{where}: {name} is fixed at {fixed} (the network's 11 x 11 output grid is decoded "
+                                 f"for a {FIXED_EXEMPLAR_SIZE} template and a {FIXED_INSTANCE_SIZE} search crop), "
+                                 f"got {getattr(self, name)}")
+        self._check_positive(where)
+        if self.online_filter not in (0, 1):
+            raise InputError(f"{where}: online_filter must be 0 (off) or 1 (on), got {self.online_filter}")
+        if self.cls1_weight + self.cls2_weight == 0:
+            raise InputError(f"{where}: cls1_weight and cls2_weight cannot both be 0")
+
+    def _check_ranges(self, where: str) -> None:
+        from hift.errors import InputError
+
         for name in ("window_influence", "lr", "template_update", "online_lr"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise InputError(f"{where}: {name} must lie in [0, 1], got {getattr(self, name)}")
         for name in ("penalty_k", "cls1_weight", "cls2_weight"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise InputError(f"{where}: {name} must be finite and >= 0, got {getattr(self, name)}")
-        for name, fixed in (("exemplar_size", FIXED_EXEMPLAR_SIZE), ("instance_size", FIXED_INSTANCE_SIZE)):
-            if getattr(self, name) != fixed:
-                raise InputError(f"{where}: {name} is fixed at {fixed} (the network's 11 x 11 output grid is decoded "
-                                 f"for a {FIXED_EXEMPLAR_SIZE} template and a {FIXED_INSTANCE_SIZE} search crop), "
-                                 f"got {getattr(self, name)}")
+
+    def _check_positive(self, where: str) -> None:
+        from hift.errors import InputError
+
         for name in ("context_amount", "min_size", "template_update_every",
                      "online_sigma", "online_lambda", "online_mask"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise InputError(f"{where}: {name} must be positive, got {getattr(self, name)}")
-        if self.online_filter not in (0, 1):
-            raise InputError(f"{where}: online_filter must be 0 (off) or 1 (on), got {self.online_filter}")
-        if self.cls1_weight + self.cls2_weight == 0:
-            raise InputError(f"{where}: cls1_weight and cls2_weight cannot both be 0")
 
     def to_dict(self) -> dict:
         return asdict(self)

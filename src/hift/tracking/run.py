@@ -57,47 +57,57 @@ def run_tracker(tracker, frames: Iterable[Tuple[int, Union[np.ndarray, FrameErro
     start = time.perf_counter()
     first_shape = None
     for index, frame in frames:
-        problem = None
-        if isinstance(frame, FrameError):
-            problem = frame
-        elif first_shape is not None and frame.shape[:2] != first_shape:
-            problem = FrameError(
-                f"{frame_name(index)}: frame is {frame.shape[1]}x{frame.shape[0]}, the first frame "
-                f"{first_shape[1]}x{first_shape[0]}", index)
+        problem = _frame_problem(index, frame, first_shape, frame_name)
         if problem is not None:
             if first_shape is None or not skip_bad_frames:
                 run.error = problem
                 break
             run.skipped.append(index)
-            run.boxes.append(run.boxes[-1])
-            run.scores.append(None)
-            run.seconds.append(0.0)
+            _keep(run, run.boxes[-1], None, 0.0)
             if on_frame is not None:
                 on_frame(index, None, run.boxes[-1])
             continue
         tick = time.perf_counter()
         try:
-            if first_shape is None:
-                first_shape = frame.shape[:2]
-                box = tuple(float(v) for v in init_box)
-                if check_init:
-                    check_init_box(box, frame.shape)
-                tracker.init(frame, box)
-                score = None
-            else:
-                box, score = tracker.update(frame)
+            box, score = _step(tracker, frame, init_box if first_shape is None else None, check_init)
         except HiftError as error:
             if not name_failures:
                 raise
             raise type(error)(f"{frame_name(index)}: {error}") from None
-        run.seconds.append(time.perf_counter() - tick)
-        run.tracker_seconds += run.seconds[-1]
-        run.boxes.append(tuple(box))
-        run.scores.append(score)
+        _keep(run, box, score, time.perf_counter() - tick)
+        first_shape = first_shape or frame.shape[:2]
         if on_frame is not None:
             on_frame(index, frame, box)
     run.wall_seconds = time.perf_counter() - start
     return run
+
+
+def _frame_problem(index: int, frame, first_shape, frame_name: Callable[[int], str]) -> Optional[FrameError]:
+    """Why ``frame`` cannot be tracked (it did not decode, or its size is not the first frame's), or None."""
+    if isinstance(frame, FrameError):
+        return frame
+    if first_shape is not None and frame.shape[:2] != first_shape:
+        return FrameError(f"{frame_name(index)}: frame is {frame.shape[1]}x{frame.shape[0]}, the first frame "
+                          f"{first_shape[1]}x{first_shape[0]}", index)
+    return None
+
+
+def _step(tracker, frame: np.ndarray, init_box: Optional[Sequence[float]], check_init: bool):
+    """(box, score) of one frame: ``init`` with ``init_box`` on the first (score None), else ``update``."""
+    if init_box is None:
+        return tracker.update(frame)
+    box = tuple(float(v) for v in init_box)
+    if check_init:
+        check_init_box(box, frame.shape)
+    tracker.init(frame, box)
+    return box, None
+
+
+def _keep(run: TrackRun, box, score: Optional[float], seconds: float) -> None:
+    run.boxes.append(tuple(box))
+    run.scores.append(score)
+    run.seconds.append(seconds)
+    run.tracker_seconds += seconds
 
 
 def format_boxes(boxes: Iterable[Sequence[float]], decimals: Optional[int] = None) -> str:
