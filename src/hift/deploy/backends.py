@@ -63,9 +63,6 @@ class FusedBackend(EagerBackend):
         # there would be a bias shared by every frame, unlike the per-frame rounding of the search
         return self.template_model.extract(EagerBackend._tensor(self, patch))
 
-    def _search_levels(self, patch: np.ndarray):
-        return self.model.extract(self._tensor(patch))
-
     def _tune_for(self, search_patch: np.ndarray) -> None:
         size = search_patch.shape[:2]
         if not self.tune or size in self._tuned_sizes or self.device.type != "cpu":
