@@ -12,11 +12,11 @@ from typing import Any, Mapping, NamedTuple, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
+from hift.io.frames import as_bgr
 from hift.models.grid import OFFSET as GRID_OFFSET, STRIDE as GRID_STRIDE, decode_loc_to_center_boxes
 from hift.tracking.backend import TrackerBackend
 from hift.tracking.crop import context_size, crop_patch
 from hift.tracking.device import resolve_device
-from hift.io.frames import as_bgr
 from hift.tracking.locator import Choice, NetworkLocator, locator_for
 from hift.tracking.params import TrackerParams
 from hift.tracking.scoring import best_cell, combined_score, cosine_window, smoothed_step
