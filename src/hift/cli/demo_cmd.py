@@ -187,7 +187,8 @@ def _add_scores(lines, result, ground_truth, label: str, out: Path) -> None:
 
 
 def run(args) -> int:
-    from hift.cli.common import build_hift_tracker, set_threads
+    from hift.cli.common import set_threads
+    from hift.factory import build_tracker
     from hift.io.atomic import ensure_folder, write_text_atomic
     from hift.tracking.run import format_boxes
 
@@ -205,7 +206,7 @@ def run(args) -> int:
     ensure_folder(out)
     video_path = _check_video_outputs(args, out)
     window, stream = _open_window(args, label, clip[0], init_box)
-    tracker = build_hift_tracker(args.weights, args.device, args.backend, args.param)
+    tracker = build_tracker(args.weights, backend=args.backend, device=args.device, params=args.param)
     result, codec_note = _track_into_video(tracker, (stream,) + clip[1:], init_box, video_path, args, window)
     stopped = window is not None and window.closed_by_user
     if stopped and ground_truth is not None:  # scored over the frames tracked before the window closed

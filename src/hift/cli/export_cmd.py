@@ -23,7 +23,7 @@ def add_parser(subparsers):
     add_tracker_param_argument(parser)
     parser.add_argument("--int8", action="store_true", help="also write the int8 search graph (search_int8.onnx)")
     parser.add_argument("--calibration-data", metavar="DIR",
-                        help="data root with train/sequences for int8 calibration (default <repo>/../shared/data)")
+                        help="data root with train/sequences for int8 calibration (default: $HIFT_CALIBRATION_DATA)")
     parser.add_argument("--calibration-frames", type=int, default=48, help="calibration crops (default 48)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     return parser
@@ -32,7 +32,7 @@ def add_parser(subparsers):
 def run(args) -> int:
     from pathlib import Path
 
-    from hift.cli.common import resolve_weights
+    from hift.factory import resolve_weights
     from hift.deploy.onnx_export import export_onnx
     from hift.io.checkpoint import load_model
 
@@ -84,7 +84,7 @@ def _require_onnx_extra(int8: bool) -> None:
 
 
 def _export_checkpoint(args) -> int:
-    from hift.cli.common import parse_params, resolve_weights
+    from hift.factory import parse_params, resolve_weights
     from hift.io.checkpoint import read_checkpoint, save_inference_copy
     from hift.tracking.tracker import tracker_params_from_checkpoint
 

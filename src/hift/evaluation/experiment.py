@@ -14,53 +14,16 @@ script: the clock covers ``init``/``update`` only, not reading the frame.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, List, Optional, Sequence as Seq, Tuple, Union
+from typing import Callable, List, Optional, Union
 
-import numpy as np
-
-from hift.errors import FrameError, HiftError, InputError
+from hift.errors import FrameError, HiftError
 from hift.evaluation.benchmarks import Benchmark, Sequence
+from hift.evaluation.sequence_run import axis_aligned_init_box, first_box, track_sequence  # noqa: F401
 from hift.evaluation.results import parse_boxes, result_path, time_path, write_boxes, write_times
 from hift.io.atomic import remove_stale_temporaries as remove_stale_files
-from hift.io.frames import read_image
 from hift.tracking.base import Box, Tracker
-
-
-def axis_aligned_init_box(region: Seq[float]) -> Box:
-    """HiFT's first-frame box from a ground-truth region (4 values x,y,w,h or an 8-value polygon).
-
-    pysot's ``get_axis_aligned_bbox`` gives (cx, cy, w, h) with cx = x + w / 2 for a box; HiFT's
-    test script turns it into ``(cx - (w - 1) / 2, cy - (h - 1) / 2, w, h)``.
-    """
-    region = np.asarray(region, dtype=np.float64).ravel()
-    if region.size == 8:
-        xs, ys = region[0::2], region[1::2]
-        cx, cy = float(np.mean(xs)), float(np.mean(ys))
-        x1, x2, y1, y2 = xs.min(), xs.max(), ys.min(), ys.max()
-        a1 = np.linalg.norm(region[0:2] - region[2:4]) * np.linalg.norm(region[2:4] - region[4:6])
-        a2 = (x2 - x1) * (y2 - y1)
-        s = np.sqrt(a1 / a2)
-        w, h = float(s * (x2 - x1) + 1), float(s * (y2 - y1) + 1)
-    elif region.size == 4:
-        x, y, w, h = (float(v) for v in region)
-        cx, cy = x + w / 2, y + h / 2
-    else:
-        raise InputError(f"a ground-truth region has 4 or 8 values, got {region.size}")
-    return (cx - (w - 1) / 2, cy - (h - 1) / 2, w, h)
-
-
-def first_box(sequence: Sequence) -> Box:
-    """The init box of ``sequence``; a missing or empty first ground truth is an InputError."""
-    gt = sequence.ground_truth[0]
-    where = f"{sequence.annotation_path}:1" if sequence.annotation_path else f"{sequence.name} frame 1"
-    if np.any(np.isnan(gt)):
-        raise InputError(f"{where}: the ground truth of frame 1 is NaN, so the tracker cannot be initialised")
-    if not (gt[2] > 0 and gt[3] > 0):
-        raise InputError(f"{where}: the ground truth of frame 1 has size {gt[2]:g}x{gt[3]:g}, so the tracker cannot be initialised")
-    return axis_aligned_init_box(gt)
 
 
 def is_finished(result_file: Path, n_frames: int) -> bool:
@@ -84,38 +47,6 @@ def remove_stale_temporaries(result_file: Path) -> List[Path]:
     for stem in (result_file.stem, time_path(result_file).stem):
         removed += remove_stale_files(result_file.parent, stem)
     return removed
-
-
-def track_sequence(tracker: Tracker, sequence: Sequence,
-                   on_frame: Optional[Callable[[], None]] = None) -> Tuple[List[Box], List[float]]:
-    """Run ``tracker`` over ``sequence``: its boxes (first = init box) and seconds per frame."""
-    if len(sequence.frame_paths) != len(sequence):
-        raise InputError(f"{sequence.name}: {len(sequence.frame_paths)} frames for {len(sequence)} ground-truth boxes")
-    init_box = first_box(sequence)
-    boxes: List[Box] = []
-    seconds: List[float] = []
-    first_shape = None
-    for index, path in enumerate(sequence.frame_paths):
-        frame = read_image(path)
-        if first_shape is None:
-            first_shape = frame.shape[:2]
-        elif frame.shape[:2] != first_shape:  # some peers would fail deep inside OpenCV, others go on blindly
-            raise FrameError(f"{path}: frame is {frame.shape[1]}x{frame.shape[0]}, the first frame "
-                             f"{first_shape[1]}x{first_shape[0]}", index)
-        tic = time.perf_counter()
-        try:
-            if index == 0:
-                tracker.init(frame, init_box)
-                box = init_box
-            else:
-                box, _score = tracker.update(frame)
-        except HiftError as error:  # name the frame the tracker failed on
-            raise type(error)(f"{path}: {error}") from None
-        seconds.append(time.perf_counter() - tic)
-        boxes.append(tuple(float(v) for v in box))  # type: ignore[arg-type]
-        if on_frame is not None:
-            on_frame()
-    return boxes, seconds
 
 
 @dataclass

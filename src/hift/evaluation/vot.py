@@ -439,36 +439,23 @@ def read_seconds(trajectory_file: Path) -> Optional[np.ndarray]:
     return read_times(path)
 
 
-def run_protocol(args) -> int:
-    """``hift test --protocol vot``: the supervised run of every sequence, written as vot-toolkit writes it."""
-    import sys
-
-    from hift.cli.common import load_benchmark_for
-    from hift.cli.test_cmd import TrackerMaker
+def run_benchmark_supervised(make_tracker: Callable, benchmark: Benchmark, results_dir: Union[str, Path], name: str,
+                             on_sequence: Optional[Callable[[str, int], None]] = None) -> int:
+    """The supervised run (VOT's reset-based protocol) of every sequence of ``benchmark`` with a
+    fresh ``make_tracker()`` each, written as vot-toolkit writes it under
+    ``results_dir/<benchmark>/<name>/baseline``; ``on_sequence(sequence, failures)`` after each.
+    Returns the number of frames run."""
     from hift.io.atomic import write_text_atomic
     from hift.io.frames import read_image
 
-    unsupported = [o for o, v in (("--workers", args.workers > 1), ("--shard", args.shard), ("--resume", args.resume),
-                                  ("--segments", getattr(args, "segments", None))) if v]
-    if unsupported:
-        raise InputError(f"--protocol vot runs one process over every sequence; not with {', '.join(unsupported)}")
-    if is_vot_dataset(args.dataset):
-        benchmark = load_vot(args.dataset, Path(args.root), args.sequences and
-                             [n.strip() for v in args.sequences for n in v.split(",")])
-    else:
-        benchmark = load_benchmark_for(args.dataset, args.root, args.sequences, None, frames=True)
-    make_tracker, name = TrackerMaker(args), args.name or args.tracker
     frames_total = 0
     for sequence in benchmark:
         regions, size = sequence_regions(sequence)
         trajectory, seconds = run_supervised(make_tracker(), sequence.frame_paths, regions, size, read_image)
-        target = trajectory_path(Path(args.results), benchmark.name, name, sequence.name)
+        target = trajectory_path(Path(results_dir), benchmark.name, name, sequence.name)
         write_text_atomic(target.with_name(target.stem + "_time.value"), "".join(f"{t:.6f}\n" for t in seconds))
         write_text_atomic(target, format_trajectory(trajectory))
         frames_total += len(trajectory)
-        failures = sum(1 for e in trajectory if entry_region(e) is None and e == FAILURE)
-        if not args.quiet:
-            print(f"hift test: {sequence.name}: {failures} failures", file=sys.stderr)
-    print(f"hift test: {name} on {benchmark.name} (vot protocol): {len(benchmark)} sequences, {frames_total} frames; "
-          f"trajectories in {Path(args.results) / benchmark.name / name / 'baseline'}")
-    return 0
+        if on_sequence is not None:
+            on_sequence(sequence.name, sum(1 for e in trajectory if entry_region(e) is None and e == FAILURE))
+    return frames_total

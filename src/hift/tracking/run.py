@@ -8,16 +8,18 @@ from typing import Callable, Iterable, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from hift.errors import FrameError
+from hift.errors import FrameError, HiftError
 from hift.tracking.boxes import check_init_box
 
 
 @dataclass
 class TrackRun:
-    """Boxes (x, y, w, h) per frame, the first being the init box; scores (None for frame 0)."""
+    """Boxes (x, y, w, h) per frame, the first being the init box; scores (None for frame 0);
+    seconds of the tracker's ``init``/``update`` per frame (0 for a skipped frame)."""
 
     boxes: List[Tuple[float, float, float, float]] = field(default_factory=list)
     scores: List[Optional[float]] = field(default_factory=list)
+    seconds: List[float] = field(default_factory=list)
     tracker_seconds: float = 0.0
     wall_seconds: float = 0.0
     skipped: List[int] = field(default_factory=list)
@@ -33,53 +35,79 @@ class TrackRun:
         return self.frames / self.tracker_seconds if self.tracker_seconds > 0 else float("nan")
 
 
+OnFrame = Callable[[int, Optional[np.ndarray], Tuple[float, ...]], None]
+
+
 def run_tracker(tracker, frames: Iterable[Tuple[int, Union[np.ndarray, FrameError]]], init_box: Sequence[float],
                 skip_bad_frames: bool = False, frame_name: Callable[[int], str] = str,
-                on_frame: Optional[Callable[[int, Optional[np.ndarray], Tuple[float, ...]], None]] = None) -> TrackRun:
-    """Init ``tracker`` on the first frame with ``init_box`` and update it on every later frame.
+                on_frame: Optional[OnFrame] = None, check_init: bool = True,
+                name_failures: bool = False) -> TrackRun:
+    """Init ``tracker`` on the first frame with ``init_box`` and update it on every later frame:
+    the one frame loop of ``hift track``, ``hift test``, ``hift bench`` and training validation.
 
     A frame that does not decode, or whose size differs from the first frame's, stops the run:
     ``run.error`` holds the reason and ``run.boxes`` what was tracked before it. With
     ``skip_bad_frames`` such a frame repeats the last box instead and its index is counted in
     ``run.skipped``, and ``on_frame`` gets None for its frame. The first frame must be good.
+    ``check_init``: check ``init_box`` against the first frame as a user-given ``--init`` (off
+    where the caller checked it already); ``name_failures``: a HiftError of the tracker itself is
+    raised again with ``frame_name`` of its frame in front.
     """
     run = TrackRun()
     start = time.perf_counter()
     first_shape = None
     for index, frame in frames:
-        problem = None
-        if isinstance(frame, FrameError):
-            problem = frame
-        elif first_shape is not None and frame.shape[:2] != first_shape:
-            problem = FrameError(
-                f"{frame_name(index)}: frame is {frame.shape[1]}x{frame.shape[0]}, the first frame "
-                f"{first_shape[1]}x{first_shape[0]}", index)
+        problem = _frame_problem(index, frame, first_shape, frame_name)
         if problem is not None:
             if first_shape is None or not skip_bad_frames:
                 run.error = problem
                 break
             run.skipped.append(index)
-            run.boxes.append(run.boxes[-1])
-            run.scores.append(None)
+            _keep(run, run.boxes[-1], None, 0.0)
             if on_frame is not None:
                 on_frame(index, None, run.boxes[-1])
             continue
         tick = time.perf_counter()
-        if first_shape is None:
-            first_shape = frame.shape[:2]
-            box = tuple(float(v) for v in init_box)
-            check_init_box(box, frame.shape)
-            tracker.init(frame, box)
-            score = None
-        else:
-            box, score = tracker.update(frame)
-        run.tracker_seconds += time.perf_counter() - tick
-        run.boxes.append(tuple(box))
-        run.scores.append(score)
+        try:
+            box, score = _step(tracker, frame, init_box if first_shape is None else None, check_init)
+        except HiftError as error:
+            if not name_failures:
+                raise
+            raise type(error)(f"{frame_name(index)}: {error}") from None
+        _keep(run, box, score, time.perf_counter() - tick)
+        first_shape = first_shape or frame.shape[:2]
         if on_frame is not None:
             on_frame(index, frame, box)
     run.wall_seconds = time.perf_counter() - start
     return run
+
+
+def _frame_problem(index: int, frame, first_shape, frame_name: Callable[[int], str]) -> Optional[FrameError]:
+    """Why ``frame`` cannot be tracked (it did not decode, or its size is not the first frame's), or None."""
+    if isinstance(frame, FrameError):
+        return frame
+    if first_shape is not None and frame.shape[:2] != first_shape:
+        return FrameError(f"{frame_name(index)}: frame is {frame.shape[1]}x{frame.shape[0]}, the first frame "
+                          f"{first_shape[1]}x{first_shape[0]}", index)
+    return None
+
+
+def _step(tracker, frame: np.ndarray, init_box: Optional[Sequence[float]], check_init: bool):
+    """(box, score) of one frame: ``init`` with ``init_box`` on the first (score None), else ``update``."""
+    if init_box is None:
+        return tracker.update(frame)
+    box = tuple(float(v) for v in init_box)
+    if check_init:
+        check_init_box(box, frame.shape)
+    tracker.init(frame, box)
+    return box, None
+
+
+def _keep(run: TrackRun, box, score: Optional[float], seconds: float) -> None:
+    run.boxes.append(tuple(box))
+    run.scores.append(score)
+    run.seconds.append(seconds)
+    run.tracker_seconds += seconds
 
 
 def format_boxes(boxes: Iterable[Sequence[float]], decimals: Optional[int] = None) -> str:
