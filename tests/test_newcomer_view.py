@@ -209,10 +209,10 @@ def test_demo_takes_show_save_video_and_overlay(tmp_path, dummy_video, monkeypat
 
 
 def test_demo_show_without_a_window_fails_before_the_model_loads(tmp_path, monkeypatch, capsys):
-    import hift.cli.common as common
+    import hift.factory as factory
 
     monkeypatch.setattr(display, "window_system", lambda: None)
-    monkeypatch.setattr(common, "build_hift_tracker", lambda *a, **k: pytest.fail("the model was loaded"))
+    monkeypatch.setattr(factory, "build_tracker", lambda *a, **k: pytest.fail("the model was loaded"))
     assert main(["demo", "--out", str(tmp_path / "out"), "--show"]) == 2
     assert "hift-tracker[gui]" in capsys.readouterr().err
 
