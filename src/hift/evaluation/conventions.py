@@ -43,12 +43,12 @@ three above, which score any result file; ``ALL_CONVENTIONS`` every one ``hift e
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Iterable, List, Optional, Sequence
 
 import numpy as np
 
 from hift.errors import InputError
+from hift.evaluation.scores import NORM_PRECISION_AT, PRECISION_AT, SequenceScores  # noqa: F401 (re-exported)
 
 CONVENTIONS = ("hift", "pysot", "got10k")
 #: Every convention of ``hift eval --convention``.
@@ -90,8 +90,6 @@ PRECISION_THRESHOLDS = np.arange(0, 51, 1)
 #: Normalized centre distance thresholds, 0.00..0.50.
 NORM_PRECISION_THRESHOLDS = np.arange(0, 51, 1) / 100.0
 
-PRECISION_AT = 20          # index of 20 px in PRECISION_THRESHOLDS
-NORM_PRECISION_AT = 20     # index of 0.20 in NORM_PRECISION_THRESHOLDS
 
 
 def check_convention(convention: str, known: Sequence[str] = CONVENTIONS) -> str:
@@ -170,32 +168,6 @@ def success_mask(ground_truth: np.ndarray, convention: str) -> np.ndarray:
         if convention == "pysot":
             return np.all(gt > 0, axis=1)
         return np.all(gt[:, 2:4] > 0, axis=1)
-
-
-@dataclass
-class SequenceScores:
-    """Curves of one sequence (or a mean of sequences) under one convention."""
-
-    success_curve: np.ndarray          # (21,)
-    precision_curve: np.ndarray        # (51,)
-    norm_precision_curve: np.ndarray   # (51,)
-    n_frames: int                      # frames in the denominator
-    average_overlap: Optional[float] = None  # mean IoU over scored frames, where the convention defines it
-
-    @property
-    def success_auc(self) -> float:
-        """Mean of the 21 success values (area under the success curve)."""
-        return float(np.mean(self.success_curve))
-
-    @property
-    def precision_20(self) -> float:
-        """Precision at 20 px."""
-        return float(self.precision_curve[PRECISION_AT])
-
-    @property
-    def norm_precision_20(self) -> float:
-        """Normalized precision at 0.2."""
-        return float(self.norm_precision_curve[NORM_PRECISION_AT])
 
 
 def _pysot_like_scores(result: np.ndarray, gt: np.ndarray, convention: str,

@@ -27,7 +27,7 @@ import numpy as np
 from hift.errors import InputError
 from hift.evaluation.benchmarks import Benchmark, Sequence
 from hift.evaluation.conventions import SequenceScores
-from hift.evaluation.report import Report, TrackerScores
+from hift.evaluation.report_data import Report, TrackerScores
 from hift.evaluation.results import find_time_file, read_boxes, read_times
 
 #: got10k's overlap thresholds of the success curve.

@@ -35,7 +35,7 @@ from typing import Optional
 import numpy as np
 
 from hift.errors import InputError
-from hift.evaluation.conventions import SequenceScores
+from hift.evaluation.scores import SequenceScores
 from hift.evaluation.results import ResultWarning
 
 #: pytracking's overlap thresholds, ``torch.arange(0.0, 1.05, 0.05, dtype=torch.float64)`` as torch

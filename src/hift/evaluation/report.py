@@ -10,7 +10,6 @@ convention used, since the conventions disagree from the 3rd or 4th decimal on.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence as Seq, Union
 
@@ -19,6 +18,7 @@ import numpy as np
 from hift.errors import InputError
 from hift.evaluation import conventions as conv
 from hift.evaluation.benchmarks import Benchmark
+from hift.evaluation.report_data import Report, TrackerScores  # noqa: F401 (re-exported)
 from hift.evaluation.results import find_time_file, fit_to_frames, read_boxes, read_times
 
 CONVENTION_NOTES = {
@@ -33,69 +33,6 @@ CONVENTION_NOTES = {
     "vot": "vot (vot-toolkit supervised experiment: re-initialised 5 frames after a zero-overlap failure; accuracy "
            "leaves out 10 frames after each initialisation; EAO over the dataset's sequence-length interval)",
 }
-
-
-@dataclass
-class TrackerScores:
-    """One tracker on one dataset (or the mean over datasets)."""
-
-    name: str
-    overall: conv.SequenceScores
-    fps: Optional[float]
-    per_sequence: Dict[str, conv.SequenceScores] = field(default_factory=dict)
-    attributes: Dict[str, conv.SequenceScores] = field(default_factory=dict)
-    attribute_counts: Dict[str, int] = field(default_factory=dict)
-    n_sequences: int = 0
-    values: Dict[str, float] = field(default_factory=dict)   # measures beyond OPE's (AO, EAO, ...)
-
-    def value(self, key: str) -> Optional[float]:
-        """The measure ``key`` of :data:`conventions.MEASURE_NAMES` (None where unknown)."""
-        if key in self.values:
-            return self.values[key]
-        if key == "fps":
-            return self.fps
-        return getattr(self, key) if self.overall is not None else None
-
-    @property
-    def success_auc(self) -> float:
-        return self.overall.success_auc
-
-    @property
-    def precision_20(self) -> float:
-        return self.overall.precision_20
-
-    @property
-    def norm_precision_20(self) -> float:
-        return self.overall.norm_precision_20
-
-
-@dataclass
-class Report:
-    """Scores of several trackers on one dataset (``dataset`` may be ``mean(A, B)``)."""
-
-    dataset: str
-    convention: str
-    trackers: Dict[str, TrackerScores]
-    n_sequences: int
-    attribute_names: Dict[str, str] = field(default_factory=dict)
-    notes: List[str] = field(default_factory=list)
-
-    @property
-    def measures(self) -> Seq[str]:
-        """The measures of this report's convention (the table columns), FPS last."""
-        return conv.CONVENTION_MEASURES[self.convention]
-
-    def ranked(self, key: Optional[str] = None) -> List[TrackerScores]:
-        """Trackers sorted by ``key`` (default: the convention's first measure; best first), ties by name."""
-        key = key or self.measures[0]
-        sign = 1.0 if key in ("robustness", "failures") else -1.0  # fewer failures rank first
-
-        def order(t: TrackerScores):
-            value = t.value(key)
-            undefined = value is None or not np.isfinite(value)  # an undefined score (EAO) ranks last
-            return (undefined, 0.0 if undefined else sign * float(value), t.name)
-
-        return sorted(self.trackers.values(), key=order)
 
 
 def dataset_results_dir(results_dir: Union[str, Path], dataset: str) -> Path:

@@ -395,7 +395,7 @@ def sequence_regions(sequence: Sequence) -> Tuple[List[Region], Optional[Tuple[i
 
 def evaluate_vot(benchmark: Benchmark, folder: Path, names: Seq[str], interval: Tuple[int, int] = EAO_INTERVAL):
     """The ``vot`` report: accuracy, robustness, failures and EAO of each tracker's trajectories."""
-    from hift.evaluation.report import Report, TrackerScores
+    from hift.evaluation.report_data import Report, TrackerScores
 
     report = Report(benchmark.name, "vot", {}, len(benchmark))
     report.notes.append(f"EAO over sequence lengths {interval[0]}..{interval[1]}")

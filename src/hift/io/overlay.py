@@ -109,6 +109,16 @@ def map_legend(scores: np.ndarray) -> str:
     return f"map: {MAP_NAME} {float(np.min(scores)):.2f}-{float(np.max(scores)):.2f} (blue-red)"
 
 
+def draw_box(frame: np.ndarray, box: Sequence[float], colour=(0, 255, 0), thickness: int = 2) -> None:
+    """Draw an (x, y, w, h) box in place; non-finite boxes are skipped."""
+    import cv2
+
+    if not np.all(np.isfinite(box)):
+        return
+    x, y, w, h = (int(round(v)) for v in box)
+    cv2.rectangle(frame, (x, y), (x + w, y + h), colour, thickness)
+
+
 def render_view(frame: np.ndarray, box: Optional[Sequence[float]] = None, frame_number: int = 1,
                 score: Optional[float] = None, *, ground_truth: Optional[Sequence[float]] = None,
                 score_map=None, fps: Optional[float] = None, backend: str = "", status: str = "",
@@ -116,8 +126,6 @@ def render_view(frame: np.ndarray, box: Optional[Sequence[float]] = None, frame_
     """A copy of ``frame`` with what the live window and saved videos show: the heat map of
     ``score_map`` (a :class:`hift.tracking.tracker.ScoreMap`) where given, the ground truth (white,
     thin) and the box (green), and the caption of :func:`caption_lines` with a legend."""
-    from hift.io.video import draw_box
-
     canvas = frame.copy() if score_map is None else blend_score_map(frame, score_map.scores, score_map.region)
     legend = []
     if box is not None:

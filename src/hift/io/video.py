@@ -18,6 +18,7 @@ import numpy as np
 
 from hift.errors import HiftError, InputError
 from hift.io.atomic import atomic_path, check_writable, is_special_file
+from hift.io.overlay import draw_box  # noqa: F401 (re-exported)
 
 GREEN = (0, 255, 0)
 WHITE = (255, 255, 255)
@@ -27,14 +28,6 @@ H264_CONTAINERS = (".mp4", ".mov", ".mkv")
 CONTAINERS_HINT = ".mp4, .avi, .mkv or .mov"
 NO_H264_NOTE = ("this OpenCV build has no H.264 encoder, so the video is MPEG-4 Part 2 (mp4v), which most browsers "
                 "do not play (VLC and ffmpeg do; `ffmpeg -i IN -c:v libx264 OUT.mp4` converts it)")
-
-
-def draw_box(frame: np.ndarray, box: Sequence[float], colour=GREEN, thickness: int = 2) -> None:
-    """Draw an (x, y, w, h) box in place; non-finite boxes are skipped."""
-    if not np.all(np.isfinite(box)):
-        return
-    x, y, w, h = (int(round(v)) for v in box)
-    cv2.rectangle(frame, (x, y), (x + w, y + h), colour, thickness)
 
 
 def _no_space(folder: Path) -> bool:
