@@ -137,7 +137,7 @@ def test_an_inaccurate_or_slower_algorithm_is_not_chosen():
 def test_choices_that_move_the_network_output_are_undone(monkeypatch):
     # each layer's choice passes alone (reported as accurate), but the chosen algorithm adds 0.1%
     # noise: the step's check against float64 must fall back until the step is accurate again
-    from hift.deploy import fuse
+    from hift.deploy import conv_algorithms, fuse, tuning
 
     torch.manual_seed(4)
     source = _randomise_batchnorm(build_model(ModelConfig()))
@@ -159,10 +159,10 @@ def test_choices_that_move_the_network_output_are_undone(monkeypatch):
         with torch.inference_mode():
             return fast.head_forward(fast.extract(search), template)
 
-    monkeypatch.setattr(fuse, "measure_algorithms", lambda conv, shape, candidates, channels_last: {
+    monkeypatch.setattr(tuning, "measure_algorithms", lambda conv, shape, candidates, channels_last: {
         name: {"seconds": 0.5 if name == "winograd_2x2_3x3" else 1.0, "error_ratio": 1.0}
         for name in candidates if name in ("direct", "winograd_2x2_3x3")})
-    monkeypatch.setattr(fuse, "choose_in_place", lambda layers, step: None)
+    monkeypatch.setattr(tuning, "choose_in_place", lambda layers, step: None)
     # unskewed, Winograd's own rounding is within the budget: the choice is kept
     fast = inference_copy(source)
     kept = tune_convolutions(fast, search, template, use_cache=False)
@@ -170,7 +170,7 @@ def test_choices_that_move_the_network_output_are_undone(monkeypatch):
     assert not any("reverted_from" in entry for entry in kept)
     accurate = tuned_step(fast)
 
-    monkeypatch.setattr(fuse, "run_convolution", noisy)
+    monkeypatch.setattr(conv_algorithms, "run_convolution", noisy)
     fast = inference_copy(source)
     report = tune_convolutions(fast, search, template, use_cache=False)
     undone = [entry for entry in report if entry.get("reverted_from") == "winograd_2x2_3x3"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from hift.errors import InputError
 
-BACKENDS = ("eager", "fused", "onnxruntime", "int8")
+BACKENDS = ("auto", "eager", "fused", "onnxruntime", "int8", "openvino")
 
 
 def _backbones():
@@ -30,10 +30,11 @@ def add_parser(subparsers):
     parser.add_argument("--backbone", choices=_backbones(),
                         help="without --weights: the shipped model when it has this backbone, else random "
                              "weights of the published architecture on it (said in the output)")
-    parser.add_argument("--backend", default="fused", choices=BACKENDS, help="default: fused")
-    parser.add_argument("--compare", choices=BACKENDS, metavar="BACKEND",
-                        help="also time this backend in the same run (interleaved) and give the ratio of the medians, "
-                             "e.g. --compare eager")
+    parser.add_argument("--backend", default="auto", choices=BACKENDS,
+                        help="default: auto (the fastest of fused, onnxruntime and openvino measured here, cached)")
+    parser.add_argument("--compare", choices=BACKENDS, metavar="BACKEND", nargs="+",
+                        help="also time these backends in the same run (interleaved) and give the ratios of the "
+                             "medians, e.g. --compare eager, or --compare fused onnxruntime openvino")
     parser.add_argument("--published", action="store_true",
                         help="time the published tracker (no online filter, no template update) instead of the "
                              "model's own tracker parameters, which is what hift track runs")

@@ -74,10 +74,10 @@ def parse_params(items) -> dict:
     return overrides
 
 
-def build_hift_tracker(weights: Optional[str], device: str = "auto", backend: str = "fused", params=None):
+def build_hift_tracker(weights: Optional[str], device: str = "auto", backend: str = "auto", params=None):
     """A HiFTTracker for a checkpoint path (or the shipped default) on ``device``, with the
     checkpoint's tracker parameters and the ``--param`` overrides ``params``, run by ``backend``
-    (the commands' default: fused)."""
+    (the commands' default: auto, the fastest measured here)."""
     from hift.deploy.backends import is_exported_folder, make_backend
     from hift.tracking.tracker import HiFTTracker, load_for_tracking
 
@@ -95,10 +95,16 @@ def _exported_tracker(folder: str, device: str, backend: str, params):
     from hift.tracking.params import TrackerParams
     from hift.tracking.tracker import HiFTTracker
 
-    if backend not in ("onnxruntime", "int8"):
-        raise InputError(f"{folder}: an exported ONNX folder runs with --backend onnxruntime or int8, not {backend}")
+    backend = "onnxruntime" if backend == "auto" else backend
+    if backend not in ("onnxruntime", "int8", "openvino"):
+        raise InputError(f"{folder}: an exported ONNX folder runs with --backend onnxruntime or int8 (or openvino), not {backend}")
     if device not in ("auto", "cpu"):
         raise InputError(f"the {backend} backend runs on the CPU only here (use --device cpu)")
-    runtime, stored = load_exported(folder, int8=backend == "int8")
+    if backend == "openvino":
+        from hift.deploy.openvino import load_exported_openvino
+
+        runtime, stored = load_exported_openvino(folder)
+    else:
+        runtime, stored = load_exported(folder, int8=backend == "int8")
     tracker_params = TrackerParams().with_overrides(stored or {}, f"{folder} manifest")
     return HiFTTracker(params=tracker_params.with_overrides(parse_params(params), "--param"), backend=runtime)

@@ -26,7 +26,8 @@ def add_parser(subparsers):
     parser.add_argument("--weights", help="checkpoint instead of the shipped model")
     parser.add_argument("--device", default="auto", help="auto, cpu or cuda")
     parser.add_argument("--threads", type=int, help="CPU threads")
-    parser.add_argument("--backend", default="fused", help="fused (default; the exact fast path), eager, onnxruntime or int8")
+    parser.add_argument("--backend", default="auto", help="auto (default: the fastest of fused, onnxruntime and openvino measured here, cached), fused (the exact fast path), "
+                        "eager, onnxruntime, openvino or int8")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     add_tracker_param_argument(parser)
     return parser

@@ -12,6 +12,7 @@ import importlib
 import os
 import re
 import sys
+from typing import Optional
 
 from hift import __version__
 from hift.errors import HiftError
@@ -57,15 +58,30 @@ def _join_negative_values(argv):
     return out
 
 
-def main(argv=None) -> int:
-    from hift.deploy import prefer_passive_threads
+# libgomp's spin count for the commands that track (busy-wait iterations before an idle OpenMP
+# thread sleeps): its default (300000, about a millisecond) keeps idle threads on the cores
+# between the many short operations of a frame; beside other processes those spinning threads
+# take the time the working one needs (hift bench of the shipped model on a loaded 2-core EPYC:
+# 0.3 FPS spinning, 3.5 FPS passive). A short spin still bridges the gaps inside a frame.
+TRACKING_SPIN_COUNT = "10000"
 
-    # before torch is imported: in training the data workers share the cores with the training
-    # process, whose spinning OpenMP threads would take their time (see hift.deploy); tracking
-    # runs alone, where spinning between the many short operations is faster
+
+def share_cpu_fairly(command: Optional[str], environ=os.environ) -> None:
+    """Set how idle OpenMP threads wait, before torch is imported (libgomp reads it once):
+    ``hift train`` sleeps at once (its data workers share the cores, see
+    :func:`hift.deploy.prefer_passive_threads`); every other command spins for
+    :data:`TRACKING_SPIN_COUNT` iterations, then sleeps. A policy or spin count the user set is kept."""
+    if "torch" in sys.modules or "OMP_WAIT_POLICY" in environ or "GOMP_SPINCOUNT" in environ:
+        return
+    if command == "train":
+        environ["OMP_WAIT_POLICY"] = "PASSIVE"
+    else:
+        environ["GOMP_SPINCOUNT"] = TRACKING_SPIN_COUNT
+
+
+def main(argv=None) -> int:
     tokens = sys.argv[1:] if argv is None else list(argv)
-    if tokens[:1] == ["train"]:
-        prefer_passive_threads()
+    share_cpu_fairly(next((token for token in tokens if not token.startswith("-")), None))
     # before cv2 is imported: OpenCV's own WARN lines (camera probing, DNN targets) and FFmpeg's
     # decoder chatter are not for the user; hift says what went wrong in its own line
     os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")

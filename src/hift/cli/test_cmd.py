@@ -30,8 +30,8 @@ def add_parser(subparsers):
     parser.add_argument("--name", help="folder name of this run under RESULTS/<dataset>/ (default: the tracker name)")
     parser.add_argument("--weights", help="HiFT checkpoint (hift only; default: the shipped model, if any)")
     parser.add_argument("--device", default="auto", help="hift only: auto (CUDA when present), cpu or cuda")
-    parser.add_argument("--backend", default="fused", help="hift only: fused (default; the exact fast path), eager "
-                        "(plain PyTorch), onnxruntime or int8")
+    parser.add_argument("--backend", default="auto", help="hift only: auto (default: the fastest of fused, onnxruntime and openvino measured here, cached), fused (the exact fast "
+                        "path), eager (plain PyTorch), onnxruntime, openvino or int8")
     add_tracker_param_argument(parser)
     parser.add_argument("--sequences", action="append", metavar="A,B",
                         help="only these sequences (comma-separated, may repeat)")
@@ -137,6 +137,7 @@ def run(args) -> int:
                 try:
                     summary = run_benchmark(make_tracker, benchmark, args.results, name, resume=args.resume,
                                             progress=not args.quiet, workers=args.workers, threads=args.threads)
+                    record["startup_seconds"] = round(summary.startup_seconds, 3)  # not in the time files
                 finally:
                     write_record(folder, record)
         except KeyboardInterrupt as interrupt:

@@ -36,8 +36,8 @@ def add_parser(subparsers):
                         "tracking (needs a display and an OpenCV build with a GUI: the gui extra); q or Esc stops")
     parser.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
     parser.add_argument("--threads", type=int, help="CPU threads for PyTorch and OpenCV")
-    parser.add_argument("--backend", default="fused", help="fused (default; the exact fast path), eager (plain "
-                        "PyTorch), onnxruntime or int8")
+    parser.add_argument("--backend", default="auto", help="auto (default: the fastest of fused, onnxruntime and openvino measured here, cached), fused (the exact fast path), "
+                        "eager (plain PyTorch), onnxruntime, openvino or int8")
     add_tracker_param_argument(parser)
     parser.add_argument("--skip-bad-frames", action="store_true",
                         help="repeat the last box for frames that do not decode (counted) instead of stopping")
@@ -179,7 +179,8 @@ def run(args) -> int:
               f"tracked): their {len(done)} boxes are in {where}{video_note}", file=sys.stderr)
         return 130 if stopped == signal.SIGINT else 143
     summary = (f"hift track: {result.frames} frames, {result.tracker_seconds:.2f} s, {result.fps:.1f} FPS "
-               f"(tracker only; {result.frames / max(result.wall_seconds, 1e-9):.1f} FPS with decoding and writing)")
+               f"(tracker only; {result.frames / max(result.wall_seconds, 1e-9):.1f} FPS with decoding and writing)"
+               + (f", start-up {result.startup_seconds:.2f} s apart" if result.startup_seconds else ""))
     if result.skipped:
         summary += f", {len(result.skipped)} bad frames skipped (first: {source.name(result.skipped[0])})"
     if source.warning:

@@ -14,6 +14,7 @@ Patches are uint8 (H, W, 3) BGR; outputs are float32 numpy arrays (2, h, w), (1,
 from __future__ import annotations
 
 import tempfile
+import time
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple, Union
 
@@ -25,8 +26,8 @@ from hift.errors import HiftError, InputError
 from hift.tracking.backend import TrackerBackend
 from hift.tracking.crop import patch_to_tensor_layout
 
-BACKENDS = ("eager", "fused", "onnxruntime", "int8")
-DEFAULT_BACKEND = "fused"
+BACKENDS = ("auto", "eager", "fused", "onnxruntime", "int8", "openvino")
+DEFAULT_BACKEND = "auto"  # the fastest of fused, onnxruntime, openvino here (hift.deploy.auto)
 
 
 class EagerBackend(TrackerBackend):
@@ -96,6 +97,7 @@ class FusedBackend(EagerBackend):
         self._tuned_sizes = set()
         self._traced_heads: Dict[tuple, object] = {}  # search feature shapes -> fuse.trace_head or None
         self._input_buffers: Dict[Tuple[int, int], torch.Tensor] = {}
+        self.startup_seconds = 0.0  # spent tuning and tracing (start-up, not frame time)
 
     def _tensor(self, patch: np.ndarray) -> torch.Tensor:
         """uint8 (H, W, 3) BGR -> (1, 3, H, W) float32 view of a reused channels_last buffer."""
@@ -116,14 +118,17 @@ class FusedBackend(EagerBackend):
         size = search_patch.shape[:2]
         if not self.tune or size in self._tuned_sizes or self.device.type != "cpu":
             return
-        from hift.deploy.fuse import trace_head, tune_convolutions
+        from hift.deploy.fuse import StartupNotice, cached_trace_head, tune_convolutions
 
-        image = self._tensor(search_patch)
-        self.conv_algorithms = tune_convolutions(self.model, image, self.template_features)
+        start = time.perf_counter()
+        image, notice = self._tensor(search_patch), StartupNotice()  # one line when anything is measured
+        self.conv_algorithms = tune_convolutions(self.model, image, self.template_features, notice=notice)
         self._tuned_sizes.add(size)
         with torch.inference_mode():
             features = self.model.extract(image)
-        self._traced_heads[_shapes(features)] = trace_head(self.model, features, self.template_features)
+        self._traced_heads[_shapes(features)] = cached_trace_head(self.model, features, self.template_features,
+                                                                  notice=notice)
+        self.startup_seconds += time.perf_counter() - start
 
     def features(self, search_patch: np.ndarray):
         self._tune_for(search_patch)
@@ -337,8 +342,17 @@ def make_backend(name: str, model: torch.nn.Module, device: Union[str, torch.dev
         return EagerBackend(model, device)
     if name == "fused":
         return FusedBackend(model, device)
-    if name in ("onnxruntime", "int8"):
+    if name == "auto":
+        from hift.deploy.auto import choose_backend
+
+        chosen, built = choose_backend(model, device, lambda candidate: make_backend(candidate, model, device))
+        return built if built is not None else make_backend(chosen, model, device)
+    if name in ("onnxruntime", "int8", "openvino"):
         if device.type != "cpu":
             raise InputError(f"the {name} backend runs on the CPU only here (use --device cpu)")
+        if name == "openvino":
+            from hift.deploy.openvino import make_openvino_backend
+
+            return make_openvino_backend(model)
         return make_onnx_backend(model, int8=name == "int8")
     raise InputError(f"unknown backend {name!r} (known: {', '.join(BACKENDS)})")

@@ -280,9 +280,10 @@ def _onnx_split(backend, params, sequence, init_box, threads) -> float:
 
 def run_bench(weights: Optional[str] = None, backend: str = "fused", device: str = "cpu", frames: int = 100,
               repeats: int = 3, backbone: Optional[str] = None, peer: Optional[Tuple[str, Callable]] = None,
-              threads: Optional[int] = None, compare: Optional[str] = None, published: bool = False,
+              threads: Optional[int] = None, compare=None, published: bool = False,
               progress: bool = True) -> dict:
-    """Run the benchmark; returns the result dict (the JSON schema plus details)."""
+    """Run the benchmark; returns the result dict (the JSON schema plus details). ``compare``: a
+    backend name or a list of them, each timed interleaved with ``backend``."""
     from tqdm import tqdm
 
     from hift.tracking.params import TrackerParams
@@ -298,13 +299,19 @@ def run_bench(weights: Optional[str] = None, backend: str = "fused", device: str
     machine = machine_info()
 
     gflop = count_gflop_per_frame(model)
-    names = [backend] + ([compare] if compare and compare != backend else [])
-    trackers = {name: _make_tracker(name, model, params, torch_device) for name in names}
+    others = [compare] if isinstance(compare, str) else list(compare or [])
+    names = [backend] + [name for name in dict.fromkeys(others) if name != backend]
+    trackers, startup = {}, {}
+    for name in names:  # start-up: construction (graphs, compilation) + the first crop's tuning, apart
+        start = time.perf_counter()
+        trackers[name] = _make_tracker(name, model, params, torch_device)
+        startup[name] = time.perf_counter() - start
     shares = {name: _onnx_split(tracker.backend, params, sequence, init_box, threads)
               for name, tracker in trackers.items() if name in ("onnxruntime", "int8")}
     warm = sequence[:min(len(sequence), 4)]
-    for tracker in trackers.values():  # first use: the fused backend measures its convolutions here
+    for name, tracker in trackers.items():  # first use: the fused backend measures its convolutions here
         time_tracker(tracker, warm, init_box)
+        startup[name] += getattr(tracker.backend, "startup_seconds", 0.0)
     runs: Dict[str, list] = {name: [] for name in names}
     peer_runs: List[float] = []
     bar = tqdm(total=repeats * (len(names) + (peer is not None)), desc="hift bench", unit="run",
@@ -330,7 +337,8 @@ def run_bench(weights: Optional[str] = None, backend: str = "fused", device: str
             stages["backbone"] = spread([shares[name] * v for v in network])
             stages["head"] = spread([(1 - shares[name]) * v for v in network])
         fps = spread(fps_runs)
-        entry = {"backend": name, "fps": fps, "fps_runs": fps_runs, "stages_ms": stages,
+        entry = {"backend": name, "runs_as": trackers[name].backend.name, "startup_s": startup[name],
+                 "fps": fps, "fps_runs": fps_runs, "stages_ms": stages,
                  "nominal_gflops": gflop * fps["median"], "roofline_ratio": gflop * fps["median"] / peak}
         algorithms = getattr(trackers[name].backend, "conv_algorithms", None)
         if algorithms:
@@ -340,6 +348,8 @@ def run_bench(weights: Optional[str] = None, backend: str = "fused", device: str
     main = summary(backend)
     result = {
         "backend": backend,
+        "runs_as": main["runs_as"],
+        "startup_s": main["startup_s"],
         "threads": threads,
         "fps": main["fps"]["median"],
         "fps_spread": main["fps"],
@@ -363,9 +373,10 @@ def run_bench(weights: Optional[str] = None, backend: str = "fused", device: str
         result["conv_algorithms"] = main["conv_algorithms"]
     if backend == "int8":
         result["int8_support"] = int8_support(machine["isa"])
-    if compare and compare != backend:
-        other = summary(compare)
-        result["compare"] = {**other, "ratio": main["fps"]["median"] / other["fps"]["median"]}
+    compared = [{**other, "ratio": main["fps"]["median"] / other["fps"]["median"]}
+                for other in (summary(name) for name in names[1:])]
+    if compared:
+        result["compare"], result["compared"] = compared[0], compared
     if peer is not None:
         result["peer"] = {"name": peer[0], "fps": spread(peer_runs), "fps_runs": peer_runs,
                           "ratio": main["fps"]["median"] / statistics.median(peer_runs)}
@@ -384,7 +395,9 @@ def format_report(result: dict) -> str:
                  f"{k}={params[k]}" for k in ("online_filter", "template_update") if params.get(k)) + ")")
     machine = result["machine"]
     lines = [
-        f"hift bench: backend {result['backend']}, {result['threads']} threads, {result['device']}; "
+        f"hift bench: backend {result['backend']}"
+        + (f" ({result['runs_as']})" if result['runs_as'] != result['backend'] else "")
+        + f", {result['threads']} threads, {result['device']}; "
         f"weights: {result['weights']}",
         f"  machine: {machine['cpu']}, {machine['logical_cores']} logical cores, {' '.join(machine['isa']) or 'no listed ISA flags'}; "
         f"torch {machine['torch']}, onnxruntime {machine['onnxruntime']}",
@@ -403,13 +416,13 @@ def format_report(result: dict) -> str:
                      + ", ".join(f"{count} {name}" for name, count in sorted(counts.items())))
     if "int8_support" in result:
         lines.append(f"  int8: {result['int8_support']}")
-    if "compare" in result:
-        other = result["compare"]
+    for other in result.get("compared", []):
         lines.append(f"  {other['backend']}: {_fps_text(other['fps'])}; {result['backend']} / {other['backend']} = "
-                     f"{other['ratio']:.2f} (medians, same run)")
+                     f"{other['ratio']:.2f} (medians, same run); start-up {other['startup_s']:.2f} s")
     if "peer" in result:
         peer = result["peer"]
         lines.append(f"  peer {peer['name']}: {_fps_text(peer['fps'])}; {result['backend']} / peer = {peer['ratio']:.2f}")
+    lines.append(f"  start-up (construction and first-crop tuning, not in the FPS): {result['startup_s']:.2f} s")
     lines.append(f"hift bench: {_fps_text(result['fps_spread'])} end to end over {result['repeats']} runs")
     return "\n".join(lines)
 

@@ -27,6 +27,7 @@ from hift.evaluation.results import parse_boxes, result_path, time_path, write_b
 from hift.io.atomic import remove_stale_temporaries as remove_stale_files
 from hift.io.frames import read_image
 from hift.tracking.base import Box, Tracker
+from hift.tracking.run import startup_seconds
 
 
 def axis_aligned_init_box(region: Seq[float]) -> Box:
@@ -95,6 +96,7 @@ def track_sequence(tracker: Tracker, sequence: Sequence,
     boxes: List[Box] = []
     seconds: List[float] = []
     first_shape = None
+    startup_before = startup_seconds(tracker)
     for index, path in enumerate(sequence.frame_paths):
         frame = read_image(path)
         if first_shape is None:
@@ -111,7 +113,9 @@ def track_sequence(tracker: Tracker, sequence: Sequence,
                 box, _score = tracker.update(frame)
         except HiftError as error:  # name the frame the tracker failed on
             raise type(error)(f"{path}: {error}") from None
-        seconds.append(time.perf_counter() - tic)
+        # per-frame time only: a backend's one-time start-up (tuning) is counted in the run record
+        seconds.append(time.perf_counter() - tic - (startup_seconds(tracker) - startup_before))
+        startup_before = startup_seconds(tracker)
         boxes.append(tuple(float(v) for v in box))  # type: ignore[arg-type]
         if on_frame is not None:
             on_frame()
@@ -129,6 +133,7 @@ class RunSummary:
     skipped: List[str] = field(default_factory=list)
     frames: int = 0
     seconds: float = 0.0
+    startup_seconds: float = 0.0  # the backend's one-time preparation, not in ``seconds`` (in-process runs)
 
     @property
     def fps(self) -> Optional[float]:
@@ -138,7 +143,9 @@ class RunSummary:
     def line(self) -> str:
         fps = "-" if self.fps is None else f"{self.fps:.1f}"
         return (f"{self.tracker} on {self.dataset}: {len(self.run)} sequences run, {len(self.skipped)} skipped "
-                f"(finished), {self.frames} frames, mean FPS {fps}; results in {self.results_dir}")
+                f"(finished), {self.frames} frames, mean FPS {fps}"
+                + (f" (start-up {self.startup_seconds:.1f} s apart)" if self.startup_seconds else "")
+                + f"; results in {self.results_dir}")
 
 
 def run_benchmark(make_tracker: Callable[[], Tracker], benchmark: Benchmark, results_dir: Union[str, Path],
@@ -187,7 +194,10 @@ def run_benchmark(make_tracker: Callable[[], Tracker], benchmark: Benchmark, res
         with tqdm(total=len(sequence), desc=sequence.name, unit="frame", leave=False,
                   disable=not progress, position=1, dynamic_ncols=True) as bar:
             try:
-                boxes, seconds = track_sequence(make_tracker(), sequence, lambda: bar.update(1))
+                tracker = make_tracker()
+                startup_before = startup_seconds(tracker)
+                boxes, seconds = track_sequence(tracker, sequence, lambda: bar.update(1))
+                summary.startup_seconds += startup_seconds(tracker) - startup_before
             except FrameError as error:
                 raise FrameError(f"{sequence.name}: {error}", error.index) from None
             except HiftError as error:

@@ -50,7 +50,7 @@ def check_record(folder: Path, record: Dict, resume: bool) -> None:
     if not isinstance(stored, dict):
         return
     for key in sorted(set(stored) | set(record)):
-        if key != "weights" and stored.get(key) != record.get(key):
+        if key not in ("weights", "startup_seconds") and stored.get(key) != record.get(key):
             what = "weights" if key == "weights_sha256" else key
             was = stored.get("weights") if key == "weights_sha256" else stored.get(key)
             now = record.get("weights") if key == "weights_sha256" else record.get(key)

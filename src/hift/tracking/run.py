@@ -20,6 +20,7 @@ class TrackRun:
     scores: List[Optional[float]] = field(default_factory=list)
     tracker_seconds: float = 0.0
     wall_seconds: float = 0.0
+    startup_seconds: float = 0.0  # the backend's one-time preparation (tuning), not in tracker_seconds
     skipped: List[int] = field(default_factory=list)
     error: Optional[FrameError] = None
 
@@ -33,6 +34,12 @@ class TrackRun:
         return self.frames / self.tracker_seconds if self.tracker_seconds > 0 else float("nan")
 
 
+def startup_seconds(tracker) -> float:
+    """Seconds ``tracker``'s backend has spent on one-time preparation so far (the fused backend's
+    tuning and tracing at the first crop of a size); 0 for trackers without one."""
+    return float(getattr(getattr(tracker, "backend", None), "startup_seconds", 0.0))
+
+
 def run_tracker(tracker, frames: Iterable[Tuple[int, Union[np.ndarray, FrameError]]], init_box: Sequence[float],
                 skip_bad_frames: bool = False, frame_name: Callable[[int], str] = str,
                 on_frame: Optional[Callable[[int, Optional[np.ndarray], Tuple[float, ...]], None]] = None) -> TrackRun:
@@ -44,6 +51,7 @@ def run_tracker(tracker, frames: Iterable[Tuple[int, Union[np.ndarray, FrameErro
     ``run.skipped``, and ``on_frame`` gets None for its frame. The first frame must be good.
     """
     run = TrackRun()
+    startup_before = startup_seconds(tracker)
     start = time.perf_counter()
     first_shape = None
     for index, frame in frames:
@@ -73,7 +81,9 @@ def run_tracker(tracker, frames: Iterable[Tuple[int, Union[np.ndarray, FrameErro
             score = None
         else:
             box, score = tracker.update(frame)
-        run.tracker_seconds += time.perf_counter() - tick
+        startup = startup_seconds(tracker) - startup_before
+        run.tracker_seconds += time.perf_counter() - tick - (startup - run.startup_seconds)
+        run.startup_seconds = startup
         run.boxes.append(tuple(box))
         run.scores.append(score)
         if on_frame is not None:

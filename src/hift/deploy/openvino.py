@@ -1,0 +1,187 @@
+"""The ``openvino`` backend: the two graphs of ``hift export --format onnx`` compiled by OpenVINO's
+CPU plugin (needs the ``openvino`` extra).
+
+The graphs are the ones :mod:`hift.deploy.onnx_export` writes (template branch; search branch +
+head, which also returns the search crop's backbone levels for the online filter), so this
+backend computes what the ``onnxruntime`` one does, with another engine: OpenVINO's CPU plugin
+fuses the depth-wise blocks of the shipped EfficientNet-Lite0 model better. Compiled with the
+``LATENCY`` hint (one request at a time, as a tracker runs), ``threads`` inference threads
+(default: torch's thread count, so ``--threads`` governs every engine) and float32 inference
+precision (on CPUs with AMX the plugin would otherwise choose bfloat16, a different arithmetic).
+
+Compiled blobs are cached by OpenVINO (its ``CACHE_DIR``, which keys them by graph, plugin
+version and compile settings) under ``$HIFT_CACHE_DIR/openvino/<CPU model>``; the ONNX graphs
+themselves share the onnxruntime backend's cache (``$HIFT_CACHE_DIR/onnx/<model fingerprint>``).
+Patches are uint8 (H, W, 3) BGR; outputs float32 numpy arrays (2, h, w), (1, h, w), (4, h, w).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from hift.deploy.onnx_export import FEATURE_NAMES, MANIFEST, OUTPUT_NAMES, SEARCH_FEATURE_NAMES
+from hift.errors import HiftError, InputError
+from hift.tracking.backend import TrackerBackend
+
+
+def require_openvino():
+    """The ``openvino`` module, or an InputError saying which extra installs it."""
+    try:
+        import openvino
+    except ImportError:
+        raise InputError("the openvino backend needs the 'openvino' extra: pip install 'hift-tracker[openvino]'") from None
+    return openvino
+
+
+def openvino_available() -> bool:
+    """OpenVINO is installed (the ``openvino`` extra)."""
+    try:
+        require_openvino()
+        return True
+    except InputError:
+        return False
+
+
+def blob_cache_dir() -> Path:
+    """Where OpenVINO keeps compiled blobs: ``$HIFT_CACHE_DIR/openvino/<CPU model>`` (a blob is
+    compiled for the CPU's instruction set; OpenVINO's own key holds the rest)."""
+    from hift.deploy.tuning_cache import cache_dir, cpu_model
+
+    return cache_dir() / "openvino" / (re.sub(r"[^A-Za-z0-9._-]+", "_", cpu_model()).strip("_") or "cpu")
+
+
+def compile_settings(threads: Optional[int] = None) -> Dict[str, object]:
+    """OpenVINO CPU compile settings: latency hint, ``threads`` inference threads (default:
+    torch's thread count), float32 precision."""
+    if threads is None:
+        import torch
+
+        threads = torch.get_num_threads()
+    return {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": int(threads),
+            "INFERENCE_PRECISION_HINT": "f32"}
+
+
+class OpenVinoBackend(TrackerBackend):
+    """Runs the template graph once per target and the search graph per frame with OpenVINO.
+
+    The template features stay bound to the search request's inputs between frames; outputs are
+    copied out of OpenVINO's buffers, which the next inference reuses."""
+
+    name = "openvino"
+    offers_template_update = True
+
+    def __init__(self, template_path: Union[str, Path], search_path: Union[str, Path], threads: Optional[int] = None,
+                 feature_origin: Optional[float] = None, feature_stride: int = 8, cache: bool = True):
+        ov = require_openvino()
+        core = ov.Core()
+        if cache:
+            core.set_property({"CACHE_DIR": str(blob_cache_dir())})
+        settings = compile_settings(threads)
+        try:
+            self.template_model = core.compile_model(str(template_path), "CPU", settings)
+            self.search_model = core.compile_model(str(search_path), "CPU", settings)
+        except Exception as error:  # OpenVINO raises its own exception types
+            raise HiftError(f"{search_path}: OpenVINO cannot compile the graph ({str(error).splitlines()[0][:160]})") from None
+        self.template_path, self.search_path = Path(template_path), Path(search_path)
+        self.feature_origin, self.feature_stride = feature_origin, feature_stride
+        self.output_names = [output.get_any_name() for output in self.search_model.outputs]
+        self.offers_search_features = all(name in self.output_names for name in SEARCH_FEATURE_NAMES)
+        self.search_input = self.search_model.inputs[0].get_any_name()
+        self._template_request = self.template_model.create_infer_request()
+        self._search_request = self.search_model.create_infer_request()
+        self._buffers: Dict[Tuple[int, int], np.ndarray] = {}
+        self._first_features: Optional[List[np.ndarray]] = None
+
+    def _input(self, patch: np.ndarray) -> np.ndarray:
+        """uint8 (H, W, 3) BGR -> a reused (1, 3, H, W) float32 buffer."""
+        height, width = patch.shape[:2]
+        buffer = self._buffers.get((height, width))
+        if buffer is None:
+            buffer = self._buffers[(height, width)] = np.empty((1, 3, height, width), np.float32)
+        np.copyto(buffer[0], patch.transpose(2, 0, 1), casting="unsafe")
+        return buffer
+
+    def _template_outputs(self, patch: np.ndarray) -> List[np.ndarray]:
+        """The template graph's three backbone levels of ``patch`` (copies, float32)."""
+        results = self._template_request.infer([self._input(patch)])
+        by_name = {output.get_any_name(): value for output, value in results.items()}
+        return [np.array(by_name[name], dtype=np.float32, copy=True) for name in FEATURE_NAMES]
+
+    def _search_outputs(self, patch: np.ndarray) -> Dict[str, np.ndarray]:
+        """{output name: array} of the search graph on ``patch`` with the bound template (copies)."""
+        self._search_request.set_tensor(self.search_input, _tensor(self._input(patch)))
+        self._search_request.infer()
+        return {name: np.array(self._search_request.get_tensor(name).data, dtype=np.float32, copy=True)
+                for name in self.output_names}
+
+    def _bind_template(self, features: Sequence[np.ndarray]) -> None:
+        # the request reads these arrays in place: keep them alive while they are bound
+        self._bound = [np.ascontiguousarray(feature, dtype=np.float32) for feature in features]
+        for name, feature in zip(FEATURE_NAMES, self._bound):
+            self._search_request.set_tensor(name, _tensor(feature))
+
+    def set_template(self, template_patch: np.ndarray) -> None:
+        self._first_features = self._template_outputs(template_patch)
+        self._bind_template(self._first_features)
+
+    def blend_template(self, template_patch: np.ndarray, weight: float) -> None:
+        """Template = (1 - weight) x the first template's features + weight x ``template_patch``'s."""
+        if self._first_features is None:
+            raise RuntimeError("set_template() before blend_template()")
+        latest = self._template_outputs(template_patch)
+        self._bind_template([((1 - weight) * first + weight * new).astype(np.float32)
+                             for first, new in zip(self._first_features, latest)])
+
+    def predict_with_features(self, search_patch: np.ndarray):
+        if self._first_features is None:
+            raise RuntimeError("set_template() before predict()")
+        outputs = self._search_outputs(search_patch)
+        features = [outputs[name] for name in SEARCH_FEATURE_NAMES] if self.offers_search_features else None
+        return tuple(outputs[name][0] for name in OUTPUT_NAMES), features
+
+
+def _tensor(array: np.ndarray):
+    """An OpenVINO tensor sharing ``array``'s memory (no copy)."""
+    return require_openvino().Tensor(array, shared_memory=True)
+
+
+def make_openvino_backend(model, threads: Optional[int] = None, directory: Optional[Union[str, Path]] = None):
+    """Export ``model`` to ONNX (cached under ``$HIFT_CACHE_DIR/onnx/<model fingerprint>``, shared
+    with the onnxruntime backend, or in ``directory``) and compile it with OpenVINO."""
+    require_openvino()
+    from hift.deploy.backends import _onnx_cache_dir, model_fingerprint
+    from hift.deploy.onnx_export import LAYOUT_VERSION, export_onnx
+
+    folder = Path(directory) if directory is not None else _onnx_cache_dir() / f"{model_fingerprint(model)}-v{LAYOUT_VERSION}"
+    template_path, search_path = folder / "template.onnx", folder / "search.onnx"
+    if directory is not None or not (template_path.is_file() and search_path.is_file()):
+        paths = export_onnx(model, folder)
+        template_path, search_path = paths["template"], paths["search"]
+    backend = OpenVinoBackend(template_path, search_path, threads, feature_origin=model.search_feature_origin,
+                              feature_stride=model.feature_stride)
+    backend.directory = folder
+    return backend
+
+
+def load_exported_openvino(directory: Union[str, Path], threads: Optional[int] = None):
+    """(backend, the manifest's tracker parameters or None) of a folder ``hift export --format
+    onnx`` wrote, its graphs compiled by OpenVINO and placed on the crop as the manifest says."""
+    directory = Path(directory)
+    try:
+        manifest = json.loads((directory / MANIFEST).read_text())
+    except (OSError, ValueError) as error:
+        raise InputError(f"{directory / MANIFEST}: cannot read the export manifest ({error})") from None
+    template = directory / manifest.get("template", {}).get("file", "template.onnx")
+    search = directory / manifest.get("search", {}).get("file", "search.onnx")
+    for path in (template, search):
+        if not path.is_file():
+            raise InputError(f"{path}: not found in the exported folder")
+    backend = OpenVinoBackend(template, search, threads, feature_origin=manifest.get("search_feature_origin"),
+                              feature_stride=manifest.get("feature_stride", 8))
+    backend.directory = directory
+    return backend, manifest.get("tracker_params")
