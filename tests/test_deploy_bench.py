@@ -2,6 +2,7 @@
 the same run, the machine, the FLOP count against an independent count, and the stage split."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -18,7 +19,8 @@ SCHEMA = {"backend", "threads", "fps", "fps_spread", "stages_ms", "gflop_per_fra
 def test_bench_json_has_the_schema_and_compares_in_the_same_run(tmp_path):
     out = tmp_path / "bench.json"
     proc = subprocess.run([sys.executable, "-m", "hift", "bench", "--backbone", "alexnet", "--frames", "4",
-                           "--repeats", "2", "--threads", "2", "--compare", "eager", "--published", "--quiet",
+                           "--repeats", "2", "--threads", "2", "--backend", "fused", "--compare", "eager",
+                           "--published", "--quiet",
                            "--json", str(out)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     assert "FPS median (min" in proc.stdout.strip().splitlines()[-1]
@@ -32,6 +34,9 @@ def test_bench_json_has_the_schema_and_compares_in_the_same_run(tmp_path):
     assert spread["min"] <= spread["median"] == result["fps"] <= spread["max"] and len(result["fps_runs"]) == 2
     compare = result["compare"]
     assert compare["backend"] == "eager" and compare["ratio"] == pytest.approx(result["fps"] / compare["fps"]["median"])
+    assert result["compared"] == [compare] and "eager: " in proc.stdout
+    # start-up (construction, tuning) is reported apart from the per-frame speed
+    assert result["startup_s"] > 0 and compare["startup_s"] > 0 and "start-up (construction" in proc.stdout
     assert result["machine"]["cpu"] and result["machine"]["torch"] and isinstance(result["machine"]["isa"], list)
     assert result["nominal_gflops"] == pytest.approx(result["gflop_per_frame"] * result["fps"])
     assert result["roofline_ratio"] == pytest.approx(result["nominal_gflops"] / result["peak_gflops"])
@@ -88,3 +93,25 @@ def test_stage_times_add_up_to_the_update_time():
     assert stages["crop"] > 0 and stages["backbone"] > stages["crop"]
     assert sum(stages.values()) == pytest.approx(1e3 / fps, rel=1e-6)
     assert len(track) == 3 and np.all(np.isfinite(track))
+
+
+def test_every_command_lets_idle_threads_sleep_and_keeps_the_users_choice(monkeypatch):
+    # idle OpenMP threads must not spin beside other processes (set before torch loads)
+    from hift.cli.main import share_cpu_fairly
+
+    monkeypatch.delitem(sys.modules, "torch")  # as in a fresh ``hift`` process
+    environ = {}
+    share_cpu_fairly(environ)
+    assert environ == {"OMP_WAIT_POLICY": "PASSIVE"}
+    for users in ({"OMP_WAIT_POLICY": "ACTIVE"}, {"GOMP_SPINCOUNT": "300000"}):
+        environ = dict(users)
+        share_cpu_fairly(environ)
+        assert environ == users
+
+
+def test_a_hift_process_sets_the_wait_policy_before_torch_loads():
+    script = ("import os, sys\nfrom hift.cli.main import main\nassert 'torch' not in sys.modules\n"
+              "main(['bench', '--frames', '1'])\nprint(os.environ.get('OMP_WAIT_POLICY'))")
+    env = {k: v for k, v in os.environ.items() if k not in ("GOMP_SPINCOUNT", "OMP_WAIT_POLICY")}
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 0 and proc.stdout.strip() == "PASSIVE", proc.stderr

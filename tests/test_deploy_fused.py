@@ -291,3 +291,50 @@ def test_every_algorithm_computes_the_convolution(kernel, stride, side):
         for algorithm in applicable_algorithms(conv, x.shape, nnpack_usable()):
             got = run_convolution(conv, x, algorithm, conv.weight, conv.bias)
             assert got.shape == expected.shape and torch.allclose(got, expected, atol=1e-4), algorithm
+
+
+def test_a_second_run_reuses_the_cached_start_up(tmp_path, monkeypatch):
+    # what the first run measured, checked in float64 and traced is read back by the next one:
+    # nothing is measured, checked or traced again, and the same choices and head outputs result
+    from hift.deploy import fuse, head_trace, tuning
+
+    monkeypatch.setenv("HIFT_CACHE_DIR", str(tmp_path / "cache"))
+    torch.manual_seed(5)
+    source = _randomise_batchnorm(build_model(ModelConfig()))
+    rng = torch.Generator().manual_seed(0)
+    search = (torch.rand(1, 3, 207, 207, generator=rng) * 255).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        template = source.extract(torch.rand(1, 3, 127, 127, generator=rng) * 255)
+
+    def prepare(notices):
+        fast = fuse.inference_copy(source)
+        report = fuse.tune_convolutions(fast, search, template, notice=notices.append)
+        with torch.inference_mode():
+            features = fast.extract(search)
+        return fast, report, features, fuse.cached_trace_head(fast, features, template, notice=notices.append)
+
+    first_notices, second_notices = [], []
+    fast, first, features, traced = prepare(first_notices)
+    assert "checking the tuned network against float64" in first_notices and traced is not None
+    assert "tracing the head" in first_notices
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("measured again")
+
+    for module, name in ((tuning, "measure_algorithms"), (tuning, "keep_network_accuracy"), (tuning, "choose_in_place"),
+                         (head_trace, "trace_head")):
+        monkeypatch.setattr(module, name, refuse)
+    fast_again, second, features_again, loaded = prepare(second_notices)
+    assert second_notices == [] and loaded is not None
+    assert [e["algorithm"] for e in second] == [e["algorithm"] for e in first]
+    assert second[0]["network_error"]["cached"] is True
+    with torch.inference_mode():
+        error = fuse.output_error(loaded(*features_again, *template), traced(*features, *template))
+    assert error <= fuse.TRACE_TOLERANCE
+    # other weights: another model fingerprint, so the network is checked again
+    monkeypatch.setattr(tuning, "keep_network_accuracy", lambda *args: checked.append(True))
+    checked = []
+    with torch.no_grad():
+        source.head.cls1_output.bias.add_(0.01)
+    fuse.tune_convolutions(fuse.inference_copy(source), search, template, notice=lambda what: None)
+    assert checked == [True]

@@ -12,7 +12,6 @@ import importlib
 import os
 import re
 import sys
-from typing import Optional
 
 from hift import __version__
 from hift.errors import HiftError
@@ -58,30 +57,22 @@ def _join_negative_values(argv):
     return out
 
 
-# libgomp's spin count for the commands that track (busy-wait iterations before an idle OpenMP
-# thread sleeps): its default (300000, about a millisecond) keeps idle threads on the cores
-# between the many short operations of a frame; beside other processes those spinning threads
-# take the time the working one needs (hift bench of the shipped model on a loaded 2-core EPYC:
-# 0.3 FPS spinning, 3.5 FPS passive). A short spin still bridges the gaps inside a frame.
-TRACKING_SPIN_COUNT = "10000"
+def share_cpu_fairly(environ=os.environ) -> None:
+    """Make idle OpenMP threads sleep instead of spinning, for every command, before torch is
+    imported (libgomp reads it once); a policy or spin count the user set is kept.
 
-
-def share_cpu_fairly(command: Optional[str], environ=os.environ) -> None:
-    """Set how idle OpenMP threads wait, before torch is imported (libgomp reads it once):
-    ``hift train`` sleeps at once (its data workers share the cores, see
-    :func:`hift.deploy.prefer_passive_threads`); every other command spins for
-    :data:`TRACKING_SPIN_COUNT` iterations, then sleeps. A policy or spin count the user set is kept."""
+    libgomp's default keeps idle threads spinning for about a millisecond between parallel
+    regions; beside other processes those threads take the time the working one needs. Measured
+    with ``hift bench`` of the shipped model (fused, 2 threads) on a 2-core EPYC shared with other
+    jobs, one interleaved run: spinning 0.34 FPS, and 0.19 beside two more busy processes; a
+    10000-spin count 1.51 and 1.21; passive 2.76 and 2.53. ``hift train``'s data workers need it too."""
     if "torch" in sys.modules or "OMP_WAIT_POLICY" in environ or "GOMP_SPINCOUNT" in environ:
         return
-    if command == "train":
-        environ["OMP_WAIT_POLICY"] = "PASSIVE"
-    else:
-        environ["GOMP_SPINCOUNT"] = TRACKING_SPIN_COUNT
+    environ["OMP_WAIT_POLICY"] = "PASSIVE"
 
 
 def main(argv=None) -> int:
-    tokens = sys.argv[1:] if argv is None else list(argv)
-    share_cpu_fairly(next((token for token in tokens if not token.startswith("-")), None))
+    share_cpu_fairly()
     # before cv2 is imported: OpenCV's own WARN lines (camera probing, DNN targets) and FFmpeg's
     # decoder chatter are not for the user; hift says what went wrong in its own line
     os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from hift.deploy.tuning_cache import StartupNotice, cache_dir, machine_key, model_fingerprint, read_cache, update_cache
+from hift.errors import HiftError
 
 CANDIDATES = ("fused", "onnxruntime", "openvino")
 CHOICE_FILE = "backend_choice.json"
@@ -99,7 +100,14 @@ def choose_backend(model: torch.nn.Module, device, make: Callable[[str], object]
     if len(candidates) == 1:
         return candidates[0], None
     StartupNotice(stream)(f"timing the backends ({', '.join(candidates)})")
-    backends = {name: make(name) for name in candidates}
+    backends = {}
+    for name in candidates:
+        try:
+            backends[name] = make(name)
+        except HiftError as error:  # e.g. a network the ONNX export refuses: not a candidate then
+            print(f"hift: backend auto: {name} left out ({error})", file=stream, flush=True)
+    if len(backends) == 1:
+        return next(iter(backends)), next(iter(backends.values()))
     seconds = measure(backends)
     best = min(seconds, key=seconds.get)
     update_cache(path, key, {"backend": best, "ms": {name: round(1e3 * value, 3) for name, value in seconds.items()}})

@@ -261,6 +261,17 @@ def _make_tracker(name: str, model, params, device):
     return HiFTTracker(params=params, backend=make_backend(name, model, device))
 
 
+def _make_trackers(names, model, params, device) -> Tuple[dict, Dict[str, float]]:
+    """({name: tracker}, {name: seconds to construct it}): start-up (graphs, compilation), apart
+    from the timed runs; the first crop's tuning is added to it at the warm-up."""
+    trackers, startup = {}, {}
+    for name in names:
+        start = time.perf_counter()
+        trackers[name] = _make_tracker(name, model, params, device)
+        startup[name] = time.perf_counter() - start
+    return trackers, startup
+
+
 def _onnx_split(backend, params, sequence, init_box, threads) -> float:
     """Backbone share of the ONNX search graph, profiled on the template and search crops of frames 0 and 1."""
     from hift.tracking.crop import context_size, crop_patch
@@ -301,11 +312,7 @@ def run_bench(weights: Optional[str] = None, backend: str = "fused", device: str
     gflop = count_gflop_per_frame(model)
     others = [compare] if isinstance(compare, str) else list(compare or [])
     names = [backend] + [name for name in dict.fromkeys(others) if name != backend]
-    trackers, startup = {}, {}
-    for name in names:  # start-up: construction (graphs, compilation) + the first crop's tuning, apart
-        start = time.perf_counter()
-        trackers[name] = _make_tracker(name, model, params, torch_device)
-        startup[name] = time.perf_counter() - start
+    trackers, startup = _make_trackers(names, model, params, torch_device)
     shares = {name: _onnx_split(tracker.backend, params, sequence, init_box, threads)
               for name, tracker in trackers.items() if name in ("onnxruntime", "int8")}
     warm = sequence[:min(len(sequence), 4)]

@@ -58,6 +58,7 @@ def inference_copy(model: nn.Module, device: torch.device | str = "cpu", probe_s
     device = torch.device(device)
     model = model.eval()
     fast = copy.deepcopy(model).to(device).eval()
+    fast.__dict__.pop("_hift_fingerprint", None)  # the source's; the copy's weights are folded below
     for parameter in fast.parameters():
         parameter.requires_grad_(False)
     folded = fold_batchnorm(copy.deepcopy(fast.backbone)).eval()

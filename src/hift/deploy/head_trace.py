@@ -4,8 +4,9 @@ The head (correlation, transformer, towers) is many small operations whose Pytho
 trace removes (published network: 16.5 -> 13.9 ms a frame, 2 threads). :func:`trace_head` traces
 it; :func:`cached_trace_head` keeps the trace under ``$HIFT_CACHE_DIR/traces`` (keyed by the
 machine, the model fingerprint, the feature shapes and the head's convolution algorithms, which
-the trace records) and loads it in later runs; a refused trace is remembered as refused. Either way a trace stands in for the module only
-when its outputs stay within :data:`TRACE_TOLERANCE` of the module's on the features at hand.
+the trace records) and loads it in later runs; a refused trace is remembered as refused. Either
+way a trace stands in for the module only when its outputs stay within :data:`TRACE_TOLERANCE` of
+the module's on the features at hand.
 """
 
 from __future__ import annotations
@@ -91,7 +92,9 @@ def _load_trace(path, head: nn.Module, inputs) -> Optional[torch.jit.ScriptModul
     if not path.is_file():
         return None
     try:
-        traced = torch.jit.load(str(path), map_location=inputs[0].device)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # torch.jit's deprecation note: TorchScript is what runs here
+            traced = torch.jit.load(str(path), map_location=inputs[0].device)
         return traced if _stands_in(traced, head, inputs) else None
     except Exception:  # a damaged or foreign file: trace again
         return None
@@ -103,7 +106,8 @@ def _save_trace(path, traced) -> None:
 
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_path(path) as temporary:
+        with atomic_path(path) as temporary, warnings.catch_warnings():
+            warnings.simplefilter("ignore")
             torch.jit.save(traced, str(temporary))
     except (OSError, RuntimeError, HiftError):  # an unwritable cache only costs the trace next time
         pass

@@ -34,7 +34,8 @@ def require_openvino():
     try:
         import openvino
     except ImportError:
-        raise InputError("the openvino backend needs the 'openvino' extra: pip install 'hift-tracker[openvino]'") from None
+        raise InputError("the openvino backend needs the 'openvino' extra: "
+                         "pip install 'hift-tracker[openvino]'") from None
     return openvino
 
 
@@ -86,7 +87,8 @@ class OpenVinoBackend(TrackerBackend):
             self.template_model = core.compile_model(str(template_path), "CPU", settings)
             self.search_model = core.compile_model(str(search_path), "CPU", settings)
         except Exception as error:  # OpenVINO raises its own exception types
-            raise HiftError(f"{search_path}: OpenVINO cannot compile the graph ({str(error).splitlines()[0][:160]})") from None
+            reason = str(error).splitlines()[0][:160] if str(error) else type(error).__name__
+            raise HiftError(f"{search_path}: OpenVINO cannot compile the graph ({reason})") from None
         self.template_path, self.search_path = Path(template_path), Path(search_path)
         self.feature_origin, self.feature_stride = feature_origin, feature_stride
         self.output_names = [output.get_any_name() for output in self.search_model.outputs]
@@ -157,7 +159,8 @@ def make_openvino_backend(model, threads: Optional[int] = None, directory: Optio
     from hift.deploy.backends import _onnx_cache_dir, model_fingerprint
     from hift.deploy.onnx_export import LAYOUT_VERSION, export_onnx
 
-    folder = Path(directory) if directory is not None else _onnx_cache_dir() / f"{model_fingerprint(model)}-v{LAYOUT_VERSION}"
+    cached = _onnx_cache_dir() / f"{model_fingerprint(model)}-v{LAYOUT_VERSION}"
+    folder = Path(directory) if directory is not None else cached
     template_path, search_path = folder / "template.onnx", folder / "search.onnx"
     if directory is not None or not (template_path.is_file() and search_path.is_file()):
         paths = export_onnx(model, folder)

@@ -1,0 +1,99 @@
+"""The openvino backend: the exported ONNX graphs compiled by OpenVINO's CPU plugin track like the
+published tracker (boxes within 5e-4 px, scores within 1e-4 on ../shared/reference's sequence),
+blend templates as the other backends do, give the online filter its features, and run an
+exported folder."""
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import shared_path, track_reference_sequence
+
+pytest.importorskip("onnx", reason="the export needs the 'onnx' extra")
+pytest.importorskip("openvino", reason="the 'openvino' extra is not installed")
+
+from hift.deploy.backends import EagerBackend, make_backend  # noqa: E402
+from hift.deploy.onnx_export import export_onnx  # noqa: E402
+from hift.deploy.openvino import OpenVinoBackend, compile_settings, load_exported_openvino  # noqa: E402
+from hift.io.checkpoint import load_model  # noqa: E402
+from hift.tracking.tracker import HiFTTracker  # noqa: E402
+
+
+@pytest.fixture(scope="module", autouse=True)
+def private_cache(tmp_path_factory):
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("HIFT_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
+        yield
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_model(shared_path("reference", "official_layout_weights.pth"))
+
+
+@pytest.fixture(scope="module")
+def exported(model, tmp_path_factory):
+    out = tmp_path_factory.mktemp("onnx")
+    export_onnx(model, out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def reference_run():
+    sequence = np.load(shared_path("reference", "sequence.npz"))
+    return sequence["frames"], json.loads(shared_path("reference", "tracker_outputs.json").read_text())
+
+
+def test_openvino_backend_tracks_like_the_reference(exported, reference_run):
+    frames, outputs = reference_run
+    backend, _ = load_exported_openvino(exported, threads=2)
+    boxes, scores = track_reference_sequence(HiFTTracker(backend=backend), frames, outputs)
+    distance = float(np.abs(np.array(boxes) - np.array(outputs["boxes_xywh"][:len(boxes)])).max())
+    print(f"openvino: boxes within {distance:.2e} px of the reference")
+    assert len(boxes) == len(outputs["boxes_xywh"]) and distance <= 5e-4
+    assert max(abs(got - want) for got, want in zip(scores[1:], outputs["best_scores"][1:])) <= 1e-4
+
+
+def test_openvino_blends_templates_and_gives_features_like_eager(model):
+    rng = np.random.default_rng(3)
+    first, later = (rng.integers(0, 256, (127, 127, 3), dtype=np.uint8) for _ in range(2))
+    search = rng.integers(0, 256, (287, 287, 3), dtype=np.uint8)
+    eager, runtime = EagerBackend(model), make_backend("openvino", model, "cpu")
+    assert isinstance(runtime, OpenVinoBackend) and runtime.offers_search_features
+    assert runtime.feature_origin == model.search_feature_origin and runtime.feature_stride == model.feature_stride
+    for backend in (eager, runtime):
+        backend.set_template(first)
+        backend.blend_template(later, 0.3)
+    want, want_features = eager.predict_with_features(search)
+    got, got_features = runtime.predict_with_features(search)
+    for a, b in zip(got, want):
+        assert a.dtype == np.float32 and a.shape == b.shape
+        assert np.all(np.abs(a - b) <= 1e-4 * (1 + np.abs(b))), np.abs(a - b).max()
+    for a, b in zip(got_features, want_features):
+        b = b.numpy()
+        assert a.shape == b.shape and np.abs(a - b).max() <= 1e-4 * (1 + np.abs(b).max())
+    # the outputs are copies: the next inference does not change what the tracker holds
+    kept = got[0].copy()
+    runtime.predict(rng.integers(0, 256, (287, 287, 3), dtype=np.uint8))
+    assert np.array_equal(kept, got[0])
+
+
+def test_compile_settings_follow_the_threads():
+    settings = compile_settings(3)
+    assert settings["INFERENCE_NUM_THREADS"] == 3 and settings["PERFORMANCE_HINT"] == "LATENCY"
+    assert settings["INFERENCE_PRECISION_HINT"] == "f32"
+
+
+def test_track_runs_an_exported_folder_with_openvino(exported, tmp_path):
+    import cv2
+
+    from hift.cli.main import main
+
+    frames = np.load(shared_path("reference", "sequence.npz"))["frames"][:4]
+    for index, frame in enumerate(frames):
+        cv2.imwrite(str(tmp_path / f"{index:04d}.png"), frame)
+    out = tmp_path / "boxes.txt"
+    assert main(["track", str(tmp_path), "--init", "100,80,40,30", "--weights", str(exported), "--device", "cpu",
+                 "--backend", "openvino", "--out", str(out)]) == 0
+    assert len(out.read_text().splitlines()) == 4
