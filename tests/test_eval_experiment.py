@@ -101,7 +101,7 @@ def test_hift_tracker_branch_uses_the_checkpoint_builder(tmp_path, monkeypatch, 
     monkeypatch.setattr(common, "build_hift_tracker", fake_builder)
     assert main(["test", "--dataset", "folder", "--root", str(tmp_path / "data"), "--tracker", "hift",
                  "--weights", "model.pth", "--device", "cpu", "--results", str(tmp_path / "res"),
-                 "--name", "HiFT-mine", "--quiet", "--param", "lr=0.2"]) == 0
+                 "--name", "HiFT-mine", "--quiet", "--param", "lr=0.2", "--backend", "fused"]) == 0
     assert calls == [("model.pth", "cpu", "fused", ["lr=0.2"])]
     assert len(read_boxes(tmp_path / "res" / "folder" / "HiFT-mine" / "a.txt")) == 4
     assert "HiFT-mine on folder: 1 sequences run" in capsys.readouterr().out

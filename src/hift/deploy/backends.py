@@ -163,7 +163,9 @@ def _require_onnxruntime():
 
 def session_options(threads: Optional[int] = None):
     """onnxruntime session options: all graph optimisations, ``threads`` intra-op threads
-    (default: torch's thread count, so ``--threads`` governs both), sequential execution."""
+    (default: torch's thread count, so ``--threads`` governs both), sequential execution, no
+    spinning (shared 2-core EPYC, search step: 65 against 97 ms alone, 195 against 280 beside two
+    busy processes)."""
     ort = _require_onnxruntime()
     options = ort.SessionOptions()
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
@@ -171,6 +173,8 @@ def session_options(threads: Optional[int] = None):
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.log_severity_level = 3
+    # idle pool threads sleep instead of spinning: beside other processes spinning threads starve them
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return options
 
 
