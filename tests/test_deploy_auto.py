@@ -2,6 +2,8 @@
 and cached (fake timers here); an explicit backend never measures; and start-up stays out of the
 per-frame times (``hift test``'s time files, ``hift track``'s FPS)."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -57,7 +59,7 @@ def test_the_fastest_measured_backend_is_chosen_once_and_cached(model, capsys):
     assert name == "onnxruntime" and len(calls) == 2
 
 
-def test_the_choice_is_keyed_by_threads_and_model(model):
+def test_the_choice_is_keyed_by_threads_waiting_and_model(model, monkeypatch):
     import torch
 
     threads = torch.get_num_threads()
@@ -67,6 +69,14 @@ def test_the_choice_is_keyed_by_threads_and_model(model):
         assert auto.choice_key(model, torch.device("cpu"), ["fused"]) != key
     finally:
         torch.set_num_threads(threads)
+    original = os.environ.get("OMP_WAIT_POLICY")
+    monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE" if original != "ACTIVE" else "PASSIVE")
+    assert auto.choice_key(model, torch.device("cpu"), ["fused"]) != key
+    if original is None:
+        monkeypatch.delenv("OMP_WAIT_POLICY")
+    else:
+        monkeypatch.setenv("OMP_WAIT_POLICY", original)
+    assert auto.choice_key(model, torch.device("cpu"), ["fused"]) == key
     torch.manual_seed(1)
     other = build_model().eval()  # other weights
     assert auto.choice_key(other, torch.device("cpu"), ["fused"]) != key

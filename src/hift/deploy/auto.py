@@ -13,6 +13,7 @@ backend was chosen. An explicit ``--backend`` never comes here. On a GPU, ``auto
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from typing import Callable, Dict, List, Optional, Tuple
@@ -50,8 +51,10 @@ def installed_candidates() -> List[str]:
 
 
 def choice_key(model: torch.nn.Module, device: torch.device, candidates: List[str]) -> str:
-    """What a choice depends on: machine and threads, the model, the candidates measured."""
-    return (f"v{CHOICE_VERSION} | {machine_key(device)} | model {model_fingerprint(model)}"
+    """What a choice depends on: machine and threads, how idle threads wait (spinning engines
+    rank differently), the model, the candidates measured."""
+    waiting = ",".join(f"{name}={os.environ.get(name, '')}" for name in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT"))
+    return (f"v{CHOICE_VERSION} | {machine_key(device)} | {waiting} | model {model_fingerprint(model)}"
             f" | candidates {' '.join(candidates)}")
 
 
