@@ -3,12 +3,12 @@
 It sits above ``tracking`` (the tracker and its eager backend) and ``deploy`` (the fused,
 onnxruntime and int8 backends), so that neither needs the other; the commands, ``hift test``,
 ``hift bench``, training validation and ``HiFTTracker.from_checkpoint`` all build here, so that
-Python and the CLI get the same tracker from the same weights (default backend: fused).
+Python and the CLI get the same tracker from the same weights (default backend: auto).
 
 What ``weights`` may be:
 - None: the model shipped in the package;
 - a checkpoint file (a released HiFT file or one hift wrote), with the tracker parameters it stores;
-- a folder ``hift export --format onnx`` wrote (backend onnxruntime or int8), with its manifest's;
+- a folder ``hift export --format onnx`` wrote (backend onnxruntime, openvino or int8), with its manifest's;
 - a model in memory (``torch.nn.Module``, e.g. during training), with the published parameters.
 ``params`` (a dict, a ``NAME=VALUE`` list as ``--param`` gives, or a ``TrackerParams``) goes over those.
 Nothing here imports torch at module level: ``import hift`` stays light.
@@ -22,10 +22,11 @@ from typing import Any, Mapping, Optional, Sequence, Union
 from hift.errors import InputError
 
 #: the backend names (``hift.deploy.backends.BACKEND_BUILDERS`` holds their builders)
-BACKEND_NAMES = ("eager", "fused", "onnxruntime", "int8")
-DEFAULT_BACKEND = "fused"
-#: the backends that run an exported ONNX folder
-EXPORTED_BACKENDS = ("onnxruntime", "int8")
+BACKEND_NAMES = ("auto", "eager", "fused", "onnxruntime", "openvino", "int8")
+#: the fastest of fused, onnxruntime and openvino for the model on this machine, measured once (deploy/auto.py)
+DEFAULT_BACKEND = "auto"
+#: the backends that run an exported ONNX folder (auto runs one with onnxruntime)
+EXPORTED_BACKENDS = ("onnxruntime", "openvino", "int8")
 
 
 def parse_params(items) -> dict:
@@ -104,17 +105,25 @@ def _tracker_of_model(model, tracker_params, backend: str, device, threads: Opti
 
 def _exported_tracker(folder: str, backend: str, device: str, overrides: dict, where: str,
                       threads: Optional[int]):
-    """The tracker of a folder ``hift export --format onnx`` wrote: its graphs by onnxruntime, with
-    the tracker parameters its manifest records, then ``overrides``."""
+    """The tracker of a folder ``hift export --format onnx`` wrote: its graphs by onnxruntime (also
+    for ``auto``), OpenVINO or onnxruntime in int8, with the tracker parameters its manifest
+    records, then ``overrides``."""
     from hift.deploy.backends import load_exported
     from hift.tracking.params import TrackerParams
     from hift.tracking.tracker import HiFTTracker
 
+    backend = "onnxruntime" if backend == "auto" else backend
     if backend not in EXPORTED_BACKENDS:
-        raise InputError(f"{folder}: an exported ONNX folder runs with --backend onnxruntime or int8, not {backend}")
+        raise InputError(f"{folder}: an exported ONNX folder runs with --backend onnxruntime or int8 (or openvino), "
+                         f"not {backend}")
     if device not in ("auto", "cpu"):
         raise InputError(f"the {backend} backend runs on the CPU only here (use --device cpu)")
-    runtime, stored = load_exported(folder, int8=backend == "int8", threads=threads)
+    if backend == "openvino":
+        from hift.deploy.openvino import load_exported_openvino
+
+        runtime, stored = load_exported_openvino(folder, threads=threads)
+    else:
+        runtime, stored = load_exported(folder, int8=backend == "int8", threads=threads)
     tracker_params = TrackerParams().with_overrides(stored or {}, f"{folder} manifest")
     return HiFTTracker(params=tracker_params.with_overrides(overrides, where), backend=runtime)
 

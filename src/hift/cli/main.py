@@ -61,15 +61,22 @@ def _join_negative_values(argv):
     return out
 
 
-def main(argv=None) -> int:
-    from hift.deploy import prefer_passive_threads
+def share_cpu_fairly(environ=os.environ) -> None:
+    """Make idle OpenMP threads sleep instead of spinning, for every command, before torch is
+    imported (libgomp reads it once); a policy or spin count the user set is kept.
 
-    # before torch is imported: in training the data workers share the cores with the training
-    # process, whose spinning OpenMP threads would take their time (see hift.deploy); tracking
-    # runs alone, where spinning between the many short operations is faster
-    tokens = sys.argv[1:] if argv is None else list(argv)
-    if tokens[:1] == ["train"]:
-        prefer_passive_threads()
+    libgomp's default keeps idle threads spinning for about a millisecond between parallel
+    regions; beside other processes those threads take the time the working one needs. Measured
+    with ``hift bench`` of the shipped model (fused, 2 threads) on a 2-core EPYC shared with other
+    jobs, one interleaved run: spinning 0.34 FPS, and 0.19 beside two more busy processes; a
+    10000-spin count 1.51 and 1.21; passive 2.76 and 2.53. ``hift train``'s data workers need it too."""
+    if "torch" in sys.modules or "OMP_WAIT_POLICY" in environ or "GOMP_SPINCOUNT" in environ:
+        return
+    environ["OMP_WAIT_POLICY"] = "PASSIVE"
+
+
+def main(argv=None) -> int:
+    share_cpu_fairly()
     # before cv2 is imported: OpenCV's own WARN lines (camera probing, DNN targets) and FFmpeg's
     # decoder chatter are not for the user; hift says what went wrong in its own line
     os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")

@@ -15,6 +15,7 @@ backend itself lives in :mod:`hift.tracking.eager`; :data:`BACKEND_BUILDERS` nam
 from __future__ import annotations
 
 import tempfile
+import time
 from functools import partial
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Tuple, Union
@@ -47,6 +48,7 @@ class FusedBackend(EagerBackend):
         self._tuned_sizes = set()
         self._traced_heads: Dict[tuple, object] = {}  # search feature shapes -> fuse.trace_head or None
         self._input_buffers: Dict[Tuple[int, int], torch.Tensor] = {}
+        self.startup_seconds = 0.0  # spent tuning and tracing (start-up, not frame time)
 
     def _tensor(self, patch: np.ndarray) -> torch.Tensor:
         """uint8 (H, W, 3) BGR -> (1, 3, H, W) float32 view of a reused channels_last buffer."""
@@ -69,14 +71,17 @@ class FusedBackend(EagerBackend):
             return
         if self.template_features is None:
             raise RuntimeError("set_template() before the first search crop (tuning times the head too)")
-        from hift.deploy.fuse import trace_head, tune_convolutions
+        from hift.deploy.fuse import StartupNotice, cached_trace_head, tune_convolutions
 
-        image = self._tensor(search_patch)
-        self.conv_algorithms = tune_convolutions(self.model, image, self.template_features)
+        start = time.perf_counter()
+        image, notice = self._tensor(search_patch), StartupNotice()  # one line when anything is measured
+        self.conv_algorithms = tune_convolutions(self.model, image, self.template_features, notice=notice)
         self._tuned_sizes.add(size)
         with torch.inference_mode():
             features = self.model.extract(image)
-        self._traced_heads[_shapes(features)] = trace_head(self.model, features, self.template_features)
+        self._traced_heads[_shapes(features)] = cached_trace_head(self.model, features, self.template_features,
+                                                                  notice=notice)
+        self.startup_seconds += time.perf_counter() - start
 
     def _head(self, features) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         traced = self._traced_heads.get(_shapes(features))
@@ -112,7 +117,9 @@ def _require_onnxruntime():
 
 def session_options(threads: Optional[int] = None):
     """onnxruntime session options: all graph optimisations, ``threads`` intra-op threads
-    (default: torch's thread count, so ``--threads`` governs both), sequential execution."""
+    (default: torch's thread count, so ``--threads`` governs both), sequential execution, no
+    spinning (shared 2-core EPYC, search step: 65 against 97 ms alone, 195 against 280 beside two
+    busy processes)."""
     ort = _require_onnxruntime()
     options = ort.SessionOptions()
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
@@ -120,6 +127,8 @@ def session_options(threads: Optional[int] = None):
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.log_severity_level = 3
+    # idle pool threads sleep instead of spinning: beside other processes spinning threads starve them
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return options
 
 
@@ -287,7 +296,19 @@ def load_exported(directory: Union[str, Path], int8: bool = False, threads: Opti
 def _onnx_on_cpu(name: str, model: torch.nn.Module, device: torch.device, threads: Optional[int]) -> TrackerBackend:
     if device.type != "cpu":
         raise InputError(f"the {name} backend runs on the CPU only here (use --device cpu)")
+    if name == "openvino":
+        from hift.deploy.openvino import make_openvino_backend
+
+        return make_openvino_backend(model, threads=threads)
     return make_onnx_backend(model, int8=name == "int8", threads=threads)
+
+
+def _fastest(model: torch.nn.Module, device: torch.device, threads: Optional[int]) -> TrackerBackend:
+    """``auto``: the backend :func:`hift.deploy.auto.choose_backend` measures fastest for ``model`` here."""
+    from hift.deploy.auto import choose_backend
+
+    chosen, built = choose_backend(model, device, lambda candidate: make_backend(candidate, model, device, threads))
+    return built if built is not None else make_backend(chosen, model, device, threads)
 
 
 #: backend name -> builder(model, device, threads)
@@ -296,6 +317,8 @@ BACKEND_BUILDERS: Dict[str, Callable[[torch.nn.Module, torch.device, Optional[in
     "fused": lambda model, device, threads: FusedBackend(model, device),
     "onnxruntime": partial(_onnx_on_cpu, "onnxruntime"),
     "int8": partial(_onnx_on_cpu, "int8"),
+    "openvino": partial(_onnx_on_cpu, "openvino"),
+    "auto": lambda model, device, threads: _fastest(model, device, threads),
 }
 BACKENDS = tuple(BACKEND_BUILDERS)
 

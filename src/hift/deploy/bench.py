@@ -257,6 +257,17 @@ def load_bench_model(weights: Optional[str], backbone: Optional[str] = None):
     return model, None, f"random weights of the published architecture on {backbone} ({note})"
 
 
+def _make_trackers(make_tracker: Callable, names, model, params, device) -> Tuple[dict, Dict[str, float]]:
+    """({name: tracker}, {name: seconds to construct it}): start-up (graphs, compilation), apart
+    from the timed runs; the first crop's tuning is added to it at the warm-up."""
+    trackers, startup = {}, {}
+    for name in names:
+        start = time.perf_counter()
+        trackers[name] = make_tracker(model, backend=name, device=str(device), params=params)
+        startup[name] = time.perf_counter() - start
+    return trackers, startup
+
+
 def _onnx_split(backend, params, sequence, init_box, threads) -> float:
     """Backbone share of the ONNX search graph, profiled on the template and search crops of frames 0 and 1."""
     from hift.tracking.crop import context_size, crop_patch
@@ -277,8 +288,9 @@ def _onnx_split(backend, params, sequence, init_box, threads) -> float:
 def run_bench(make_tracker: Callable, weights: Optional[str] = None, backend: str = "fused", device: str = "cpu",
               frames: int = 100, repeats: int = 3, backbone: Optional[str] = None,
               peer: Optional[Tuple[str, Callable]] = None, threads: Optional[int] = None,
-              compare: Optional[str] = None, published: bool = False, progress: bool = True) -> dict:
-    """Run the benchmark; returns the result dict (the JSON schema plus details).
+              compare=None, published: bool = False, progress: bool = True) -> dict:
+    """Run the benchmark; returns the result dict (the JSON schema plus details). ``compare``: a
+    backend name or a list of them, each timed interleaved with ``backend``.
 
     ``make_tracker(model, backend=, device=, params=)`` builds each timed tracker
     (:func:`hift.build_tracker`, which sits above this layer, is what ``hift bench`` passes)."""
@@ -294,23 +306,25 @@ def run_bench(make_tracker: Callable, weights: Optional[str] = None, backend: st
     sequence, ground_truth, generator = bench_sequence(frames + 1)
     init_box = tuple(float(v) for v in ground_truth[0])
     gflop = count_gflop_per_frame(model)
-    names = [backend] + ([compare] if compare and compare != backend else [])
-    trackers = {name: make_tracker(model, backend=name, device=str(torch_device), params=params) for name in names}
+    others = [compare] if isinstance(compare, str) else list(compare or [])
+    names = [backend] + [name for name in dict.fromkeys(others) if name != backend]
+    trackers, startup = _make_trackers(make_tracker, names, model, params, torch_device)
     shares = {name: _onnx_split(tracker.backend, params, sequence, init_box, threads)
               for name, tracker in trackers.items() if name in ("onnxruntime", "int8")}
     warm = sequence[:min(len(sequence), 4)]
-    for tracker in trackers.values():  # first use: the fused backend measures its convolutions here
+    for name, tracker in trackers.items():  # first use: the fused backend measures its convolutions here
         time_tracker(tracker, warm, init_box)
+        startup[name] += getattr(tracker.backend, "startup_seconds", 0.0)
     runs, peer_runs, peaks = _timed_runs(trackers, sequence, init_box, repeats, peer, progress,
                                          torch_device.type == "cpu")
     peak = statistics.median(peaks) if peaks else float("nan")
-    entries = {name: _summary(name, runs[name], shares.get(name), gflop, peak, trackers[name].backend)
-               for name in names}
+    entries = {name: {**_summary(name, runs[name], shares.get(name), gflop, peak, trackers[name].backend),
+                      "runs_as": trackers[name].backend.name, "startup_s": startup[name]} for name in names}
     result = _result(entries[backend], params, gflop, peak, peaks, threads, frames, repeats, torch_device,
                      weights_description, f"{generator}, {sequence.shape[2]}x{sequence.shape[1]}, {frames} updates")
-    if compare and compare != backend:
-        other = entries[compare]
-        result["compare"] = {**other, "ratio": result["fps"] / other["fps"]["median"]}
+    compared = [{**entries[name], "ratio": result["fps"] / entries[name]["fps"]["median"]} for name in names[1:]]
+    if compared:
+        result["compare"], result["compared"] = compared[0], compared
     if peer is not None:
         result["peer"] = {"name": peer[0], "fps": spread(peer_runs), "fps_runs": peer_runs,
                           "ratio": result["fps"] / statistics.median(peer_runs)}
@@ -365,7 +379,7 @@ def _result(main: dict, params, gflop: float, peak: float, peaks: List[float], t
 
     machine = machine_info()
     result = {
-        "backend": main["backend"], "threads": threads, "fps": main["fps"]["median"], "fps_spread": main["fps"],
+        "backend": main["backend"], "runs_as": main["runs_as"], "startup_s": main["startup_s"], "threads": threads, "fps": main["fps"]["median"], "fps_spread": main["fps"],
         "fps_runs": main["fps_runs"],
         "stages_ms": {stage: value["median"] for stage, value in main["stages_ms"].items()},
         "stages_ms_spread": main["stages_ms"], "gflop_per_frame": gflop, "nominal_gflops": main["nominal_gflops"],

@@ -22,6 +22,7 @@ class TrackRun:
     seconds: List[float] = field(default_factory=list)
     tracker_seconds: float = 0.0
     wall_seconds: float = 0.0
+    startup_seconds: float = 0.0  # the backend's one-time preparation (tuning), not in tracker_seconds
     skipped: List[int] = field(default_factory=list)
     error: Optional[FrameError] = None
 
@@ -38,6 +39,12 @@ class TrackRun:
 OnFrame = Callable[[int, Optional[np.ndarray], Tuple[float, ...]], None]
 
 
+def startup_seconds(tracker) -> float:
+    """Seconds ``tracker``'s backend has spent on one-time preparation so far (the fused backend's
+    tuning and tracing at the first crop of a size); 0 for trackers without one."""
+    return float(getattr(getattr(tracker, "backend", None), "startup_seconds", 0.0))
+
+
 def run_tracker(tracker, frames: Iterable[Tuple[int, Union[np.ndarray, FrameError]]], init_box: Sequence[float],
                 skip_bad_frames: bool = False, frame_name: Callable[[int], str] = str,
                 on_frame: Optional[OnFrame] = None, check_init: bool = True,
@@ -51,9 +58,11 @@ def run_tracker(tracker, frames: Iterable[Tuple[int, Union[np.ndarray, FrameErro
     ``run.skipped``, and ``on_frame`` gets None for its frame. The first frame must be good.
     ``check_init``: check ``init_box`` against the first frame as a user-given ``--init`` (off
     where the caller checked it already); ``name_failures``: a HiftError of the tracker itself is
-    raised again with ``frame_name`` of its frame in front.
+    raised again with ``frame_name`` of its frame in front. A backend's one-time start-up is kept
+    out of the per-frame times, in ``run.startup_seconds``.
     """
     run = TrackRun()
+    startup_before = startup_seconds(tracker)
     start = time.perf_counter()
     first_shape = None
     for index, frame in frames:
@@ -74,7 +83,10 @@ def run_tracker(tracker, frames: Iterable[Tuple[int, Union[np.ndarray, FrameErro
             if not name_failures:
                 raise
             raise type(error)(f"{frame_name(index)}: {error}") from None
-        _keep(run, box, score, time.perf_counter() - tick)
+        elapsed = time.perf_counter() - tick
+        startup = startup_seconds(tracker) - startup_before
+        _keep(run, box, score, elapsed - (startup - run.startup_seconds))
+        run.startup_seconds = startup
         first_shape = first_shape or frame.shape[:2]
         if on_frame is not None:
             on_frame(index, frame, box)
