@@ -1,5 +1,9 @@
-"""Shared test fixtures. Data in ../shared is optional: tests that need it skip with a reason."""
+"""Shared test fixtures. Data in ../shared is optional on a workstation (tests that need it skip
+with a reason) and required in CI (``CI=true``), where a missing path fails the test naming it."""
 
+import os
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -8,12 +12,90 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 
 
+def in_ci() -> bool:
+    """Whether the tests run in CI (``CI=true``, as CI services set it), where ../shared is always present."""
+    return os.environ.get("CI", "").strip().lower() in ("true", "1", "yes")
+
+
 def shared_path(*parts: str) -> Path:
-    """Path under ../shared, or skip the test with a clear reason when it is absent."""
+    """Path under ../shared; when it is absent the test skips with a clear reason, or, in CI, fails
+    naming the path (there a skip would silently drop every test against the published vectors)."""
     path = SHARED.joinpath(*parts)
     if not path.exists():
-        pytest.skip(f"needs {path} (the shared reference/data folder beside the checkout); not present")
+        reason = f"needs {path} (the shared reference/data folder beside the checkout); not present"
+        if in_ci():
+            pytest.fail(f"CI=true: {reason}", pytrace=False)
+        pytest.skip(reason)
     return path
+
+
+# A child ``hift`` that stops at a chosen point and waits there: the test signals it at a known
+# moment instead of racing it. The hold point is the COUNT-th atomic rename onto a file named
+# TARGET (a result, a checkpoint) or the COUNT-th time the run asks whether a stop was requested
+# (``StopRequest.requested``, between training steps). The child writes the barrier file when it
+# arrives and waits for the go file (or a signal); it never waits longer than HOLD_LIMIT_S.
+HOLD_LIMIT_S = 600
+_HELD_CHILD = r"""
+import os, sys, time
+from pathlib import Path
+kind, target, count, barrier, go = sys.argv[1], sys.argv[2], int(sys.argv[3]), Path(sys.argv[4]), Path(sys.argv[5])
+seen = [0]
+def hold():
+    seen[0] += 1
+    if seen[0] == count:
+        barrier.touch()
+        deadline = time.monotonic() + LIMIT
+        while not go.exists() and time.monotonic() < deadline:
+            time.sleep(0.005)
+if kind == "replace":
+    _replace = os.replace
+    def replace(src, dst, *args, **kwargs):
+        _replace(src, dst, *args, **kwargs)
+        if os.path.basename(os.fspath(dst)) == target:
+            hold()
+    os.replace = replace
+else:
+    from hift.io.signals import StopRequest
+    _requested = StopRequest.requested.fget
+    def requested(self):
+        hold()
+        return _requested(self)
+    StopRequest.requested = property(requested)
+sys.argv = ["hift", *sys.argv[6:]]
+from hift.cli.main import main
+sys.exit(main())
+"""
+
+
+class HeldRun:
+    """A ``hift`` child process held at a barrier (see :data:`_HELD_CHILD`); ``wait_held()`` blocks
+    until it arrives, ``release()`` lets it go on."""
+
+    def __init__(self, folder: Path, hift_args, *, after_replace=None, stop_check=None, count=1, **popen):
+        import subprocess
+
+        folder.mkdir(parents=True, exist_ok=True)
+        self.barrier, self.go = folder / "held.barrier", folder / "held.go"
+        kind, target = ("replace", after_replace) if after_replace else ("stop_check", "-")
+        assert after_replace or stop_check, "name a hold point"
+        count = count if after_replace else stop_check
+        code = _HELD_CHILD.replace("LIMIT", str(HOLD_LIMIT_S))
+        self.process = subprocess.Popen([sys.executable, "-c", code, kind, target, str(count), str(self.barrier),
+                                         str(self.go), *map(str, hift_args)], **popen)
+        self.pid = self.process.pid
+
+    def wait_held(self, timeout: float = 300) -> None:
+        """Block until the child reached its hold point; fails if it ended or never arrived."""
+        deadline = time.monotonic() + timeout
+        while not self.barrier.exists():
+            if self.process.poll() is not None:
+                pytest.fail(f"the child ended (exit {self.process.returncode}) before its hold point: "
+                            f"{self.process.communicate()}", pytrace=False)
+            assert time.monotonic() < deadline, f"the child did not reach its hold point in {timeout} s"
+            time.sleep(0.01)
+
+    def release(self) -> None:
+        self.go.touch()
 
 
 @pytest.fixture

@@ -103,15 +103,32 @@ def test_the_layers_that_take_most_time_are_chosen_again_in_place():
     assert {small_algorithm for _, small_algorithm in tried} == {"direct"}
 
 
-def test_in_place_keeps_the_choice_made_alone_unless_another_is_clearly_faster():
+class _FakeClock:
+    """Stands for the ``time`` module in :mod:`hift.deploy.fuse`: ``perf_counter`` reads a clock
+    that only a step advances, by exactly the milliseconds it is said to take (no real timing)."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def perf_counter(self) -> float:
+        return self.now
+
+    def advance_ms(self, ms: float) -> None:
+        self.now += ms / 1e3
+
+
+def test_in_place_keeps_the_choice_made_alone_unless_another_is_clearly_faster(monkeypatch):
+    from hift.deploy import fuse
     from hift.deploy.fuse import IN_PLACE_MARGIN, choose_in_place
 
+    clock = _FakeClock()
+    monkeypatch.setattr(fuse, "time", clock)
     conv = nn.Conv2d(4, 4, 3)
     conv.algorithms = {(8, 8): "winograd_2x2_3x3"}
     step_ms = {"winograd_2x2_3x3": 20.0, "direct": 20.0 * (1 - IN_PLACE_MARGIN / 3)}  # within noise
 
     def step():
-        time.sleep(step_ms[conv.algorithms[(8, 8)]] / 1e3)
+        clock.advance_ms(step_ms[conv.algorithms[(8, 8)]])
 
     measured = {"direct": {"seconds": 1.0, "error_ratio": 1.0}, "winograd_2x2_3x3": {"seconds": 0.5, "error_ratio": 2.0}}
     entry = {"algorithm": "winograd_2x2_3x3", "measured": measured}

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import HeldRun
 from hift.cli.main import main
 from hift.errors import HiftError, InputError
 from hift.evaluation import conventions as conv
@@ -479,15 +480,14 @@ def test_interrupted_hift_test_leaves_no_partial_file_and_resume_finishes(interr
     env = {**os.environ, "PYTHONPATH": str(REPO / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")}
     # A shell starts background jobs with SIGINT ignored, and Python keeps an ignored SIGINT ignored:
     # give the child the default disposition so that Ctrl-C reaches it however pytest was started.
-    process = subprocess.Popen([sys.executable, "-m", "hift", *args], stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True, env=env,
-                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    deadline = time.monotonic() + 60
-    while not (folder / "seq0.txt").exists():  # mid-run: the first sequence is done, the others are not
-        assert process.poll() is None, process.communicate()
-        assert time.monotonic() < deadline, "hift test wrote no result in 60 s"
-        time.sleep(0.002)
+    # held right after the first result file is in place: the signal lands mid-run, whatever the machine's speed
+    held = HeldRun(tmp_path / "barrier", args, after_replace="seq0.txt", stdout=subprocess.PIPE,
+                   stderr=subprocess.PIPE, text=True, env=env,
+                   preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    held.wait_held(timeout=120)
+    process = held.process
     process.send_signal(sig)
+    held.release()
     _, stderr = process.communicate(timeout=60)
     finished, leftovers = _check_results(folder, gts)
     assert 1 <= len(finished) < N_SEQUENCES, "the signal did not land mid-run"

@@ -8,13 +8,13 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
 import torch
 
+from conftest import HeldRun
 from hift.cli.main import main
 
 REPO = Path(__file__).resolve().parents[1]
@@ -121,16 +121,15 @@ def test_resume_drops_log_rows_of_steps_it_redoes_and_writes_an_interrupted_epoc
 def test_sigterm_ends_training_with_a_resumable_checkpoint(tmp_path):
     out = tmp_path / "run"
     env = {**os.environ, "PYTHONPATH": str(REPO / "src"), "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "hift", "train", "--config", "cpu_smoke", "--out", str(out),
-                             *SMOKE, "--set", "epochs=200", "--set", "checkpoint.every_steps=1000"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    deadline = time.time() + 240
-    while time.time() < deadline and proc.poll() is None:
-        if (out / "train_log.csv").is_file() and len(_steps(out)) >= 3:
-            break
-        time.sleep(0.2)
-    assert proc.poll() is None, proc.communicate()[1]
+    # held where the run asks, after step 3 and its log row, whether to stop: SIGTERM lands there
+    held = HeldRun(tmp_path / "barrier", ["train", "--config", "cpu_smoke", "--out", out, *SMOKE,
+                                          "--set", "epochs=200", "--set", "checkpoint.every_steps=1000"],
+                   stop_check=3, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    held.wait_held()
+    proc = held.process
+    assert proc.poll() is None and len(_steps(out)) >= 3
     proc.send_signal(signal.SIGTERM)
+    held.release()
     _, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 143, stderr
     line = stderr.strip().splitlines()[-1]

@@ -7,10 +7,9 @@ import os
 import signal
 import subprocess
 import sys
-import time
-
 import cv2
 import numpy as np
+from conftest import HeldRun
 
 SMOKE = ["--config", "cpu_smoke", "--threads", "1", "--no-progress", "--set", "batch_size=2",
          "--set", "data.samples_per_epoch=40", "--set", "validation.enabled=false", "--set", "epochs=1"]
@@ -28,13 +27,14 @@ def _steps(out):
 def test_kill_9_then_resume_loses_at_most_one_checkpoint_interval(tmp_path):
     out = tmp_path / "run"
     latest = out / "checkpoints" / "latest.pt"
-    proc = subprocess.Popen(_train(out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.time() + 240
-    while time.time() < deadline and proc.poll() is None:
-        if latest.is_file() and len(_steps(out)) >= 3:
-            break
-        time.sleep(0.2)
+    # held after the third checkpoint (every step in cpu_smoke, after the step's log row): the kill
+    # lands mid-run at a known step however fast or slow the machine is
+    held = HeldRun(tmp_path / "barrier", ["train", "--out", out, *SMOKE], after_replace="latest.pt", count=3,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    held.wait_held()
+    proc = held.process
     assert proc.poll() is None, "training ended before it could be killed"
+    assert latest.is_file() and len(_steps(out)) >= 3
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     logged_before_kill = max(_steps(out))
