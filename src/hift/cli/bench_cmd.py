@@ -54,6 +54,8 @@ def run(args) -> int:
     from hift.cli.common import set_threads
     from hift.deploy.bench import format_report, run_bench, write_json
 
+    from hift.io.guard import guard_command
+    guard_command("bench", args)
     if args.frames < 2:
         raise InputError(f"--frames must be at least 2, got {args.frames}")
     if args.repeats < 1:

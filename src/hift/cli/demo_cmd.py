@@ -78,6 +78,8 @@ def run(args) -> int:
     from hift.evaluation.results import warnings_to_stderr
     from hift.io.atomic import ensure_folder
 
+    from hift.io.guard import guard_command
+    guard_command("demo", args)
     set_threads(args.threads)
     out = Path(args.out)
     ground_truth, ground_truth_path = None, None

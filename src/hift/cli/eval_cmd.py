@@ -56,6 +56,8 @@ def run(args) -> int:
     from hift.evaluation.results import warnings_to_stderr
     from hift.io.atomic import write_text_atomic
 
+    from hift.io.guard import guard_command
+    guard_command("eval", args)
     datasets = [canonical_name(d) for d in args.dataset]
     reports, benchmarks = [], []
     with warnings_to_stderr():

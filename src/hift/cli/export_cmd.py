@@ -35,7 +35,9 @@ def run(args) -> int:
     from hift.cli.common import resolve_weights
     from hift.deploy.onnx_export import export_onnx
     from hift.io.checkpoint import load_model
+    from hift.io.guard import guard_command
 
+    guard_command("export", args)
     if args.format == "checkpoint":
         return _export_checkpoint(args)
     if args.param or args.half:

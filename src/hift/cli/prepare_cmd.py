@@ -28,6 +28,9 @@ def add_parser(subparsers):
 
 
 def run(args) -> int:
+    from hift.io.guard import guard_command
+
+    guard_command("prepare", args)
     if args.instance_size < 127:
         raise InputError(f"--instance-size {args.instance_size}: must be at least 127")
     if not 1 <= args.quality <= 100:

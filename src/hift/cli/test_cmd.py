@@ -124,6 +124,8 @@ def run(args) -> int:
             if not benchmark.sequences:
                 print(f"hift test: shard {args.shard} of {benchmark.name} holds no sequences", file=sys.stdout)
                 return 0
+        from hift.io.guard import guard_test
+        guard_test(args, benchmark.name)
         make_tracker = TrackerMaker(args)
         make_tracker()  # a missing model or peer fails now, in this process
         name = args.name or args.tracker

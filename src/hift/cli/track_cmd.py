@@ -86,6 +86,8 @@ def run(args) -> int:
     from hift.tracking.boxes import parse_box
     from hift.tracking.run import format_boxes, run_tracker
 
+    from hift.io.guard import guard_command
+    guard_command("track", args)
     set_threads(args.threads)
     init_box = parse_box(args.init) if args.init else None
     _check_outputs(args)

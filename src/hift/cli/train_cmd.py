@@ -139,7 +139,9 @@ def run(args) -> int:
     from hift.training.config import check_train_config, load_train_config, resolve_config_path
     from hift.training.distributed import cleanup, init_distributed
     from hift.training.loop import Trainer, format_summary
+    from hift.io.guard import guard_command
 
+    guard_command("train", args)
     set_threads(args.threads)
     overrides = list(args.overrides)
     if args.out:

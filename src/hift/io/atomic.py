@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Iterator, List, Optional
 
 from hift.errors import HiftError, InputError
+from hift.io.guard import refuse_broken_links
 
 STDOUT = "-"
 # a temporary file names its writer (host and process) so that a cleanup by another process
@@ -39,6 +40,7 @@ os.umask(_UMASK)
 def ensure_folder(folder: str | Path) -> Path:
     """Create ``folder`` (and its parents) if needed; a path that cannot be a folder is an InputError."""
     folder = Path(folder)
+    refuse_broken_links(folder, "output folder")
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as error:
@@ -82,7 +84,9 @@ def is_special_file(path: str | Path) -> bool:
 
 
 def _target(path: Path) -> Path:
-    """The file to replace: a symbolic link is followed (the link stays, its file is replaced)."""
+    """The file to replace: a symbolic link is followed (the link stays, its file is replaced);
+    a dangling or looping link is refused, never followed to create folders."""
+    refuse_broken_links(path)
     return Path(os.path.realpath(path)) if path.is_symlink() else path
 
 

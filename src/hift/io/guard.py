@@ -1,0 +1,256 @@
+"""The output guard: every command checks its outputs against its inputs before any work.
+
+Rules (each broken rule is one :class:`~hift.errors.InputError` line, exit 2):
+
+- an output may not resolve (``realpath``, links followed; or the same file by device and inode)
+  to any input: frames, a video, weights, a config, annotations, the results being scored;
+- an output may not lie inside an input folder (a dataset, a frame folder, a results folder
+  being scored), nor be one;
+- a dangling or looping symbolic link, as the output or as a folder above it, is refused: it is
+  never followed to create folders;
+- an output file may not be an existing folder, an output folder not an existing file;
+- names the user gives for folders (``--name``, tracker names) are single path components.
+
+:func:`guard_command` knows which arguments of each command are inputs and outputs, so that a
+command calls it in one line at the start of its ``run``.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import unicodedata
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple
+
+from hift.errors import InputError
+
+Labelled = Sequence[Tuple[str, Optional[object]]]  # (what the path is, e.g. "--out"; the path or None)
+NAME_LIMIT = 255  # bytes, the usual file-name limit
+
+
+def check_name(name: str, what: str = "--name") -> str:
+    """``name`` if it is one path component a folder may be named (no ``/`` or ``\\``, not ``.`` or
+    ``..``, no NUL or other control character, not empty or blank, at most 255 bytes); else InputError."""
+    text = str(name)
+    problem = None
+    if not text.strip():
+        problem = "is empty"
+    elif text in (".", ".."):
+        problem = "is not a folder name"
+    elif "/" in text or "\\" in text:
+        problem = "contains a path separator"
+    elif any(unicodedata.category(ch) == "Cc" for ch in text):
+        problem = "contains a control character"
+    elif len(os.fsencode(text)) > NAME_LIMIT:
+        problem = f"is longer than {NAME_LIMIT} bytes"
+    if problem:
+        raise InputError(f"{what} {text!r}: {problem}; give a single folder name (letters, digits, - _ . and spaces)")
+    return text
+
+
+def _present(items: Labelled) -> List[Tuple[str, str]]:
+    """The (label, path) pairs with a path, standard output (``-``) left out."""
+    return [(label, os.fspath(path)) for label, path in items if path not in (None, "") and str(path) != "-"]
+
+
+def _real(path: str) -> str:
+    return os.path.realpath(os.path.abspath(path))
+
+
+def _same_file(a: str, b: str) -> bool:
+    """Whether two paths name one file: the same real path, or the same device and inode (a hard link)."""
+    if _real(a) == _real(b):
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def _inside(path: str, folder: str) -> bool:
+    """Whether ``path`` (real path) is ``folder`` or lies under it."""
+    real, root = _real(path), _real(folder)
+    return real == root or real.startswith(root.rstrip(os.sep) + os.sep)
+
+
+def refuse_broken_links(path, what: str = "output") -> None:
+    """InputError when ``path`` or a folder above it is a dangling or looping symbolic link:
+    writing there would create folders wherever the link points, or replace the link."""
+    current = Path(os.path.abspath(path))
+    for candidate in (current, *current.parents):
+        if not os.path.islink(candidate):
+            continue
+        try:
+            os.stat(candidate)
+        except OSError as error:
+            target = os.readlink(candidate)
+            if error.errno == errno.ELOOP:
+                raise InputError(f"{path}: {candidate} is a symbolic link loop ({what}); remove it or give another "
+                                 "path") from None
+            raise InputError(f"{path}: {candidate} is a symbolic link to {target}, which does not exist ({what}); "
+                             "hift does not follow it to create files or folders") from None
+
+
+def _check_against_inputs(label: str, path: str, inputs, input_folders) -> None:
+    for input_label, input_path in inputs:
+        if os.path.lexists(input_path) and _same_file(path, input_path):
+            raise InputError(f"{label} {path}: is the input {input_label} {input_path}; refusing to overwrite "
+                             "an input (write elsewhere)")
+    for folder_label, folder in input_folders:
+        if os.path.isdir(folder) and _inside(path, folder):
+            raise InputError(f"{label} {path}: lies inside the input {folder_label} {folder}; refusing to write "
+                             "into an input folder (write elsewhere)")
+
+
+def _check_output_file(label: str, path: str) -> None:
+    from hift.io.atomic import check_writable
+
+    if os.path.isdir(path):
+        raise InputError(f"{label} {path}: is a folder, not a file")
+    check_writable(path, label)
+
+
+def _check_output_folder(label: str, path: str) -> None:
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise InputError(f"{label} {path}: exists and is not a folder")
+    if os.path.isdir(path) and not os.access(path, os.W_OK | os.X_OK):
+        raise InputError(f"{label} {path}: the folder is not writable")
+
+
+def guard(files: Labelled = (), folders: Labelled = (), inputs: Labelled = (), input_folders: Labelled = ()) -> None:
+    """Check output ``files`` and ``folders`` against the ``inputs`` (files) and ``input_folders``
+    (see the module rules); raises InputError on the first broken rule, writes nothing but the
+    parent folders of output files (as :func:`hift.io.atomic.check_writable` does)."""
+    inputs, input_folders = _present(inputs), _present(input_folders)
+    for label, path in _present(files) + _present(folders):
+        refuse_broken_links(path, label)
+        _check_against_inputs(label, path, inputs, input_folders)
+    for label, path in _present(folders):
+        _check_output_folder(label, path)
+    for label, path in _present(files):
+        _check_output_file(label, path)
+
+
+# ---------------------------------------------------------------------------------------------
+# Which arguments of each command are inputs and outputs
+
+PEER_INPUTS = ("nano_dir", "nano_backbone", "nano_head", "nano3_dir", "vit_dir")
+
+
+def _arg(args, name: str):
+    return getattr(args, name, None)
+
+
+def _source(label: str, source) -> Tuple[Labelled, Labelled]:
+    """(input files, input folders) of a frame source: a folder is an input folder, a file an input."""
+    if source is None or not os.path.lexists(str(source)):
+        return [], []  # a camera index, a stream URL, or nothing
+    return ([], [(label, source)]) if os.path.isdir(str(source)) else ([(label, source)], [])
+
+
+def _weights(args) -> Labelled:
+    from hift.io.checkpoint import default_weights_path
+
+    weights = _arg(args, "weights")
+    if weights and os.path.isdir(str(weights)):
+        return []  # an exported ONNX folder: listed among the input folders
+    return [("--weights", weights or default_weights_path())]
+
+
+def _peer_inputs(args) -> Tuple[Labelled, Labelled]:
+    files, folders = [], []
+    for name in PEER_INPUTS:
+        value = _arg(args, name)
+        if value:
+            (folders if os.path.isdir(str(value)) else files).append((f"--{name.replace('_', '-')}", value))
+    return files, folders
+
+
+def _weights_folder(args) -> Labelled:
+    weights = _arg(args, "weights")
+    return [("--weights", weights)] if weights and os.path.isdir(str(weights)) else []
+
+
+def _track(args) -> Dict:
+    files, folders = _source("SOURCE", args.source)
+    return dict(files=[("--out", args.out), ("--save-video", args.save_video)],
+                inputs=files + _weights(args), input_folders=folders + _weights_folder(args))
+
+
+def _demo(args) -> Dict:
+    files, folders = _source("--source", args.source)
+    return dict(folders=[("--out", args.out)], inputs=files + _weights(args),
+                input_folders=folders + _weights_folder(args))
+
+
+def _bench(args) -> Dict:
+    peer_files, peer_folders = _peer_inputs(args)
+    return dict(files=[("--json", args.json)], inputs=_weights(args) + peer_files,
+                input_folders=peer_folders + _weights_folder(args))
+
+
+def _export(args) -> Dict:
+    out = [("OUT", args.out_dir)]
+    inputs = _weights(args)
+    folders = [("--calibration-data", _arg(args, "calibration_data"))] + _weights_folder(args)
+    if args.format == "checkpoint":
+        return dict(files=out, inputs=inputs, input_folders=folders)
+    return dict(folders=out, inputs=inputs, input_folders=folders)
+
+
+def _train(args) -> Dict:
+    config = _arg(args, "config")
+    inputs = [("--config", config)] if config and os.path.isfile(str(config)) else []
+    resume = _arg(args, "resume")
+    if resume:
+        inputs.append(("--resume", resume))
+    return dict(folders=[("--out", _arg(args, "out"))], inputs=inputs)
+
+
+def _prepare(args) -> Dict:
+    return dict(folders=[("--out", args.out)], input_folders=[("--root", args.root)])
+
+
+def _results_folders(results) -> Labelled:
+    """The tracker folders ``RESULTS/<dataset>/<tracker>/`` of a results folder being scored."""
+    root = Path(str(results))
+    if not root.is_dir():
+        return []
+    return [("results folder", tracker) for dataset in sorted(root.iterdir()) if dataset.is_dir()
+            for tracker in sorted(dataset.iterdir()) if tracker.is_dir()]
+
+
+def _eval(args) -> Dict:
+    for name in _arg(args, "trackers") or ():
+        check_name(name, "--trackers")
+    files = [(f"--{name}", _arg(args, name)) for name in ("json", "markdown", "latex", "html")]
+    roots = [("--root", root) for root in args.root]
+    return dict(files=files, folders=[("--plots", args.plots)], input_folders=roots + _results_folders(args.results))
+
+
+def test_output_folder(args, dataset: str) -> Path:
+    """``RESULTS/<dataset>/<name>`` of ``hift test``, the name checked (:func:`check_name`)."""
+    name = check_name(args.name, "--name") if args.name is not None else args.tracker
+    return Path(args.results) / dataset / name
+
+
+def guard_test(args, dataset: str) -> Path:
+    """The guard of ``hift test`` (the benchmark's name is known once it is read): its output
+    folder ``RESULTS/<dataset>/<name>``, checked against the dataset, weights and peer files."""
+    out = test_output_folder(args, dataset)
+    peer_files, peer_folders = _peer_inputs(args)
+    weights = _weights(args) if args.tracker == "hift" else []
+    guard(folders=[("--results", out)], inputs=weights + peer_files,
+          input_folders=[("--root", args.root)] + peer_folders + _weights_folder(args))
+    return out
+
+
+COMMANDS = {"track": _track, "demo": _demo, "bench": _bench, "export": _export, "train": _train,
+            "prepare": _prepare, "eval": _eval}
+
+
+def guard_command(command: str, args) -> None:
+    """The guard of one command (``hift test``: :func:`guard_test`), from its parsed arguments."""
+    guard(**COMMANDS[command](args))
+

@@ -1,0 +1,200 @@
+"""The output guard (``hift.io.guard``): no command writes over its own inputs or into an input
+folder, ``--name`` stays inside ``--results``, a dangling or looping link is never followed, and
+outputs are checked before any work (issue 29, defects 1, 2, 3 and 7)."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from hift.errors import InputError
+from hift.io.guard import check_name, guard
+from test_reliability_eval import cli, make_benchmark
+
+
+def _one_error_line(lines, *words):
+    assert len(lines) == 1 and lines[0].startswith("hift: error: "), lines
+    for word in words:
+        assert word in lines[0], lines
+    return lines[0]
+
+
+@pytest.fixture
+def frames(tmp_path):
+    root = tmp_path / "bench"
+    gts = make_benchmark(root, n_sequences=1, n_frames=6)
+    return root, root / "seq0" / "img", gts
+
+
+def test_track_refuses_to_write_its_boxes_over_an_input_frame(frames, random_checkpoint, capsys):
+    _, img, _ = frames
+    frame = sorted(img.iterdir())[4]
+    before = frame.read_bytes()
+    code, out, lines = cli(capsys, "track", img, "--init", "10,10,12,12", "--weights", random_checkpoint,
+                           "--out", frame)
+    assert code == 2 and out == ""
+    _one_error_line(lines, "--out", "inside the input SOURCE")
+    assert frame.read_bytes() == before
+
+
+def test_track_refuses_to_write_over_its_weights_even_through_a_link(frames, random_checkpoint, tmp_path, capsys):
+    _, img, _ = frames
+    weights = tmp_path / "w.pt"
+    weights.write_bytes(random_checkpoint.read_bytes())
+    link = tmp_path / "boxes.txt"
+    link.symlink_to(weights)
+    hard = tmp_path / "hard.txt"
+    os.link(weights, hard)
+    for out in (weights, link, hard):
+        code, _, lines = cli(capsys, "track", img, "--init", "10,10,12,12", "--weights", weights, "--out", out)
+        assert code == 2
+        _one_error_line(lines, "is the input --weights")
+    assert weights.read_bytes() == random_checkpoint.read_bytes()
+
+
+def test_eval_refuses_to_write_its_json_over_an_annotation(frames, tmp_path, capsys):
+    root, _, gts = frames
+    assert cli(capsys, "test", "--dataset", "folder", "--root", root, "--tracker", "kcf", "--results",
+               tmp_path / "res", "--quiet")[0] == 0
+    annotation = root / "seq0" / "groundtruth_rect.txt"
+    if not annotation.exists():
+        annotation = next(p for p in (root / "seq0").iterdir() if p.suffix == ".txt")
+    before = annotation.read_text()
+    code, out, lines = cli(capsys, "eval", "--dataset", "folder", "--root", root, "--results", tmp_path / "res",
+                           "--json", annotation)
+    assert code == 2 and out == ""
+    _one_error_line(lines, "--json", "inside the input --root")
+    assert annotation.read_text() == before
+    result = tmp_path / "res" / "folder" / "kcf" / "seq0.txt"  # a result being scored is an input too
+    kept = result.read_text()
+    code, _, lines = cli(capsys, "eval", "--dataset", "folder", "--root", root, "--results", tmp_path / "res",
+                         "--markdown", result)
+    assert code == 2 and result.read_text() == kept
+    _one_error_line(lines, "--markdown", "inside the input results folder")
+    scores = tmp_path / "res" / "scores.json"  # beside the tracker folders is fine
+    assert cli(capsys, "eval", "--dataset", "folder", "--root", root, "--results", tmp_path / "res",
+               "--json", scores)[0] == 0 and scores.is_file()
+
+
+@pytest.mark.parametrize("name", ["../../escaped", "/abs/path", "<script>alert(1)</script>", "..", "", "a\nb",
+                                  "nul\x00byte"])
+def test_test_name_must_be_one_folder_name(frames, tmp_path, capsys, name):
+    root, _, _ = frames
+    results = tmp_path / "deep" / "res"
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    code, out, lines = cli(capsys, "test", "--dataset", "folder", "--root", root, "--tracker", "kcf",
+                           "--results", results, "--name", name, "--quiet")
+    assert code == 2 and out == ""
+    _one_error_line(lines, "--name", "single folder name")
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before  # nothing written anywhere
+
+
+def test_test_results_may_not_lie_inside_the_dataset(frames, capsys):
+    root, _, _ = frames
+    code, _, lines = cli(capsys, "test", "--dataset", "folder", "--root", root, "--tracker", "kcf",
+                         "--results", root / "seq0", "--quiet")
+    assert code == 2
+    _one_error_line(lines, "inside the input --root")
+    assert not (root / "seq0" / "folder").exists()
+
+
+def test_a_dangling_link_as_output_is_refused_and_creates_nothing(frames, random_checkpoint, tmp_path, capsys):
+    _, img, _ = frames
+    nowhere = tmp_path / "nonexistent" / "deeper" / "x.txt"
+    dangling = tmp_path / "dangling.txt"
+    dangling.symlink_to(nowhere)
+    code, _, lines = cli(capsys, "track", img, "--init", "10,10,12,12", "--weights", random_checkpoint,
+                         "--out", dangling)
+    assert code == 2
+    _one_error_line(lines, "does not exist", "does not follow it")
+    assert not (tmp_path / "nonexistent").exists() and dangling.is_symlink()
+    folder_link = tmp_path / "gone"  # a dangling link as a folder above the output
+    folder_link.symlink_to(tmp_path / "nonexistent")
+    code, _, lines = cli(capsys, "track", img, "--init", "10,10,12,12", "--weights", random_checkpoint,
+                         "--out", folder_link / "boxes.txt")
+    assert code == 2 and not (tmp_path / "nonexistent").exists()
+
+
+def test_a_looping_link_as_output_is_refused_and_kept(frames, random_checkpoint, tmp_path, capsys):
+    _, img, _ = frames
+    loop = tmp_path / "loop.txt"
+    loop.symlink_to(loop)
+    code, _, lines = cli(capsys, "track", img, "--init", "10,10,12,12", "--weights", random_checkpoint,
+                         "--out", loop)
+    assert code == 2
+    _one_error_line(lines, "symbolic link loop")
+    assert loop.is_symlink() and os.readlink(loop) == str(loop)
+
+
+def test_atomic_writes_never_follow_a_dangling_link(tmp_path):
+    from hift.io.atomic import write_text_atomic
+
+    dangling = tmp_path / "d.txt"
+    dangling.symlink_to(tmp_path / "missing" / "x.txt")
+    with pytest.raises(InputError, match="does not exist"):
+        write_text_atomic(dangling, "x")
+    assert not (tmp_path / "missing").exists()
+
+
+def test_bench_json_onto_a_folder_fails_before_benchmarking(tmp_path, capsys):
+    # the weights do not exist: a guard that ran after loading them would name them instead
+    code, out, lines = cli(capsys, "bench", "--weights", tmp_path / "missing.pt", "--json", tmp_path)
+    assert code == 2 and out == ""
+    _one_error_line(lines, "--json", "is a folder")
+
+
+def test_export_onnx_onto_an_existing_file_fails_before_loading_the_model(tmp_path, capsys):
+    existing = tmp_path / "model.onnx"
+    existing.write_text("keep me")
+    code, out, lines = cli(capsys, "export", existing, "--weights", tmp_path / "missing.pt")
+    assert code == 2 and out == ""
+    _one_error_line(lines, "OUT", "not a folder")
+    assert existing.read_text() == "keep me"
+
+
+def test_export_checkpoint_onto_its_own_weights_is_refused(random_checkpoint, tmp_path, capsys):
+    weights = tmp_path / "w.pt"
+    weights.write_bytes(random_checkpoint.read_bytes())
+    code, _, lines = cli(capsys, "export", "--format", "checkpoint", weights, "--weights", weights)
+    assert code == 2
+    _one_error_line(lines, "is the input --weights")
+    assert weights.read_bytes() == random_checkpoint.read_bytes()
+
+
+def test_train_out_onto_an_existing_file_is_one_line(tmp_path, capsys):
+    existing = tmp_path / "file"
+    existing.write_text("x")
+    code, _, lines = cli(capsys, "train", "--config", "cpu_smoke", "--out", existing, "--dry-run")
+    assert code == 2
+    _one_error_line(lines, "--out", "not a folder")
+
+
+def test_prepare_out_inside_root_is_refused(tmp_path, capsys):
+    (tmp_path / "raw").mkdir()
+    code, _, lines = cli(capsys, "prepare", "got10k", "--root", tmp_path / "raw", "--out", tmp_path / "raw" / "out")
+    assert code == 2
+    _one_error_line(lines, "inside the input --root")
+
+
+def test_eval_tracker_names_are_folder_names(frames, tmp_path, capsys):
+    root, _, _ = frames
+    code, _, lines = cli(capsys, "eval", "--dataset", "folder", "--root", root, "--results", tmp_path,
+                         "--trackers", "../kcf")
+    assert code == 2
+    _one_error_line(lines, "--trackers", "single folder name")
+
+
+def test_guard_and_names_directly(tmp_path):
+    assert check_name("kcf run-2.1") == "kcf run-2.1"
+    for bad in ("a/b", "a\\b", ".", "..", " ", "x\x07", "é" * 200):
+        with pytest.raises(InputError):
+            check_name(bad)
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "f.jpg").write_bytes(b"x")
+    guard(files=[("--out", tmp_path / "out.txt")], inputs=[("SOURCE", data / "f.jpg")], input_folders=[("DATA", data)])
+    with pytest.raises(InputError, match="inside the input DATA"):
+        guard(folders=[("--out", data)], input_folders=[("DATA", data)])
+    with pytest.raises(InputError, match="is the input SOURCE"):
+        guard(files=[("--out", data / ".." / "data" / "f.jpg")], inputs=[("SOURCE", data / "f.jpg")])
