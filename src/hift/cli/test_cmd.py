@@ -129,18 +129,17 @@ def run(args) -> int:
         make_tracker = TrackerMaker(args)
         make_tracker()  # a missing model or peer fails now, in this process
         name = args.name or args.tracker
-        from hift.evaluation.run_record import check_record, make_record, write_record
+        from hift.evaluation.run_record import make_record
+        from hift.io.run_records import RunRecords
 
         folder, record = Path(args.results) / benchmark.name / name, make_record(args.tracker, args.weights,
                                                                                  args.param, args.backend)
-        check_record(folder, record, args.resume)
+        records = RunRecords(folder, record, resume=args.resume, shard=args.shard).check()
         try:
             with _terminate_as_interrupt():
-                try:
-                    summary = run_benchmark(make_tracker, benchmark, args.results, name, resume=args.resume,
-                                            progress=not args.quiet, workers=args.workers, threads=args.threads)
-                finally:
-                    write_record(folder, record)
+                summary = run_benchmark(make_tracker, benchmark, args.results, name, resume=args.resume,
+                                        progress=not args.quiet, workers=args.workers, threads=args.threads,
+                                        records=records)
         except KeyboardInterrupt as interrupt:
             if getattr(args, "debug", False):
                 raise

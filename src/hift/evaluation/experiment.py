@@ -143,7 +143,7 @@ class RunSummary:
 
 def run_benchmark(make_tracker: Callable[[], Tracker], benchmark: Benchmark, results_dir: Union[str, Path],
                   tracker_name: str, resume: bool = False, progress: bool = True, workers: int = 1,
-                  threads: Optional[int] = None) -> RunSummary:
+                  threads: Optional[int] = None, records=None) -> RunSummary:
     """Track every sequence of ``benchmark`` and write its result and time files.
 
     ``make_tracker`` is called once per sequence (it may return the same object each time).
@@ -169,11 +169,20 @@ def run_benchmark(make_tracker: Callable[[], Tracker], benchmark: Benchmark, res
     def finished(sequence: Sequence, boxes: List[Box], seconds: List[float]) -> None:
         target = result_path(results_dir, benchmark.name, tracker_name, sequence.name)
         write_times(time_path(target), seconds)
-        write_boxes(target, boxes)
+        try:
+            write_boxes(target, boxes)
+        except BaseException:  # no time file without its result (a full disk, an interrupt)
+            if not is_finished(target, len(boxes)):
+                time_path(target).unlink(missing_ok=True)
+            raise
+        if records is not None:  # after the result is in place: the run record names its run
+            records.finished(sequence.name)
         summary.run.append(sequence.name)
         summary.frames += len(boxes)
         summary.seconds += float(sum(seconds))
 
+    if records is not None:  # the run record is in place before anything is tracked (hift.io.run_records)
+        records.begin()
     label = f"{tracker_name} on {benchmark.name}"
     if workers > 1 and len(todo) > 1:
         from hift.evaluation.parallel import threads_per_worker, track_in_workers

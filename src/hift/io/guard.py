@@ -114,22 +114,37 @@ def _check_output_file(label: str, path: str) -> None:
 def _check_output_folder(label: str, path: str) -> None:
     if os.path.exists(path) and not os.path.isdir(path):
         raise InputError(f"{label} {path}: exists and is not a folder")
+    _check_parents(label, path)
     if os.path.isdir(path) and not os.access(path, os.W_OK | os.X_OK):
         raise InputError(f"{label} {path}: the folder is not writable")
 
 
-def guard(files: Labelled = (), folders: Labelled = (), inputs: Labelled = (), input_folders: Labelled = ()) -> None:
+def _check_parents(label: str, path: str) -> None:
+    """InputError when a folder above ``path`` exists as a file: the output folder cannot be made."""
+    for parent in Path(os.path.abspath(path)).parents:
+        if os.path.exists(parent):
+            if not os.path.isdir(parent):
+                raise InputError(f"{label} {path}: cannot create the output folder ({parent} is a file, not a folder)")
+            return
+
+
+def guard(files: Labelled = (), folders: Labelled = (), inputs: Labelled = (), input_folders: Labelled = (),
+          writable: bool = True) -> None:
     """Check output ``files`` and ``folders`` against the ``inputs`` (files) and ``input_folders``
     (see the module rules); raises InputError on the first broken rule, writes nothing but the
-    parent folders of output files (as :func:`hift.io.atomic.check_writable` does)."""
+    parent folders of output files (as :func:`hift.io.atomic.check_writable` does). Without
+    ``writable``, whether the outputs can be written is left to the writes themselves."""
     inputs, input_folders = _present(inputs), _present(input_folders)
     for label, path in _present(files) + _present(folders):
         refuse_broken_links(path, label)
+    if writable:
+        for label, path in _present(folders):
+            _check_output_folder(label, path)
+    for label, path in _present(files) + _present(folders):
         _check_against_inputs(label, path, inputs, input_folders)
-    for label, path in _present(folders):
-        _check_output_folder(label, path)
-    for label, path in _present(files):
-        _check_output_file(label, path)
+    if writable:
+        for label, path in _present(files):
+            _check_output_file(label, path)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -222,11 +237,19 @@ def _results_folders(results) -> Labelled:
 
 
 def _eval(args) -> Dict:
-    for name in _arg(args, "trackers") or ():
-        check_name(name, "--trackers")
+    """The outputs of ``hift eval``; and, its inputs being results, each tracker folder it scores
+    must hold the results of one run (:func:`hift.io.run_records.check_consistent`)."""
+    from hift.io.run_records import check_consistent
+
+    trackers = [check_name(name, "--trackers") for name in _arg(args, "trackers") or ()]
+    results = _results_folders(args.results)
+    for _, folder in results:
+        if not trackers or folder.name in trackers:
+            check_consistent(folder)
     files = [(f"--{name}", _arg(args, name)) for name in ("json", "markdown", "latex", "html")]
     roots = [("--root", root) for root in args.root]
-    return dict(files=files, folders=[("--plots", args.plots)], input_folders=roots + _results_folders(args.results))
+    # the scores print first, then a write that fails says so: eval's outputs are not tried up front
+    return dict(files=files, folders=[("--plots", args.plots)], input_folders=roots + results, writable=False)
 
 
 def test_output_folder(args, dataset: str) -> Path:
