@@ -6,19 +6,28 @@ Accepted inputs, all loaded strictly (every name and shape must match):
 - files hift writes: ``{'format': 'hift-checkpoint', 'architecture': 'hift', 'model_config': {...},
   'state_dict': {...}, ...}``, which carry their architecture so that loading needs no flags.
 Half-precision weights (used to keep the shipped model small) are cast to float32 on load.
+
+Every file is verified before it is used: a zip checkpoint (PyTorch's format since 1.6) has each
+member's CRC checked, and the files hift writes carry a SHA-256 digest of their tensors
+(``tensors_sha256``: names, dtypes, shapes and bytes, in name order), checked on load. A damaged
+file is a one-line CheckpointError (exit 2), never a model with different weights.
 """
 
 from __future__ import annotations
 
+import hashlib
 import pickle
+import re
+import warnings
 import zipfile
+import zlib
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Tuple, Union
 
 import torch
 
 from hift.config import from_dict, to_dict
-from hift.errors import CheckpointError, ConfigError
+from hift.errors import CheckpointError, ConfigError, HiftError
 from hift.io.atomic import atomic_path
 from hift.models.config import ModelConfig
 from hift.models.hift import HiFT, build_model
@@ -41,22 +50,93 @@ def read_checkpoint(path: Union[str, Path]) -> Dict[str, Any]:
         raise CheckpointError(f"{path}: no such checkpoint file")
     if not path.is_file():
         raise CheckpointError(f"{path}: is not a file")
+    verify_zip(path)
+    with warnings.catch_warnings(record=True) as caught:  # PyTorch's warnings go into hift's one line
+        warnings.simplefilter("always")
+        data = _load(path, caught)
+    if not isinstance(data, Mapping):
+        raise CheckpointError(f"{path}: not a checkpoint (holds a {type(data).__name__}, not a dict)")
+    verify_digest(data, path)
+    return dict(data)
+
+
+def one_line(text: str) -> str:
+    """``text`` on one line (whitespace runs, newlines included, become one space), uncut."""
+    return re.sub(r"\s+", " ", str(text)).strip()
+
+
+def _unpickler_reason(error: Exception) -> str:
+    """What PyTorch's safe unpickler objected to, without its paragraph of advice."""
+    text = str(error)
+    match = re.search(r"WeightsUnpickler error:(.*?)(?:Check the documentation|$)", text, re.S)
+    return one_line(match.group(1) if match else text) or type(error).__name__
+
+
+def _warned(caught) -> str:
+    """The first sentence of the first warning PyTorch gave while loading, as a clause (or '')."""
+    for item in caught:
+        sentence = one_line(str(item.message)).split(". ")[0].split(", which")[0].rstrip(".")
+        if sentence:
+            return f"; PyTorch: {sentence}"
+    return ""
+
+
+def _load(path: Path, caught) -> Any:
+    """``torch.load`` with tensors and plain data only; each failure one CheckpointError line."""
     try:
-        data = torch.load(str(path), map_location="cpu", weights_only=True)
+        return torch.load(str(path), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as error:
         if "GLOBAL" in str(error):  # torch's allow-list stopped a global (a class, a function) of the pickle
             raise CheckpointError(f"{path}: holds Python objects besides tensors and plain data (a pickle that "
                                   "could run code when loaded); refused, nothing in it was run") from None
         raise CheckpointError(f"{path}: not a PyTorch checkpoint (the pickle does not read: "
-                              f"{str(error).splitlines()[0][:80]})") from None
+                              f"{_unpickler_reason(error)}{_warned(caught)})") from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError) as error:
-        first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        raise CheckpointError(f"{path}: not a readable PyTorch checkpoint (truncated or corrupt? {first[:120]})") from None
+        reason = one_line(error) or type(error).__name__
+        raise CheckpointError(f"{path}: not a readable PyTorch checkpoint (truncated or corrupt? {reason})") from None
     except Exception as error:  # unpickling errors come in many types
-        raise CheckpointError(f"{path}: not a PyTorch checkpoint ({type(error).__name__})") from None
-    if not isinstance(data, Mapping):
-        raise CheckpointError(f"{path}: not a checkpoint (holds a {type(data).__name__}, not a dict)")
-    return dict(data)
+        reason = one_line(error)
+        raise CheckpointError(f"{path}: not a PyTorch checkpoint ({type(error).__name__}"
+                              f"{': ' + reason if reason else ''})") from None
+
+
+def verify_zip(path: Path) -> None:
+    """CheckpointError when ``path`` is a zip checkpoint one of whose members fails its CRC check
+    (a flipped byte, a truncated copy); a file that is not a zip is left to the loader."""
+    try:
+        if not zipfile.is_zipfile(path):
+            return
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, NotImplementedError) as error:
+        raise CheckpointError(f"{path}: corrupt checkpoint (the zip does not read: {one_line(error)})") from None
+    except OSError as error:
+        raise CheckpointError(f"{path}: cannot read ({error.strerror or one_line(error)})") from None
+    if bad is not None:
+        bad = bad.split("/", 1)[-1]  # PyTorch roots the members at the name the file was written under
+        raise CheckpointError(f"{path}: corrupt checkpoint (the CRC of {bad} does not match: the file is damaged "
+                              "or was altered); refused")
+
+
+def tensors_digest(state: Mapping[str, torch.Tensor]) -> str:
+    """SHA-256 hex digest of a state dict: each tensor's name, dtype, shape and bytes, in name order."""
+    digest = hashlib.sha256()
+    for name in sorted(state):
+        tensor = state[name].detach().cpu().contiguous()
+        digest.update(f"{name}|{tensor.dtype}|{tuple(tensor.shape)}|".encode())
+        digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
+
+
+def verify_digest(data: Mapping[str, Any], path: Union[str, Path] = "<checkpoint>") -> None:
+    """CheckpointError when ``data`` carries ``tensors_sha256`` and its state dict does not match it."""
+    stored = data.get("tensors_sha256")
+    state = data.get("state_dict")
+    if stored is None or not isinstance(state, Mapping):
+        return
+    if not all(isinstance(v, torch.Tensor) for v in state.values()) or tensors_digest(state) != stored:
+        raise CheckpointError(f"{path}: corrupt checkpoint (its tensors do not match the digest stored with them: "
+                              "the file is damaged or was altered); refused")
 
 
 def stored_model_config(stored: Mapping[str, Any], where: str) -> Dict[str, Any]:
@@ -160,12 +240,68 @@ def checkpoint_dict(model: HiFT, **extra: Any) -> Dict[str, Any]:
             "model_config": to_dict(model.config), "state_dict": model.state_dict(), **extra}
 
 
-def save_checkpoint(path: Union[str, Path], model: HiFT, **extra: Any) -> Path:
-    """Write a self-describing checkpoint atomically (temporary file, then rename)."""
+def _sealed(data: Dict[str, Any]) -> Dict[str, Any]:
+    """``data`` with the digest of its state dict (``tensors_sha256``)."""
+    return {**data, "tensors_sha256": tensors_digest(data["state_dict"])}
+
+
+def write_checkpoint_file(path: Union[str, Path], data: Mapping[str, Any]) -> Path:
+    """``torch.save`` of ``data`` to ``path`` atomically; a failed write (a full disk) is a
+    HiftError naming the file and the cause, and leaves neither a temporary nor a partial file."""
     path = Path(path)
     with atomic_path(path) as tmp:
-        torch.save(checkpoint_dict(model, **extra), str(tmp))
+        try:
+            torch.save(data, str(tmp))
+        except (RuntimeError, OSError) as error:
+            raise HiftError(f"{path}: cannot write the checkpoint ({write_failure(error, tmp)})") from None
     return path
+
+
+def _probe_error(target: Path) -> Optional[int]:
+    """The errno a one-byte write to a special file ``target`` (a device such as /dev/full) gives, if any."""
+    import os
+    import stat
+
+    try:
+        if stat.S_ISREG(os.stat(target).st_mode):
+            return None
+        descriptor = os.open(target, os.O_WRONLY)
+    except OSError:
+        return None
+    try:
+        os.write(descriptor, b"\0")
+    except OSError as error:
+        return error.errno
+    finally:
+        os.close(descriptor)
+    return None
+
+
+def write_failure(error: BaseException, target: Union[str, Path]) -> str:
+    """The cause of a failed write to ``target``, in words: a full disk or quota when the error, a
+    probe of the device, or the free space of the folder says so (PyTorch's writer reports a full
+    disk as an 'enforce fail ... unexpected pos'), else the error's own words."""
+    import errno
+    import shutil
+
+    text = str(error)
+    code = getattr(error, "errno", None) or _probe_error(Path(target))
+    if code == errno.ENOSPC or "No space left" in text:
+        return "no space left on the device"
+    if code == errno.EDQUOT or "quota" in text.lower():
+        return "disk quota exceeded"
+    try:
+        if shutil.disk_usage(Path(target).parent).free < 1 << 20:
+            return "no space left on the device"
+    except OSError:
+        pass
+    return getattr(error, "strerror", None) or one_line(error) or type(error).__name__
+
+
+def save_checkpoint(path: Union[str, Path], model: HiFT, **extra: Any) -> Path:
+    """Write a self-describing checkpoint, with the digest of its tensors, atomically (temporary
+    file, then rename)."""
+    return write_checkpoint_file(path, _sealed(checkpoint_dict(model, **extra)))
 
 
 def save_inference_copy(source: Union[str, Path], destination: Union[str, Path], half: bool = True,
@@ -184,7 +320,4 @@ def save_inference_copy(source: Union[str, Path], destination: Union[str, Path],
     extra = {key: data[key] for key in ("epoch", "step", "validation_auc", "tracker_params") if key in data}
     if tracker_params is not None:
         extra["tracker_params"] = dict(tracker_params)
-    path = Path(destination)
-    with atomic_path(path) as tmp:
-        torch.save({**checkpoint_dict(model, **extra), "state_dict": stored}, str(tmp))
-    return path
+    return write_checkpoint_file(destination, _sealed({**checkpoint_dict(model, **extra), "state_dict": stored}))

@@ -41,7 +41,7 @@ import numpy as np
 import torch
 
 from hift.config import to_dict
-from hift.errors import CheckpointError, ConfigError
+from hift.errors import CheckpointError, ConfigError, HiftError
 from hift.io.atomic import remove_stale_temporaries, write_text_atomic
 from hift.io.checkpoint import read_checkpoint, save_checkpoint, split_checkpoint, load_state_strict
 from hift.models.hift import build_model
@@ -473,7 +473,15 @@ class Trainer:
         """Write model + training state to ``path`` atomically (rank 0 writes; collective)."""
         state = self.training_state()
         if self.context.is_main:
-            save_checkpoint(path, self.model, **state)
+            try:
+                save_checkpoint(path, self.model, **state)
+            except HiftError:  # no log row may claim a step that no checkpoint holds
+                from hift.io.logs import truncate_rows_after
+
+                truncate_rows_after(self.out_dir / "train_log.csv", int(getattr(self, "_saved_step", 0) or 0))
+                raise
+            if Path(path).name == "latest.pt":
+                self._saved_step = self.step
         barrier(self.context)
         return Path(path) if self.context.is_main else None
 
@@ -515,7 +523,7 @@ class Trainer:
                            len(rng), self.context.world_size)
             seed_everything(self.config.seed + 7919 * self.step, self.context.rank)
         self._trainable = None  # re-derive the trainable set and the DDP wrapper for this epoch
-        self._resumed_step = self.step
+        self._resumed_step = self._saved_step = self.step
 
     # -- one step --------------------------------------------------------------------------
 
