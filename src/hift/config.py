@@ -1,7 +1,9 @@
 """Typed configuration: dataclasses loaded from YAML, strict like OSTrack's config.
 
 An unknown key is an error (a typo must not silently fall back to a default), values are checked
-against the field's annotated type, and nested dataclasses are filled recursively.
+against the field's annotated type, and nested dataclasses are filled recursively. A key given
+twice in one mapping is an error too (YAML would keep the last silently), and so is a file that is
+not UTF-8 text (:func:`read_yaml`).
 """
 
 from __future__ import annotations
@@ -106,17 +108,55 @@ def to_dict(obj: Any) -> Any:
     return obj
 
 
-def load_yaml(cls: Type[T], path: str | Path) -> T:
-    """Load dataclass ``cls`` from a YAML file, strictly."""
+class _StrictLoader(yaml.SafeLoader):
+    """YAML's safe loader, refusing a key given twice in one mapping."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            try:
+                first = seen.setdefault(key, key_node.start_mark.line + 1)
+            except TypeError:  # an unhashable key: the base class says so
+                break
+            if first != key_node.start_mark.line + 1:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"key {key!r} given twice (lines {first} and {key_node.start_mark.line + 1})")
+        return super().construct_mapping(node, deep=deep)
+
+
+def _yaml_problem(error: yaml.YAMLError) -> str:
+    """A YAML error in one line: its problem and, where known, the line."""
+    problem = getattr(error, "problem", None) or str(error).splitlines()[0]
+    mark = getattr(error, "problem_mark", None)
+    return f"line {mark.line + 1}: {problem}" if mark is not None else str(problem)
+
+
+def read_yaml(path: str | Path) -> Any:
+    """The YAML document in ``path``, read strictly: UTF-8 text only (a binary file is a ConfigError
+    naming the first bad byte), no key given twice in a mapping, each failure one ConfigError line."""
     path = Path(path)
     try:
-        text = path.read_text()
+        raw = path.read_bytes()
     except OSError as error:
         raise ConfigError(f"{path}: cannot read config ({error.strerror or error})") from None
     try:
-        data = yaml.safe_load(text) or {}
+        text = raw.decode("utf-8")
+        if "\x00" in text:
+            raise UnicodeDecodeError("utf-8", raw, raw.index(b"\x00"), raw.index(b"\x00") + 1, "NUL byte")
+    except UnicodeDecodeError as error:
+        raise ConfigError(f"{path}: not a YAML text file (byte {raw[error.start]:#04x} at offset {error.start} is "
+                          "not UTF-8 text)") from None
+    try:
+        return yaml.load(text, Loader=_StrictLoader)
     except yaml.YAMLError as error:
-        raise ConfigError(f"{path}: not valid YAML ({str(error).splitlines()[0]})") from None
+        raise ConfigError(f"{path}: not valid YAML ({_yaml_problem(error)})") from None
+
+
+def load_yaml(cls: Type[T], path: str | Path) -> T:
+    """Load dataclass ``cls`` from a YAML file, strictly."""
+    path = Path(path)
+    data = read_yaml(path) or {}
     if not isinstance(data, Mapping):
         raise ConfigError(f"{path}: expected a mapping at the top level")
     return from_dict(cls, data, where=str(path))

@@ -30,3 +30,9 @@ class FrameError(HiftError):
     def __init__(self, message, index=None):
         super().__init__(message)
         self.index = index
+
+
+class Cancelled(HiftError):
+    """The user cancelled an interactive step (Esc in the box selection): exit 130, like Ctrl-C."""
+
+    exit_code = 130

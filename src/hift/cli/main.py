@@ -47,10 +47,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _join_negative_values(argv):
-    """``--init -10,-5,30,30`` -> ``--init=-10,-5,30,30``: argparse would take the value for an option."""
+    """``--init -10,-5,30,30`` -> ``--init=-10,-5,30,30`` (and ``--shard -1/2``): argparse would take
+    the value for an option."""
     out = []
     for token in argv:
-        if out and out[-1].startswith("--") and "=" not in out[-1] and re.match(r"^-\d[\d.eE+-]*(,|$)", token):
+        if out and out[-1].startswith("--") and "=" not in out[-1] and re.match(r"^-\d[\d.eE+-]*([,/]|$)", token):
             out[-1] = f"{out[-1]}={token}"
         else:
             out.append(token)

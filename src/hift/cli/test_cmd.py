@@ -115,7 +115,7 @@ def run(args) -> int:
         if args.workers > 1 and args.workers * threads > usable_cores():
             print(f"hift test: warning: {args.workers} workers x {threads} threads on {usable_cores()} cores: "
                   "they will slow each other down", file=sys.stderr)
-        shard = parse_shard(args.shard) if args.shard else None
+        shard = parse_shard(args.shard) if args.shard is not None else None  # '' is refused too
         if args.workers == 1:
             set_threads(args.threads)
         benchmark = load_benchmark_for(args.dataset, args.root, args.sequences, args.segments, frames=True)

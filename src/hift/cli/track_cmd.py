@@ -49,13 +49,9 @@ def _select_box(first_frame):
     from hift.io.display import require_gui
 
     require_gui("selecting the first box with the mouse (no --init given)", "pass --init X,Y,W,H")
-    import cv2
+    from hift.io.display import BoxSelection
 
-    box = cv2.selectROI("hift: select the target, then press ENTER", first_frame, showCrosshair=True)
-    cv2.destroyAllWindows()
-    if box[2] <= 0 or box[3] <= 0:
-        raise InputError("no box selected")
-    return tuple(float(v) for v in box)
+    return BoxSelection(first_frame).run()
 
 
 def _check_outputs(args) -> None:
@@ -101,6 +97,10 @@ def run(args) -> int:
         raise InputError(str(first[1]))
     if init_box is None:
         init_box = _select_box(first[1])
+    from hift.io.guard import fit_init_box
+    init_box, note = fit_init_box(init_box, first[1].shape, "--init" if args.init else "the selected box")
+    if note:
+        print(f"hift track: warning: {note}", file=sys.stderr)
     tracker = build_hift_tracker(args.weights, args.device, args.backend, args.param)
 
     writer = AnnotatedVideoWriter(args.save_video, source.fps) if args.save_video else None

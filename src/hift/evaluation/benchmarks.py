@@ -500,12 +500,18 @@ def temporal_segments(benchmark: Benchmark, count: int) -> Benchmark:
     mean weighs every run the same."""
     if count < 2:
         raise InputError(f"{benchmark.name}: TRE needs at least 2 runs per sequence, got {count}")
-    segments = []
+    segments, fewer = [], []
     for sequence in benchmark:
-        for start in segment_starts(sequence.ground_truth, count):
+        starts = segment_starts(sequence.ground_truth, count)
+        if len(starts) < count:  # said, not silently run with fewer
+            fewer.append(f"{sequence.name} {len(starts)}")
+        for start in starts:
             segments.append(Sequence(
                 f"{sequence.name}_from{start + 1:04d}", sequence.frame_paths[start:],
                 sequence.ground_truth[start:], sequence.attributes,
                 None if sequence.absent is None else sequence.absent[start:], None))
+    if fewer:
+        warnings.warn(ResultWarning(f"--segments {count}: {len(fewer)} sequences have fewer start frames and run "
+                                    f"fewer segments ({', '.join(fewer[:3])}{', ...' if len(fewer) > 3 else ''})"))
     return Benchmark(f"{benchmark.name}_TRE{count}", benchmark.root, segments, benchmark.layout,
                      dict(benchmark.attribute_names), benchmark.complete, benchmark.dataset)

@@ -232,24 +232,38 @@ def _count(report: Report, attribute: str) -> int:
     return max((t.attribute_counts.get(attribute, 0) for t in report.trackers.values()), default=0)
 
 
+# HTML's characters (Markdown passes HTML through) as entities; Markdown's own that could make a
+# link, code, emphasis or a new table cell, backslash-escaped
+_MARKDOWN_SPECIAL = {"&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "\\": "\\\\", "|": "\\|",
+                     "`": "\\`", "*": "\\*", "[": "\\[", "]": "\\]"}
+
+
+def markdown_escape(text: str) -> str:
+    """``text`` safe in a Markdown table cell or heading: a tracker named ``<svg onload=...>`` shows
+    as text, a ``|`` does not start a cell, a line break becomes a space."""
+    text = " ".join(str(text).split())
+    return "".join(_MARKDOWN_SPECIAL.get(ch, ch) for ch in text)
+
+
 def format_markdown(reports: Seq[Report], attributes: bool = False) -> str:
-    """Markdown tables (one per report), each headed by the dataset and the convention."""
+    """Markdown tables (one per report), each headed by the dataset and the convention; every name
+    from the results (trackers, dataset, attributes, notes) escaped (:func:`markdown_escape`)."""
     out = []
     for report in reports:
-        out.append(f"### {report.dataset} ({report.n_sequences} sequences)\n")
+        out.append(f"### {markdown_escape(report.dataset)} ({report.n_sequences} sequences)\n")
         out.append(f"Convention: {CONVENTION_NOTES[report.convention]}\n")
-        out += [f"Note: {n}\n" for n in report.notes]
+        out += [f"Note: {markdown_escape(n)}\n" for n in report.notes]
         out.append("| " + " | ".join(HEADER) + " |")
         out.append("|---|" + "---:|" * (len(HEADER) - 1))
-        out += ["| " + " | ".join(row) + " |" for row in _rows(report)]
+        out += ["| " + " | ".join(markdown_escape(cell) for cell in row) + " |" for row in _rows(report)]
         if attributes and report_attributes(report):
             names = report_attributes(report)
             for metric, title in (("success_auc", "Success AUC"), ("precision_20", "Precision@20")):
-                out.append(f"\n{report.dataset} per attribute, {title}:\n")
-                out.append("| Tracker | " + " | ".join(f"{a} ({_count(report, a)})" for a in names) + " |")
+                out.append(f"\n{markdown_escape(report.dataset)} per attribute, {title}:\n")
+                out.append("| Tracker | " + " | ".join(f"{markdown_escape(a)} ({_count(report, a)})" for a in names) + " |")
                 out.append("|---|" + "---:|" * len(names))
                 for t in report.ranked():
-                    out.append(f"| {t.name} | " + " | ".join(
+                    out.append(f"| {markdown_escape(t.name)} | " + " | ".join(
                         f"{getattr(t.attributes[a], metric):.3f}" if a in t.attributes else "-" for a in names) + " |")
         out.append("")
     return "\n".join(out)

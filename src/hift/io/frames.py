@@ -6,6 +6,7 @@ replicated, an alpha channel dropped, 16-bit images scaled down by 257 (65535 ->
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Iterator, List, Optional, Union
 
@@ -13,6 +14,7 @@ import cv2
 import numpy as np
 
 from hift.errors import FrameError, InputError
+from hift.io.guard import special_source_error
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
 
@@ -117,6 +119,8 @@ class FrameSource:
                     ok, self._first = self.capture.read()
                 if not ok:
                     raise InputError(f"{path}: not a readable video")
+            elif os.path.exists(path):  # a FIFO, a device, a socket: said as such (hift.io.guard)
+                raise special_source_error(path)
             else:
                 raise InputError(f"{path}: no such file or folder")
 

@@ -147,6 +147,45 @@ def guard(files: Labelled = (), folders: Labelled = (), inputs: Labelled = (), i
             _check_output_file(label, path)
 
 
+def special_source_error(path) -> InputError:
+    """The error for a frame source that exists but is neither a file nor a folder: a FIFO (a named
+    pipe, a process substitution ``<(...)``), a device or a socket. Frames are read by seeking in a
+    file (a video's index, a folder's listing), which a pipe cannot do."""
+    import stat
+
+    mode = os.stat(path).st_mode
+    kind = ("a FIFO (named pipe)" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode)
+            else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "not a regular file")
+    return InputError(f"{path}: is {kind}, not a video file, frame folder or image; write the video to a file "
+                      "first, or give a stream URL (rtsp://, http://)")
+
+
+MIN_FRAME_SIDE = 10  # pixels: the tracker's smallest box (min_size); a smaller frame cannot hold it
+
+
+def _box_text(box) -> str:
+    return ",".join(f"{v:g}" for v in box)
+
+
+def fit_init_box(box, frame_shape, what: str = "--init", where: str = "the first frame"):
+    """``box`` (x, y, w, h, 0-based pixels) fitted to a frame of ``frame_shape`` (height, width, ...):
+    (the box, a note or None). A frame with a side under :data:`MIN_FRAME_SIDE` or a box that misses
+    the frame is an InputError; a box reaching outside it is clipped, and the note says so."""
+    height, width = int(frame_shape[0]), int(frame_shape[1])
+    if min(height, width) < MIN_FRAME_SIDE:
+        raise InputError(f"{where} is {width}x{height} pixels: too small to track (each side at least "
+                         f"{MIN_FRAME_SIDE})")
+    x, y, w, h = (float(v) for v in box)
+    x0, y0, x1, y1 = max(x, 0.0), max(y, 0.0), min(x + w, float(width)), min(y + h, float(height))
+    if x1 - x0 < 1 or y1 - y0 < 1:
+        raise InputError(f"{what} {_box_text(box)}: lies outside {where} ({width}x{height} pixels)")
+    fitted = (x0, y0, x1 - x0, y1 - y0)
+    if fitted == (x, y, w, h):
+        return fitted, None
+    return fitted, (f"{what} {_box_text(box)} reaches outside {where} ({width}x{height} pixels); "
+                    f"clipped to {_box_text(fitted)}")
+
+
 # ---------------------------------------------------------------------------------------------
 # Which arguments of each command are inputs and outputs
 

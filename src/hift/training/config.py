@@ -28,7 +28,7 @@ from typing import Any, Dict, List, Literal, Sequence
 
 import yaml
 
-from hift.config import from_dict, preset_path, to_dict
+from hift.config import from_dict, preset_path, read_yaml, to_dict
 from hift.data.pairs import DataConfig
 from hift.errors import ConfigError
 from hift.models.config import ModelConfig
@@ -374,7 +374,7 @@ def read_config_mapping(name: str, _seen: tuple = ()) -> Dict[str, Any]:
     this file) starts from OTHER's mapping and changes only what this file sets."""
     path = resolve_config_path(name)
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = read_yaml(path) or {}  # strict: UTF-8 text, no key twice
     except OSError as error:
         raise ConfigError(f"{path}: cannot read config ({error.strerror or error})") from None
     except yaml.YAMLError as error:

@@ -1,0 +1,119 @@
+"""Bad input is one line and exit 2, and nothing is clamped silently (issue 29, defects 10-14, 16):
+a binary config, duplicate YAML keys, a FIFO as SOURCE, an empty or negative --shard, names in the
+Markdown report, an --init box off the frame, 1x1 frames, more --segments than a sequence has."""
+
+from __future__ import annotations
+
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+from hift.errors import ConfigError
+from hift.config import read_yaml
+from test_reliability_eval import cli, make_benchmark
+
+
+def _only_error(lines, *words):
+    assert len(lines) == 1 and lines[0].startswith("hift: error: "), lines
+    for word in words:
+        assert word in lines[0], lines
+    return lines[0]
+
+
+def test_a_binary_config_is_one_line_exit_2(tmp_path, capsys):
+    config = tmp_path / "config.yaml"
+    config.write_bytes(b"epochs: 1\n\xff\xfe\x00\x01garbage")
+    code, _, lines = cli(capsys, "train", "--config", config, "--out", tmp_path / "run", "--dry-run")
+    assert code == 2
+    _only_error(lines, str(config), "not a YAML text file", "offset 10")
+
+
+def test_duplicate_yaml_keys_are_refused(tmp_path, capsys):
+    config = tmp_path / "dup.yaml"
+    config.write_text("extends: cpu_smoke\nepochs: 1\nepochs: 2\n")
+    code, _, lines = cli(capsys, "train", "--config", config, "--out", tmp_path / "run", "--dry-run")
+    assert code == 2
+    _only_error(lines, str(config), "key 'epochs' given twice (lines 2 and 3)")
+    nested = tmp_path / "nested.yaml"
+    nested.write_text("model:\n  d_model: 4\n  d_model: 8\n")
+    with pytest.raises(ConfigError, match="'d_model' given twice"):
+        read_yaml(nested)
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="needs FIFOs (POSIX)")
+def test_a_fifo_as_source_is_refused_saying_what_it_is(tmp_path, capsys):
+    fifo = tmp_path / "srcfifo"
+    os.mkfifo(fifo)
+    code, out, lines = cli(capsys, "track", fifo, "--init", "1,1,10,10")
+    assert code == 2 and out == ""
+    _only_error(lines, str(fifo), "is a FIFO (named pipe)")
+    assert "no such file" not in lines[0]
+
+
+@pytest.mark.parametrize("shard", ["", "-1/2", "0/2", "3/2", "a/b"])
+def test_bad_shards_are_one_line_exit_2(tmp_path, capsys, shard):
+    root = tmp_path / "bench"
+    make_benchmark(root, n_sequences=2, n_frames=4)
+    code, out, lines = cli(capsys, "test", "--dataset", "folder", "--root", root, "--tracker", "kcf",
+                           "--results", tmp_path / "res", "--shard", shard, "--quiet")
+    assert code == 2 and out == ""
+    _only_error(lines, f"--shard: expected K/N with 1 <= K <= N (e.g. 1/4), got {shard!r}")
+    assert not (tmp_path / "res").exists()
+
+
+def test_the_markdown_report_escapes_names(tmp_path, capsys):
+    root = tmp_path / "bench"
+    make_benchmark(root, n_sequences=1, n_frames=4)
+    name = "<svg onload=alert(1)>|x"
+    assert cli(capsys, "test", "--dataset", "folder", "--root", root, "--tracker", "kcf", "--results",
+               tmp_path / "res", "--name", name, "--quiet")[0] == 0
+    report = tmp_path / "r.md"
+    code, _, _ = cli(capsys, "eval", "--dataset", "folder", "--root", root, "--results", tmp_path / "res",
+                     "--markdown", report)
+    assert code == 0
+    text = report.read_text()
+    assert "<svg" not in text and "&lt;svg onload=alert(1)&gt;\\|x" in text
+    row = next(line for line in text.splitlines() if "svg" in line)
+    assert row.count(" | ") == row.replace("\\|", "").count(" | ")  # the name's | does not open a cell
+
+
+def _frames(folder, shape, count=4):
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for index in range(count):
+        cv2.imwrite(str(folder / f"{index:04d}.png"), rng.integers(0, 255, shape).astype(np.uint8))
+    return folder
+
+
+def test_an_init_box_off_the_frame_is_clipped_with_a_warning_or_refused(tmp_path, random_checkpoint, capsys):
+    frames = _frames(tmp_path / "f", (48, 64, 3))
+    out = tmp_path / "boxes.txt"
+    code, _, lines = cli(capsys, "track", frames, "--init", "0,0,1e9,1e9", "--weights", random_checkpoint,
+                         "--backend", "eager", "--out", out, "--quiet")
+    assert code == 0, lines
+    assert "hift track: warning: --init 0,0,1e+09,1e+09 reaches outside the first frame (64x48 pixels); " \
+           "clipped to 0,0,64,48" in lines
+    assert [float(v) for v in out.read_text().splitlines()[0].split(",")] == [0, 0, 64, 48]
+    code, _, lines = cli(capsys, "track", frames, "--init", "100,100,5,5", "--weights", random_checkpoint,
+                         "--out", out)
+    assert code == 2
+    _only_error(lines, "--init 100,100,5,5: lies outside the first frame (64x48 pixels)")
+
+
+def test_frames_too_small_to_track_are_refused(tmp_path, random_checkpoint, capsys):
+    frames = _frames(tmp_path / "tiny", (1, 1, 3))
+    code, out, lines = cli(capsys, "track", frames, "--init", "0,0,1,1", "--weights", random_checkpoint)
+    assert code == 2 and out == ""  # no negative boxes
+    _only_error(lines, "1x1 pixels: too small to track")
+
+
+def test_more_segments_than_a_sequence_has_is_said_in_one_line(tmp_path, capsys):
+    root = tmp_path / "bench"
+    make_benchmark(root, n_sequences=2, n_frames=6)
+    code, out, lines = cli(capsys, "test", "--dataset", "folder", "--root", root, "--tracker", "kcf",
+                           "--results", tmp_path / "res", "--segments", "1000", "--quiet")
+    assert code == 0, lines
+    said = [line for line in lines if "--segments 1000" in line]
+    assert len(said) == 1 and said[0].startswith("hift: warning: --segments 1000: 2 sequences have fewer"), lines
