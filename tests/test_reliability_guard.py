@@ -123,7 +123,7 @@ def test_a_looping_link_as_output_is_refused_and_kept(frames, random_checkpoint,
     code, _, lines = cli(capsys, "track", img, "--init", "10,10,12,12", "--weights", random_checkpoint,
                          "--out", loop)
     assert code == 2
-    _one_error_line(lines, "symbolic link loop")
+    _one_error_line(lines, "--out", "is a symbolic link that loops")
     assert loop.is_symlink() and os.readlink(loop) == str(loop)
 
 

@@ -84,12 +84,11 @@ def refuse_broken_links(path, what: str = "output") -> None:
         try:
             os.stat(candidate)
         except OSError as error:
-            target = os.readlink(candidate)
+            link = "is a symbolic link" if candidate == current else f"lies under {candidate}, a symbolic link"
             if error.errno == errno.ELOOP:
-                raise InputError(f"{path}: {candidate} is a symbolic link loop ({what}); remove it or give another "
-                                 "path") from None
-            raise InputError(f"{path}: {candidate} is a symbolic link to {target}, which does not exist ({what}); "
-                             "hift does not follow it to create files or folders") from None
+                raise InputError(f"{what} {path}: {link} that loops; remove it or give another path") from None
+            raise InputError(f"{what} {path}: {link} to {os.readlink(candidate)}, which does not exist; hift does "
+                             "not follow it to create files or folders") from None
 
 
 def _check_against_inputs(label: str, path: str, inputs, input_folders) -> None:
