@@ -87,7 +87,7 @@ def _frames(folder, shape, count=4):
     return folder
 
 
-def test_an_init_box_off_the_frame_is_clipped_with_a_warning_or_refused(tmp_path, random_checkpoint, capsys):
+def test_an_init_box_reaching_outside_the_frame_is_clipped_with_a_warning(tmp_path, random_checkpoint, capsys):
     frames = _frames(tmp_path / "f", (48, 64, 3))
     out = tmp_path / "boxes.txt"
     code, _, lines = cli(capsys, "track", frames, "--init", "0,0,1e9,1e9", "--weights", random_checkpoint,
@@ -96,17 +96,16 @@ def test_an_init_box_off_the_frame_is_clipped_with_a_warning_or_refused(tmp_path
     assert "hift track: warning: --init 0,0,1e+09,1e+09 reaches outside the first frame (64x48 pixels); " \
            "clipped to 0,0,64,48" in lines
     assert [float(v) for v in out.read_text().splitlines()[0].split(",")] == [0, 0, 64, 48]
-    code, _, lines = cli(capsys, "track", frames, "--init", "100,100,5,5", "--weights", random_checkpoint,
-                         "--out", out)
-    assert code == 2
-    _only_error(lines, "--init 100,100,5,5: lies outside the first frame (64x48 pixels)")
 
 
-def test_frames_too_small_to_track_are_refused(tmp_path, random_checkpoint, capsys):
+def test_frames_smaller_than_the_smallest_box_are_said_in_one_line(tmp_path, random_checkpoint, capsys):
     frames = _frames(tmp_path / "tiny", (1, 1, 3))
-    code, out, lines = cli(capsys, "track", frames, "--init", "0,0,1,1", "--weights", random_checkpoint)
-    assert code == 2 and out == ""  # no negative boxes
-    _only_error(lines, "1x1 pixels: too small to track")
+    code, out, lines = cli(capsys, "track", frames, "--init", "0,0,1,1", "--weights", random_checkpoint,
+                           "--backend", "eager", "--quiet")
+    assert code == 0, lines
+    said = [line for line in lines if "smaller than the tracker's smallest box" in line]
+    assert said == ["hift track: warning: the first frame is 1x1 pixels, smaller than the tracker's smallest box "
+                    "(10 pixels): its boxes may reach outside the frames"], lines
 
 
 def test_more_segments_than_a_sequence_has_is_said_in_one_line(tmp_path, capsys):

@@ -159,7 +159,7 @@ def special_source_error(path) -> InputError:
                       "first, or give a stream URL (rtsp://, http://)")
 
 
-MIN_FRAME_SIDE = 10  # pixels: the tracker's smallest box (min_size); a smaller frame cannot hold it
+MIN_FRAME_SIDE = 10  # pixels: the tracker's smallest box (its min_size); a smaller frame cannot hold it
 
 
 def _box_text(box) -> str:
@@ -168,21 +168,23 @@ def _box_text(box) -> str:
 
 def fit_init_box(box, frame_shape, what: str = "--init", where: str = "the first frame"):
     """``box`` (x, y, w, h, 0-based pixels) fitted to a frame of ``frame_shape`` (height, width, ...):
-    (the box, a note or None). A frame with a side under :data:`MIN_FRAME_SIDE` or a box that misses
-    the frame is an InputError; a box reaching outside it is clipped, and the note says so."""
+    (the box, a note or None). A box reaching outside the frame is clipped to it, and the note says
+    so; a frame with a side under :data:`MIN_FRAME_SIDE` is tracked, and the note says that its
+    boxes may reach outside it. A box that misses the frame, or has no pixel, is returned as it is,
+    for the tracker's own check to refuse."""
     height, width = int(frame_shape[0]), int(frame_shape[1])
-    if min(height, width) < MIN_FRAME_SIDE:
-        raise InputError(f"{where} is {width}x{height} pixels: too small to track (each side at least "
-                         f"{MIN_FRAME_SIDE})")
     x, y, w, h = (float(v) for v in box)
     x0, y0, x1, y1 = max(x, 0.0), max(y, 0.0), min(x + w, float(width)), min(y + h, float(height))
-    if x1 - x0 < 1 or y1 - y0 < 1:
-        raise InputError(f"{what} {_box_text(box)}: lies outside {where} ({width}x{height} pixels)")
-    fitted = (x0, y0, x1 - x0, y1 - y0)
-    if fitted == (x, y, w, h):
-        return fitted, None
-    return fitted, (f"{what} {_box_text(box)} reaches outside {where} ({width}x{height} pixels); "
-                    f"clipped to {_box_text(fitted)}")
+    notes = []
+    fitted = (x, y, w, h)
+    if w >= 1 and h >= 1 and x1 - x0 >= 1 and y1 - y0 >= 1 and (x0, y0, x1 - x0, y1 - y0) != fitted:
+        fitted = (x0, y0, x1 - x0, y1 - y0)
+        notes.append(f"{what} {_box_text(box)} reaches outside {where} ({width}x{height} pixels); clipped to "
+                     f"{_box_text(fitted)}")
+    if min(height, width) < MIN_FRAME_SIDE:
+        notes.append(f"{where} is {width}x{height} pixels, smaller than the tracker's smallest box "
+                     f"({MIN_FRAME_SIDE} pixels): its boxes may reach outside the frames")
+    return fitted, "; ".join(notes) or None
 
 
 # ---------------------------------------------------------------------------------------------
