@@ -119,10 +119,8 @@ class FrameSource:
                     ok, self._first = self.capture.read()
                 if not ok:
                     raise InputError(f"{path}: not a readable video")
-            elif os.path.exists(path):  # a FIFO, a device, a socket: said as such (hift.io.guard)
-                raise special_source_error(path)
-            else:
-                raise InputError(f"{path}: no such file or folder")
+            else:  # a FIFO, a device, a socket is said as such (hift.io.guard)
+                raise special_source_error(path) if os.path.exists(path) else InputError(f"{path}: no such file or folder")
 
     def __len__(self) -> int:
         if self.files is not None:

@@ -17,13 +17,13 @@ command calls it in one line at the start of its ``run``.
 
 from __future__ import annotations
 
-import errno
 import os
 import unicodedata
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
 from hift.errors import InputError
+from hift.io.links import refuse_broken_links
 
 Labelled = Sequence[Tuple[str, Optional[object]]]  # (what the path is, e.g. "--out"; the path or None)
 NAME_LIMIT = 255  # bytes, the usual file-name limit
@@ -72,23 +72,6 @@ def _inside(path: str, folder: str) -> bool:
     """Whether ``path`` (real path) is ``folder`` or lies under it."""
     real, root = _real(path), _real(folder)
     return real == root or real.startswith(root.rstrip(os.sep) + os.sep)
-
-
-def refuse_broken_links(path, what: str = "output") -> None:
-    """InputError when ``path`` or a folder above it is a dangling or looping symbolic link:
-    writing there would create folders wherever the link points, or replace the link."""
-    current = Path(os.path.abspath(path))
-    for candidate in (current, *current.parents):
-        if not os.path.islink(candidate):
-            continue
-        try:
-            os.stat(candidate)
-        except OSError as error:
-            link = "is a symbolic link" if candidate == current else f"lies under {candidate}, a symbolic link"
-            if error.errno == errno.ELOOP:
-                raise InputError(f"{what} {path}: {link} that loops; remove it or give another path") from None
-            raise InputError(f"{what} {path}: {link} to {os.readlink(candidate)}, which does not exist; hift does "
-                             "not follow it to create files or folders") from None
 
 
 def _check_against_inputs(label: str, path: str, inputs, input_folders) -> None:
