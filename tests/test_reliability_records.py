@@ -113,3 +113,19 @@ def test_a_result_written_just_before_a_kill_belongs_to_the_run_that_started_las
     with pytest.raises(InputError, match="mixes the results of 2 runs"):
         check_consistent(folder)
     check_consistent(folder, ["b"])
+
+
+def test_a_record_write_cut_off_by_a_kill_is_cleaned_up_by_the_next_run(tmp_path):
+    import subprocess
+    import sys
+
+    from hift.io.atomic import _HOST
+
+    folder = tmp_path / "kcf"
+    RunRecords(folder, {"tracker": "kcf"}).begin()
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
+    stale = folder / f"..hift_run.{_HOST}-{dead}-abcdefgh.tmp.json"
+    stale.write_text('{"format": 2, "cur')
+    RunRecords(folder, {"tracker": "kcf"}, resume=True).start()
+    assert sorted(p.name for p in folder.iterdir()) == [RECORD_NAME]

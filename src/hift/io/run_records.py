@@ -126,10 +126,11 @@ class RunRecords:
 
     def begin(self) -> None:
         """Record this run in the folder (created if need be), checked again under the lock."""
-        from hift.io.atomic import ensure_folder
+        from hift.io.atomic import ensure_folder, remove_stale_temporaries
 
         ensure_folder(self.folder)
         with _locked(self.folder):
+            remove_stale_temporaries(self.folder, Path(RECORD_NAME).stem)  # a record write cut off by kill -9
             records = _settled(read_records(self.folder) or {"records": {}, "sequences": {}}, self.folder)
             if self.option:
                 self._refuse_others(records)
