@@ -198,3 +198,18 @@ def test_guard_and_names_directly(tmp_path):
         guard(folders=[("--out", data)], input_folders=[("DATA", data)])
     with pytest.raises(InputError, match="is the input SOURCE"):
         guard(files=[("--out", data / ".." / "data" / "f.jpg")], inputs=[("SOURCE", data / "f.jpg")])
+
+
+def test_train_overwrite_may_not_remove_its_own_config(tmp_path, capsys):
+    from hift.cli.train_cmd import RUN_FILES
+    from hift.io.guard import TRAIN_RUN_FILES
+
+    assert tuple(RUN_FILES) == TRAIN_RUN_FILES  # the guard knows what --overwrite removes
+    run = tmp_path / "run"
+    run.mkdir()
+    config = run / "config.yaml"
+    config.write_text("extends: cpu_smoke\n")
+    code, _, lines = cli(capsys, "train", "--config", config, "--out", run, "--overwrite", "--dry-run")
+    assert code == 2
+    _one_error_line(lines, "--overwrite would remove the input --config")
+    assert config.read_text() == "extends: cpu_smoke\n"

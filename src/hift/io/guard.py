@@ -237,13 +237,24 @@ def _export(args) -> Dict:
     return dict(folders=out, inputs=inputs, input_folders=folders)
 
 
+# what ``hift train --overwrite`` removes from --out (hift.cli.train_cmd.RUN_FILES)
+TRAIN_RUN_FILES = ("config.yaml", "train_log.csv", "validation.csv", "checkpoints", "tensorboard")
+
+
 def _train(args) -> Dict:
     config = _arg(args, "config")
     inputs = [("--config", config)] if config and os.path.isfile(str(config)) else []
     resume = _arg(args, "resume")
     if resume:
         inputs.append(("--resume", resume))
-    return dict(folders=[("--out", _arg(args, "out"))], inputs=inputs)
+    out = _arg(args, "out")
+    if out and _arg(args, "overwrite"):  # --overwrite removes the run's files, which may be this run's inputs
+        removed = [os.path.join(str(out), name) for name in TRAIN_RUN_FILES]
+        for label, path in inputs:
+            if any(_inside(str(path), run_file) for run_file in removed):
+                raise InputError(f"--overwrite would remove the input {label} {path}, inside --out {out}; copy it "
+                                 "out first")
+    return dict(folders=[("--out", out)], inputs=inputs)
 
 
 def _prepare(args) -> Dict:
