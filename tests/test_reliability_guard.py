@@ -34,8 +34,13 @@ def test_track_refuses_to_write_its_boxes_over_an_input_frame(frames, random_che
     code, out, lines = cli(capsys, "track", img, "--init", "10,10,12,12", "--weights", random_checkpoint,
                            "--out", frame)
     assert code == 2 and out == ""
-    _one_error_line(lines, "--out", "inside the input SOURCE")
+    _one_error_line(lines, "--out", "is a file of the input SOURCE")
     assert frame.read_bytes() == before
+    new_frame = img / "9999.png"  # a new image there would be read as a frame next time
+    code, _, lines = cli(capsys, "track", img, "--init", "10,10,12,12", "--weights", random_checkpoint,
+                         "--save-video", new_frame)
+    assert code == 2 and not new_frame.exists()
+    _one_error_line(lines, "--save-video", "would be read as part of the input SOURCE")
 
 
 def test_track_refuses_to_write_over_its_weights_even_through_a_link(frames, random_checkpoint, tmp_path, capsys):

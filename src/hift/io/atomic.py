@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Iterator, List, Optional
 
 from hift.errors import HiftError, InputError
-from hift.io.links import refuse_broken_links
+from hift.io.special import refuse_broken_links
 
 STDOUT = "-"
 # a temporary file names its writer (host and process) so that a cleanup by another process

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from hift.errors import FrameError, InputError
-from hift.io.guard import special_source_error
+from hift.io.special import special_source_error
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
 
@@ -119,7 +119,7 @@ class FrameSource:
                     ok, self._first = self.capture.read()
                 if not ok:
                     raise InputError(f"{path}: not a readable video")
-            else:  # a FIFO, a device, a socket is said as such (hift.io.guard)
+            else:  # a FIFO, a device, a socket is said as such (hift.io.special)
                 raise special_source_error(path) if os.path.exists(path) else InputError(f"{path}: no such file or folder")
 
     def __len__(self) -> int:

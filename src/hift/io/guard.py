@@ -4,8 +4,11 @@ Rules (each broken rule is one :class:`~hift.errors.InputError` line, exit 2):
 
 - an output may not resolve (``realpath``, links followed; or the same file by device and inode)
   to any input: frames, a video, weights, a config, annotations, the results being scored;
-- an output may not lie inside an input folder (a dataset, a frame folder, a results folder
-  being scored), nor be one;
+- an output may not lie inside an input dataset folder (a benchmark, training or calibration
+  data, a results folder being scored), nor be one;
+- in a folder whose files are inputs (a frame folder given as SOURCE, an exported model, a peer
+  tracker's model folder) an output may not be an existing file, nor a new file of a kind that
+  would be read as an input (an image in a frame folder);
 - a dangling or looping symbolic link, as the output or as a folder above it, is refused: it is
   never followed to create folders;
 - an output file may not be an existing folder, an output folder not an existing file;
@@ -23,9 +26,11 @@ from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
 from hift.errors import InputError
-from hift.io.links import refuse_broken_links
+from hift.io.special import refuse_broken_links
 
 Labelled = Sequence[Tuple[str, Optional[object]]]  # (what the path is, e.g. "--out"; the path or None)
+# (what the folder is, the folder or None, suffixes of the files in it that are read as inputs)
+Contents = Sequence[Tuple[str, Optional[object], Tuple[str, ...]]]
 NAME_LIMIT = 255  # bytes, the usual file-name limit
 
 
@@ -85,6 +90,20 @@ def _check_against_inputs(label: str, path: str, inputs, input_folders) -> None:
                              "into an input folder (write elsewhere)")
 
 
+def _check_against_contents(label: str, path: str, contents: Contents) -> None:
+    for folder_label, folder, suffixes in contents:
+        if not (folder and os.path.isdir(str(folder)) and _inside(path, str(folder))):
+            continue
+        if _real(path) == _real(str(folder)):
+            raise InputError(f"{label} {path}: is the input {folder_label} {folder}; write elsewhere")
+        if os.path.isfile(path):
+            raise InputError(f"{label} {path}: is a file of the input {folder_label} {folder}; refusing to overwrite "
+                             "an input (write elsewhere)")
+        if Path(path).suffix.lower() in suffixes:
+            raise InputError(f"{label} {path}: would be read as part of the input {folder_label} {folder} (its "
+                             f"{Path(path).suffix} files are); write elsewhere")
+
+
 def _check_output_file(label: str, path: str) -> None:
     from hift.io.atomic import check_writable
 
@@ -111,9 +130,10 @@ def _check_parents(label: str, path: str) -> None:
 
 
 def guard(files: Labelled = (), folders: Labelled = (), inputs: Labelled = (), input_folders: Labelled = (),
-          writable: bool = True) -> None:
-    """Check output ``files`` and ``folders`` against the ``inputs`` (files) and ``input_folders``
-    (see the module rules); raises InputError on the first broken rule, writes nothing but the
+          input_contents: Contents = (), writable: bool = True) -> None:
+    """Check output ``files`` and ``folders`` against the ``inputs`` (files), ``input_folders``
+    (datasets) and ``input_contents`` (folders of input files; see the module rules); raises
+    InputError on the first broken rule, writes nothing but the
     parent folders of output files (as :func:`hift.io.atomic.check_writable` does). Without
     ``writable``, whether the outputs can be written is left to the writes themselves."""
     inputs, input_folders = _present(inputs), _present(input_folders)
@@ -124,22 +144,10 @@ def guard(files: Labelled = (), folders: Labelled = (), inputs: Labelled = (), i
             _check_output_folder(label, path)
     for label, path in _present(files) + _present(folders):
         _check_against_inputs(label, path, inputs, input_folders)
+        _check_against_contents(label, path, input_contents)
     if writable:
         for label, path in _present(files):
             _check_output_file(label, path)
-
-
-def special_source_error(path) -> InputError:
-    """The error for a frame source that exists but is neither a file nor a folder: a FIFO (a named
-    pipe, a process substitution ``<(...)``), a device or a socket. Frames are read by seeking in a
-    file (a video's index, a folder's listing), which a pipe cannot do."""
-    import stat
-
-    mode = os.stat(path).st_mode
-    kind = ("a FIFO (named pipe)" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode)
-            else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "not a regular file")
-    return InputError(f"{path}: is {kind}, not a video file, frame folder or image; write the video to a file "
-                      "first, or give a stream URL (rtsp://, http://)")
 
 
 MIN_FRAME_SIDE = 10  # pixels: the tracker's smallest box (its min_size); a smaller frame cannot hold it
@@ -180,11 +188,14 @@ def _arg(args, name: str):
     return getattr(args, name, None)
 
 
-def _source(label: str, source) -> Tuple[Labelled, Labelled]:
-    """(input files, input folders) of a frame source: a folder is an input folder, a file an input."""
+def _source(label: str, source) -> Tuple[Labelled, Contents]:
+    """(input files, folders of input files) of a frame source: a file is an input; a folder's
+    files and images (those of its img/ too) are."""
+    from hift.io.frames import IMAGE_SUFFIXES
+
     if source is None or not os.path.lexists(str(source)):
         return [], []  # a camera index, a stream URL, or nothing
-    return ([], [(label, source)]) if os.path.isdir(str(source)) else ([(label, source)], [])
+    return ([], [(label, source, IMAGE_SUFFIXES)]) if os.path.isdir(str(source)) else ([(label, source)], [])
 
 
 def _weights(args) -> Labelled:
@@ -196,45 +207,48 @@ def _weights(args) -> Labelled:
     return [("--weights", weights or default_weights_path())]
 
 
-def _peer_inputs(args) -> Tuple[Labelled, Labelled]:
+def _peer_inputs(args) -> Tuple[Labelled, Contents]:
+    """(model files, model folders) of the peer trackers' options."""
     files, folders = [], []
     for name in PEER_INPUTS:
-        value = _arg(args, name)
-        if value:
-            (folders if os.path.isdir(str(value)) else files).append((f"--{name.replace('_', '-')}", value))
+        value, label = _arg(args, name), f"--{name.replace('_', '-')}"
+        if value and os.path.isdir(str(value)):
+            folders.append((label, value, ()))
+        elif value:
+            files.append((label, value))
     return files, folders
 
 
-def _weights_folder(args) -> Labelled:
+def _weights_folder(args) -> Contents:
+    """An exported model folder given as ``--weights``: its files are inputs."""
     weights = _arg(args, "weights")
-    return [("--weights", weights)] if weights and os.path.isdir(str(weights)) else []
+    return [("--weights", weights, ())] if weights and os.path.isdir(str(weights)) else []
 
 
 def _track(args) -> Dict:
     files, folders = _source("SOURCE", args.source)
     return dict(files=[("--out", args.out), ("--save-video", args.save_video)],
-                inputs=files + _weights(args), input_folders=folders + _weights_folder(args))
+                inputs=files + _weights(args), input_contents=folders + _weights_folder(args))
 
 
 def _demo(args) -> Dict:
     files, folders = _source("--source", args.source)
     return dict(folders=[("--out", args.out)], inputs=files + _weights(args),
-                input_folders=folders + _weights_folder(args))
+                input_contents=folders + _weights_folder(args))
 
 
 def _bench(args) -> Dict:
     peer_files, peer_folders = _peer_inputs(args)
     return dict(files=[("--json", args.json)], inputs=_weights(args) + peer_files,
-                input_folders=peer_folders + _weights_folder(args))
+                input_contents=peer_folders + _weights_folder(args))
 
 
 def _export(args) -> Dict:
     out = [("OUT", args.out_dir)]
     inputs = _weights(args)
-    folders = [("--calibration-data", _arg(args, "calibration_data"))] + _weights_folder(args)
-    if args.format == "checkpoint":
-        return dict(files=out, inputs=inputs, input_folders=folders)
-    return dict(folders=out, inputs=inputs, input_folders=folders)
+    kind = dict(inputs=inputs, input_folders=[("--calibration-data", _arg(args, "calibration_data"))],
+                input_contents=_weights_folder(args))
+    return dict(files=out, **kind) if args.format == "checkpoint" else dict(folders=out, **kind)
 
 
 # what ``hift train --overwrite`` removes from --out (hift.cli.train_cmd.RUN_FILES)
@@ -298,8 +312,8 @@ def guard_test(args, dataset: str) -> Path:
     out = test_output_folder(args, dataset)
     peer_files, peer_folders = _peer_inputs(args)
     weights = _weights(args) if args.tracker == "hift" else []
-    guard(folders=[("--results", out)], inputs=weights + peer_files,
-          input_folders=[("--root", args.root)] + peer_folders + _weights_folder(args))
+    guard(folders=[("--results", out)], inputs=weights + peer_files, input_folders=[("--root", args.root)],
+          input_contents=peer_folders + _weights_folder(args))
     return out
 
 
