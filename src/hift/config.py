@@ -1,7 +1,9 @@
 """Typed configuration: dataclasses loaded from YAML, strict like OSTrack's config.
 
 An unknown key is an error (a typo must not silently fall back to a default), values are checked
-against the field's annotated type, and nested dataclasses are filled recursively.
+against the field's annotated type, and nested dataclasses are filled recursively. A key given
+twice in one mapping is an error too (YAML would keep the last silently), and so is a file that is
+not UTF-8 text (:func:`read_yaml`).
 """
 
 from __future__ import annotations
@@ -19,7 +21,6 @@ T = TypeVar("T")
 
 
 def _convert_union(value: Any, args: tuple, where: str) -> Any:
-    """The first option of an ``Optional`` / ``Union`` that takes ``value``."""
     if value is None and type(None) in args:
         return None
     errors = []
@@ -42,7 +43,6 @@ def _convert_dataclass(value: Any, annotation: Any, where: str) -> Any:
 
 
 def _convert_sequence(value: Any, origin: Any, args: tuple, where: str) -> Any:
-    """A list, a fixed-length tuple (one type per position) or a ``Tuple[X, ...]``."""
     if not isinstance(value, (list, tuple)):
         raise ConfigError(f"{where}: expected a list, got {type(value).__name__}")
     if origin is tuple and args and args[-1] is not Ellipsis:
@@ -54,7 +54,7 @@ def _convert_sequence(value: Any, origin: Any, args: tuple, where: str) -> Any:
     return tuple(items) if origin is tuple else items
 
 
-def _convert_dict(value: Any, args: tuple, where: str) -> Any:
+def _convert_mapping(value: Any, args: tuple, where: str) -> Any:
     if not isinstance(value, Mapping):
         raise ConfigError(f"{where}: expected a mapping, got {type(value).__name__}")
     key_type, value_type = args if args else (Any, Any)
@@ -67,7 +67,7 @@ def _convert_literal(value: Any, args: tuple, where: str) -> Any:
     return value
 
 
-# scalar type -> (does a YAML value fit it, what was expected, how it is stored)
+# scalar annotations: (whether a value is accepted, the word for the error, the conversion)
 _SCALARS = {
     bool: (lambda v: isinstance(v, bool), "true/false", lambda v: v),
     int: (lambda v: isinstance(v, int) and not isinstance(v, bool), "an integer", lambda v: v),
@@ -76,8 +76,17 @@ _SCALARS = {
 }
 
 
+def _convert_scalar(value: Any, annotation: Any, where: str) -> Any:
+    if annotation not in _SCALARS:
+        return value
+    accepted, word, convert = _SCALARS[annotation]
+    if not accepted(value):
+        raise ConfigError(f"{where}: expected {word}, got {value!r}")
+    return convert(value)
+
+
 def _convert(value: Any, annotation: Any, where: str) -> Any:
-    """``value`` checked against (and, for floats, converted to) the annotated type."""
+    """``value`` checked against (and converted to) ``annotation``; ConfigError naming ``where``."""
     origin = typing.get_origin(annotation)
     args = typing.get_args(annotation)
     if annotation is Any:
@@ -89,15 +98,10 @@ def _convert(value: Any, annotation: Any, where: str) -> Any:
     if origin in (list, tuple):
         return _convert_sequence(value, origin, args, where)
     if origin is dict:
-        return _convert_dict(value, args, where)
+        return _convert_mapping(value, args, where)
     if origin is typing.Literal:
         return _convert_literal(value, args, where)
-    if annotation in _SCALARS:
-        fits, expected, store = _SCALARS[annotation]
-        if not fits(value):
-            raise ConfigError(f"{where}: expected {expected}, got {value!r}")
-        return store(value)
-    return value
+    return _convert_scalar(value, annotation, where)
 
 
 def from_dict(cls: Type[T], data: Mapping[str, Any], where: str = "config") -> T:
@@ -127,17 +131,55 @@ def to_dict(obj: Any) -> Any:
     return obj
 
 
-def load_yaml(cls: Type[T], path: str | Path) -> T:
-    """Load dataclass ``cls`` from a YAML file, strictly."""
+class _StrictLoader(yaml.SafeLoader):
+    """YAML's safe loader, refusing a key given twice in one mapping."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            try:
+                first = seen.setdefault(key, key_node.start_mark.line + 1)
+            except TypeError:  # an unhashable key: the base class says so
+                break
+            if first != key_node.start_mark.line + 1:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"key {key!r} given twice (lines {first} and {key_node.start_mark.line + 1})")
+        return super().construct_mapping(node, deep=deep)
+
+
+def _yaml_problem(error: yaml.YAMLError) -> str:
+    """A YAML error in one line: its problem and, where known, the line."""
+    problem = getattr(error, "problem", None) or str(error).splitlines()[0]
+    mark = getattr(error, "problem_mark", None)
+    return f"line {mark.line + 1}: {problem}" if mark is not None else str(problem)
+
+
+def read_yaml(path: str | Path) -> Any:
+    """The YAML document in ``path``, read strictly: UTF-8 text only (a binary file is a ConfigError
+    naming the first bad byte), no key given twice in a mapping, each failure one ConfigError line."""
     path = Path(path)
     try:
-        text = path.read_text()
+        raw = path.read_bytes()
     except OSError as error:
         raise ConfigError(f"{path}: cannot read config ({error.strerror or error})") from None
     try:
-        data = yaml.safe_load(text) or {}
+        text = raw.decode("utf-8")
+        if "\x00" in text:
+            raise UnicodeDecodeError("utf-8", raw, raw.index(b"\x00"), raw.index(b"\x00") + 1, "NUL byte")
+    except UnicodeDecodeError as error:
+        raise ConfigError(f"{path}: not a YAML text file (byte {raw[error.start]:#04x} at offset {error.start} is "
+                          "not UTF-8 text)") from None
+    try:
+        return yaml.load(text, Loader=_StrictLoader)
     except yaml.YAMLError as error:
-        raise ConfigError(f"{path}: not valid YAML ({str(error).splitlines()[0]})") from None
+        raise ConfigError(f"{path}: not valid YAML ({_yaml_problem(error)})") from None
+
+
+def load_yaml(cls: Type[T], path: str | Path) -> T:
+    """Load dataclass ``cls`` from a YAML file, strictly."""
+    path = Path(path)
+    data = read_yaml(path) or {}
     if not isinstance(data, Mapping):
         raise ConfigError(f"{path}: expected a mapping at the top level")
     return from_dict(cls, data, where=str(path))

@@ -73,6 +73,8 @@ def run(args) -> int:
     from hift.deploy.bench import format_report, run_bench, write_json
     from hift.factory import build_tracker
 
+    from hift.io.guard import guard_command
+    guard_command("bench", args)
     if args.frames < 2:
         raise InputError(f"--frames must be at least 2, got {args.frames}")
     if args.repeats < 1:

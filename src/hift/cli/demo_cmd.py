@@ -193,6 +193,9 @@ def run(args) -> int:
     from hift.io.atomic import ensure_folder, write_text_atomic
     from hift.tracking.run import format_boxes
 
+    from hift.io.guard import guard_command
+
+    guard_command("demo", args)
     set_threads(args.threads)
     out = Path(args.out)
     clip = _open_clip(args)

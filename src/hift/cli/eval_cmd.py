@@ -79,6 +79,9 @@ def run(args) -> int:
 
     from hift.evaluation.vot import is_vot_dataset, load_vot
 
+    from hift.io.guard import guard_command
+
+    guard_command("eval", args)
     vot = args.convention == "vot"  # VOT datasets by their own name; the image size bounds the overlaps
     datasets = [d if vot and is_vot_dataset(d) else canonical_name(d) for d in args.dataset]
     reports, benchmarks = [], []

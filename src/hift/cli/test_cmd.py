@@ -87,7 +87,7 @@ def _benchmark_of(args):
     from hift.cli.common import load_benchmark_for
     from hift.evaluation.parallel import parse_shard, shard_benchmark
 
-    shard = parse_shard(args.shard) if args.shard else None
+    shard = parse_shard(args.shard) if args.shard is not None else None  # '' is refused too
     benchmark = load_benchmark_for(args.dataset, args.root, args.sequences, args.segments, frames=True)
     if shard is not None:
         benchmark = shard_benchmark(benchmark, *shard)
@@ -111,21 +111,22 @@ def _check_threads(args) -> None:
 
 
 def _run_recorded(args, make_tracker, benchmark, name: str):
-    """Run the benchmark into RESULTS/<dataset>/<name>, the run's record written beside it."""
+    """Run the benchmark into RESULTS/<dataset>/<name>, its run record written before the first
+    sequence and as each finishes (:mod:`hift.io.run_records`), the start-up added after."""
     from hift.evaluation.experiment import run_benchmark
-    from hift.evaluation.run_record import check_record, make_record, write_record
+    from hift.evaluation.run_record import make_record
+    from hift.io.run_records import RunRecords
 
     folder = Path(args.results) / benchmark.name / name
     record = make_record(args.tracker, args.weights, args.param, args.backend)
-    check_record(folder, record, args.resume)
+    records = RunRecords(folder, record, resume=args.resume, shard=args.shard).check()
     with _terminate_as_interrupt():
-        try:
-            summary = run_benchmark(make_tracker, benchmark, args.results, name, resume=args.resume,
-                                    progress=not args.quiet, workers=args.workers, threads=args.threads)
-            record["startup_seconds"] = round(summary.startup_seconds, 3)  # not in the time files
-            return summary
-        finally:
-            write_record(folder, record)
+        summary = run_benchmark(make_tracker, benchmark, args.results, name, resume=args.resume,
+                                progress=not args.quiet, workers=args.workers, threads=args.threads,
+                                records=records)
+    if summary.startup_seconds:
+        records.add_startup(summary.startup_seconds)  # not in the time files
+    return summary
 
 
 def _run_vot(args) -> int:
@@ -164,6 +165,9 @@ def run(args) -> int:
         benchmark = _benchmark_of(args)
         if benchmark is None:
             return 0
+        from hift.io.guard import guard_test
+
+        guard_test(args, benchmark.name)
         make_tracker = _tracker_maker(args)
         make_tracker()  # a missing model or peer fails now, in this process
         name = args.name or args.tracker

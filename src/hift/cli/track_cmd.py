@@ -47,13 +47,9 @@ def _select_box(first_frame):
     from hift.io.display import require_gui
 
     require_gui("selecting the first box with the mouse (no --init given)", "pass --init X,Y,W,H")
-    import cv2
+    from hift.io.display import BoxSelection
 
-    box = cv2.selectROI("hift: select the target, then press ENTER", first_frame, showCrosshair=True)
-    cv2.destroyAllWindows()
-    if box[2] <= 0 or box[3] <= 0:
-        raise InputError("no box selected")
-    return tuple(float(v) for v in box)
+    return BoxSelection(first_frame).run()
 
 
 def _check_outputs(args) -> None:
@@ -69,6 +65,16 @@ def _check_outputs(args) -> None:
         from hift.io.display import require_live_view
 
         require_live_view("--show")
+
+
+def _fit_init_box(args, init_box, first_frame):
+    """``init_box`` clipped to the first frame, with a warning line when that changed it."""
+    from hift.io.guard import fit_init_box
+
+    init_box, note = fit_init_box(init_box, first_frame.shape, "--init" if args.init else "the selected box")
+    if note:
+        print(f"hift track: warning: {note}", file=sys.stderr)
+    return init_box
 
 
 def _open_window(args, first_frame, init_box):
@@ -242,6 +248,9 @@ def run(args) -> int:
     from hift.io.frames import FrameSource
     from hift.tracking.boxes import parse_box
 
+    from hift.io.guard import guard_command
+
+    guard_command("track", args)
     set_threads(args.threads)
     init_box = parse_box(args.init) if args.init else None
     _check_outputs(args)
@@ -250,6 +259,7 @@ def run(args) -> int:
     first = _first_frame(args.source, frames)
     if init_box is None:
         init_box = _select_box(first[1])
+    init_box = _fit_init_box(args, init_box, first[1])
     window = _open_window(args, first[1], init_box)
     tracker = build_tracker(args.weights, backend=args.backend, device=args.device, params=args.param)
     outputs = _Outputs(args, tracker, source, window)

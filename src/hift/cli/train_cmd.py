@@ -222,8 +222,10 @@ def _train(args, config, out_dir: Path, changes: str, context):
 def run(args) -> int:
     from hift.cli.common import set_threads
     from hift.training.distributed import cleanup, init_distributed
+    from hift.io.guard import guard_command
     from hift.training.loop import format_summary
 
+    guard_command("train", args)
     set_threads(args.threads)
     config, out_dir, changes = _run_config(args, _cli_overrides(args))
     if args.dry_run:

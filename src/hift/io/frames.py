@@ -6,6 +6,7 @@ replicated, an alpha channel dropped, 16-bit images scaled down by 257 (65535 ->
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Iterator, List, Optional, Union
 
@@ -13,6 +14,7 @@ import cv2
 import numpy as np
 
 from hift.errors import FrameError, InputError
+from hift.io.special import special_source_error
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
 
@@ -118,8 +120,8 @@ class FrameSource:
             self.kind = "folder"
             self.files = list_frames(frames_folder(path))
             return
-        if not path.is_file():
-            raise InputError(f"{path}: no such file or folder")
+        if not path.is_file():  # a FIFO, a device, a socket is said as such (hift.io.special)
+            raise special_source_error(path) if os.path.exists(path) else InputError(f"{path}: no such file or folder")
         if path.suffix.lower() in IMAGE_SUFFIXES:
             self.kind = "image"
             self.files = [path]
