@@ -24,7 +24,19 @@ def checkpoint(tmp_path_factory):
 def test_python_and_cli_defaults_agree(checkpoint):
     from_python = HiFTTracker.from_checkpoint(checkpoint, device="cpu")
     from_factory = hift.build_tracker(checkpoint, device="cpu")
-    assert from_python.backend.name == from_factory.backend.name == "fused"  # the CLI's --backend default
+    # both take the factory's default, auto: the same backend measured fastest here (cached)
+    assert from_python.backend.name == from_factory.backend.name in ("fused", "onnxruntime", "openvino")
+
+
+def test_every_command_defaults_to_the_factorys_backend():
+    import argparse
+
+    from hift.cli import bench_cmd, demo_cmd, test_cmd, track_cmd
+    from hift.factory import DEFAULT_BACKEND
+
+    for command in (track_cmd, test_cmd, bench_cmd, demo_cmd):
+        parser = command.add_parser(argparse.ArgumentParser().add_subparsers())
+        assert parser.get_default("backend") == DEFAULT_BACKEND == "auto", command.__name__
     assert from_python.params == from_factory.params and from_python.params.lr == 0.25  # the checkpoint's own
 
 

@@ -16,7 +16,7 @@ from typing import Dict, List, Sequence, Tuple
 MEANINGS: Dict[str, str] = {
     "--attributes": "also per-attribute results",
     "--backbone": "the backbone of a model built without --weights",
-    "--backend": "how the network runs: fused, eager, onnxruntime or int8",
+    "--backend": "how the network runs: auto (the fastest measured here), fused, eager, onnxruntime, openvino or int8",
     "--calibration-data": "data root with train/sequences for int8 calibration",
     "--calibration-frames": "number of int8 calibration crops",
     "--compare": "a second backend timed in the same run",

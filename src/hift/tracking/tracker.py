@@ -72,11 +72,11 @@ class HiFTTracker:
         self.size = None
 
     @classmethod
-    def from_checkpoint(cls, path=None, device: str = "auto", backend: str = "fused",
+    def from_checkpoint(cls, path=None, device: str = "auto", backend: str = "auto",
                         **param_overrides) -> "HiFTTracker":
         """The tracker of a checkpoint file (default: the model shipped with hift) with the tracker
         parameters stored in it, then ``param_overrides`` (e.g. ``window_influence=0.5``), run by
-        ``backend`` (default fused, as the CLI): :func:`hift.build_tracker` builds it."""
+        ``backend`` (default auto, as the CLI): :func:`hift.build_tracker` builds it."""
         import hift  # the factory sits above this layer: reached through the package's entry point
 
         from hift.errors import InputError
