@@ -26,6 +26,7 @@ def test_python_and_cli_defaults_agree(checkpoint):
     from_factory = hift.build_tracker(checkpoint, device="cpu")
     # both take the factory's default, auto: the same backend measured fastest here (cached)
     assert from_python.backend.name == from_factory.backend.name in ("fused", "onnxruntime", "openvino")
+    assert from_python.params == from_factory.params and from_python.params.lr == 0.25  # the checkpoint's own
 
 
 def test_every_command_defaults_to_the_factorys_backend():
@@ -37,7 +38,6 @@ def test_every_command_defaults_to_the_factorys_backend():
     for command in (track_cmd, test_cmd, bench_cmd, demo_cmd):
         parser = command.add_parser(argparse.ArgumentParser().add_subparsers())
         assert parser.get_default("backend") == DEFAULT_BACKEND == "auto", command.__name__
-    assert from_python.params == from_factory.params and from_python.params.lr == 0.25  # the checkpoint's own
 
 
 def test_params_go_over_the_checkpoint_and_name_where_they_came_from(checkpoint):
