@@ -59,7 +59,7 @@ def test_the_fastest_measured_backend_is_chosen_once_and_cached(model, capsys):
     assert name == "onnxruntime" and len(calls) == 2
 
 
-def test_the_choice_is_keyed_by_threads_waiting_and_model(model, monkeypatch):
+def test_the_choice_is_keyed_by_threads_waiting_and_architecture(model, monkeypatch):
     import torch
 
     threads = torch.get_num_threads()
@@ -78,8 +78,12 @@ def test_the_choice_is_keyed_by_threads_waiting_and_model(model, monkeypatch):
         monkeypatch.setenv("OMP_WAIT_POLICY", original)
     assert auto.choice_key(model, torch.device("cpu"), ["fused"]) == key
     torch.manual_seed(1)
-    other = build_model().eval()  # other weights
-    assert auto.choice_key(other, torch.device("cpu"), ["fused"]) != key
+    other_weights = build_model().eval()  # the weights do not change the speed: one measurement
+    assert auto.choice_key(other_weights, torch.device("cpu"), ["fused"]) == key
+    from hift.models.config import ModelConfig
+
+    narrower = build_model(ModelConfig(d_model=96)).eval()
+    assert auto.choice_key(narrower, torch.device("cpu"), ["fused"]) != key
 
 
 def test_a_gpu_or_a_single_candidate_measures_nothing(model):
@@ -155,7 +159,7 @@ def test_time_files_hold_per_frame_times_and_the_start_up_is_apart(tmp_path, mon
     from hift.tracking import run as run_module
 
     clock = _Clock()
-    monkeypatch.setattr(experiment.time, "perf_counter", clock)
+    monkeypatch.setattr(run_module.time, "perf_counter", clock)  # hift test's frames go through run_tracker
     paths = []
     for index in range(4):
         path = tmp_path / f"{index:04d}.png"

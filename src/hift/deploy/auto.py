@@ -3,11 +3,12 @@
 Which engine runs a network fastest depends on the CPU, the thread count and the network (on a
 2-core EPYC onnxruntime and OpenVINO ran the depth-wise default model several times faster than
 the fused path; on an AVX-512 Xeon the fused path led). So ``auto`` measures, once per machine
-and model, the search step of each installed candidate (:data:`CANDIDATES`: fused always,
+and architecture, the search step of each installed candidate (:data:`CANDIDATES`: fused always,
 onnxruntime and openvino when their extras are installed), interleaved call by call, least
 time of :data:`MEASURE_ROUNDS` (other work on the machine only adds time), and caches the choice
 in ``$HIFT_CACHE_DIR/backend_choice.json`` keyed like the convolution algorithms (CPU model,
-torch, threads) plus the model fingerprint and the candidate set. One line on stderr says which
+torch, threads) plus the model's architecture (class and config: weights do not change the
+speed) and the candidate set. One line on stderr says which
 backend was chosen. An explicit ``--backend`` never comes here. On a GPU, ``auto`` is ``fused``.
 """
 
@@ -50,11 +51,19 @@ def installed_candidates() -> List[str]:
     return names
 
 
+def architecture_key(model: torch.nn.Module) -> str:
+    """The model's architecture: its class and config (the weights do not change the speed, so
+    every checkpoint of one architecture shares one measurement); the fingerprint of config and
+    weights for a model without a config."""
+    config = getattr(model, "config", None)
+    return f"{type(model).__name__} {config!r}" if config is not None else f"model {model_fingerprint(model)}"
+
+
 def choice_key(model: torch.nn.Module, device: torch.device, candidates: List[str]) -> str:
     """What a choice depends on: machine and threads, how idle threads wait (spinning engines
-    rank differently), the model, the candidates measured."""
+    rank differently), the architecture, the candidates measured."""
     waiting = ",".join(f"{name}={os.environ.get(name, '')}" for name in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT"))
-    return (f"v{CHOICE_VERSION} | {machine_key(device)} | {waiting} | model {model_fingerprint(model)}"
+    return (f"v{CHOICE_VERSION} | {machine_key(device)} | {waiting} | {architecture_key(model)}"
             f" | candidates {' '.join(candidates)}")
 
 
