@@ -130,7 +130,8 @@ def reference_dir() -> Path:
 def backends_of(model, onnx_dir):
     """(name, backend) for the eager, fused and onnxruntime backends of one model, the ONNX graphs
     written to ``onnx_dir`` (not the user's cache); skips the test when onnxruntime is absent."""
-    from hift.deploy.backends import make_backend, make_onnx_backend
+    from hift.deploy.backends import make_onnx_backend
+    from hift.deploy.registry import make_backend
     from hift.tracking.tracker import HiFTTracker
 
     yield "eager", HiFTTracker(model, device="cpu").backend
@@ -182,3 +183,20 @@ def random_checkpoint(random_model, tmp_path_factory):
     from hift.io.checkpoint import save_checkpoint
 
     return save_checkpoint(tmp_path_factory.mktemp("ckpt") / "random.pt", random_model)
+
+
+@pytest.fixture(scope="module")
+def module_cache(tmp_path_factory):
+    """``HIFT_CACHE_DIR`` of the test module's own for its duration (not the user's cache): what
+    the backends measure, trace or export is done once per module."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("HIFT_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
+        yield
+
+
+@pytest.fixture(scope="module")
+def published_model():
+    """The network with the released weights of the reference vectors (eval mode)."""
+    from hift.io.checkpoint import load_model
+
+    return load_model(shared_path("reference", "official_layout_weights.pth"))

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from hift.deploy import auto
-from hift.deploy.backends import FusedBackend, make_backend
+from hift.deploy.backends import FusedBackend
+from hift.deploy.registry import make_backend
 from hift.models.hift import build_model
 
 

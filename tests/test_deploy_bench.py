@@ -81,7 +81,7 @@ def test_bench_rejects_bad_arguments():
 
 
 def test_stage_times_add_up_to_the_update_time():
-    from hift.deploy.backends import make_backend
+    from hift.deploy.registry import make_backend
     from hift.models.hift import build_model
     from hift.tracking.tracker import HiFTTracker
 

@@ -12,11 +12,11 @@ import torch
 from torch import nn
 
 from conftest import shared_path, track_reference_sequence
-from hift.deploy.backends import EagerBackend, FusedBackend, make_backend
+from hift.deploy.backends import EagerBackend, FusedBackend
+from hift.deploy.registry import make_backend
 from hift.deploy.fuse import (StridedMaxPool2d, TunedConv, choose_algorithm, fold_batchnorm,
                               fold_conv_bn, inference_copy, strided_max_pool, tune_convolutions)
 from hift.errors import InputError
-from hift.io.checkpoint import load_model
 from hift.models.config import ModelConfig
 from hift.models.hift import build_model
 from hift.tracking.tracker import HiFTTracker
@@ -25,17 +25,12 @@ BACKBONES = typing.get_args(typing.get_type_hints(ModelConfig)["backbone"])
 VARIANTS = typing.get_args(typing.get_type_hints(ModelConfig)["variant"])
 
 
-@pytest.fixture(scope="module", autouse=True)
-def private_cache(tmp_path_factory):
-    # one cache for the file (not the user's): each layer is measured once here
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("HIFT_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
-        yield
+pytestmark = pytest.mark.usefixtures("module_cache")  # one cache for the file: each layer is measured once here
 
 
 @pytest.fixture(scope="module")
-def model():
-    return load_model(shared_path("reference", "official_layout_weights.pth"))
+def model(published_model):
+    return published_model
 
 
 @pytest.fixture(scope="module")
@@ -134,18 +129,25 @@ def test_an_inaccurate_or_slower_algorithm_is_not_chosen():
                              "nnpack": {"seconds": 0.5, "error_ratio": 2.0}}) == "nnpack"
 
 
+def _random_network_and_crops(seed: int):
+    """(the published architecture with seeded random weights and BatchNorm statistics, a search
+    crop, the template features): a 207 search crop, smaller than the tracker's (11x11 correlation
+    maps, 6x6 head), has the same layers and tunes faster."""
+    torch.manual_seed(seed)
+    source = _randomise_batchnorm(build_model(ModelConfig()))
+    rng = torch.Generator().manual_seed(0)
+    search = (torch.rand(1, 3, 207, 207, generator=rng) * 255).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        template = source.extract(torch.rand(1, 3, 127, 127, generator=rng) * 255)
+    return source, search, template
+
+
 def test_choices_that_move_the_network_output_are_undone(monkeypatch):
     # each layer's choice passes alone (reported as accurate), but the chosen algorithm adds 0.1%
     # noise: the step's check against float64 must fall back until the step is accurate again
     from hift.deploy import conv_algorithms, fuse, tuning
 
-    torch.manual_seed(4)
-    source = _randomise_batchnorm(build_model(ModelConfig()))
-    rng = torch.Generator().manual_seed(0)
-    # a smaller search crop than the tracker's (11x11 correlation maps, 6x6 head): the same layers, faster
-    search = (torch.rand(1, 3, 207, 207, generator=rng) * 255).contiguous(memory_format=torch.channels_last)
-    with torch.inference_mode():
-        template = source.extract(torch.rand(1, 3, 127, 127, generator=rng) * 255)
+    source, search, template = _random_network_and_crops(4)
     real = fuse.run_convolution
 
     def noisy(conv, x, algorithm, weight, bias):
@@ -299,12 +301,7 @@ def test_a_second_run_reuses_the_cached_start_up(tmp_path, monkeypatch):
     from hift.deploy import fuse, head_trace, tuning
 
     monkeypatch.setenv("HIFT_CACHE_DIR", str(tmp_path / "cache"))
-    torch.manual_seed(5)
-    source = _randomise_batchnorm(build_model(ModelConfig()))
-    rng = torch.Generator().manual_seed(0)
-    search = (torch.rand(1, 3, 207, 207, generator=rng) * 255).contiguous(memory_format=torch.channels_last)
-    with torch.inference_mode():
-        template = source.extract(torch.rand(1, 3, 127, 127, generator=rng) * 255)
+    source, search, template = _random_network_and_crops(5)
 
     def prepare(notices):
         fast = fuse.inference_copy(source)

@@ -13,23 +13,19 @@ from conftest import shared_path, track_reference_sequence
 pytest.importorskip("onnx", reason="the export needs the 'onnx' extra")
 pytest.importorskip("openvino", reason="the 'openvino' extra is not installed")
 
-from hift.deploy.backends import EagerBackend, make_backend  # noqa: E402
+from hift.deploy.backends import EagerBackend  # noqa: E402
+from hift.deploy.registry import make_backend  # noqa: E402
 from hift.deploy.onnx_export import export_onnx  # noqa: E402
 from hift.deploy.openvino import OpenVinoBackend, compile_settings, load_exported_openvino  # noqa: E402
-from hift.io.checkpoint import load_model  # noqa: E402
 from hift.tracking.tracker import HiFTTracker  # noqa: E402
 
 
-@pytest.fixture(scope="module", autouse=True)
-def private_cache(tmp_path_factory):
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("HIFT_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
-        yield
+pytestmark = pytest.mark.usefixtures("module_cache")
 
 
 @pytest.fixture(scope="module")
-def model():
-    return load_model(shared_path("reference", "official_layout_weights.pth"))
+def model(published_model):
+    return published_model
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,7 @@ from typing import Any, Mapping, Optional, Sequence, Union
 
 from hift.errors import InputError
 
-#: the backend names (``hift.deploy.backends.BACKEND_BUILDERS`` holds their builders)
+#: the backend names (``hift.deploy.registry.BACKEND_BUILDERS`` holds their builders)
 BACKEND_NAMES = ("auto", "eager", "fused", "onnxruntime", "openvino", "int8")
 #: the fastest of fused, onnxruntime and openvino for the model on this machine, measured once (deploy/auto.py)
 DEFAULT_BACKEND = "auto"
@@ -95,7 +95,7 @@ def build_tracker(weights: Any = None, backend: str = DEFAULT_BACKEND, device: s
 
 
 def _tracker_of_model(model, tracker_params, backend: str, device, threads: Optional[int]):
-    from hift.deploy.backends import make_backend
+    from hift.deploy.registry import make_backend
     from hift.tracking.device import resolve_device
     from hift.tracking.tracker import HiFTTracker
 

@@ -16,9 +16,8 @@ from __future__ import annotations
 
 import tempfile
 import time
-from functools import partial
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Tuple, Union
+from typing import Dict, List, Optional, Tuple, Union
 
 import numpy as np
 import torch
@@ -171,12 +170,7 @@ class OnnxRuntimeBackend(TrackerBackend):
         self._bound = None  # the template arrays the binding views: kept alive while bound
 
     def _input(self, patch: np.ndarray) -> np.ndarray:
-        height, width = patch.shape[:2]
-        buffer = self._buffers.get((height, width))
-        if buffer is None:
-            buffer = self._buffers[(height, width)] = np.empty((1, 3, height, width), np.float32)
-        np.copyto(buffer[0], patch.transpose(2, 0, 1), casting="unsafe")
-        return buffer
+        return nchw_input(self._buffers, patch)
 
     def template(self, patch: np.ndarray) -> List[np.ndarray]:
         return [np.asarray(level, dtype=np.float32) for level in
@@ -206,6 +200,17 @@ class Int8Backend(OnnxRuntimeBackend):
     (:mod:`hift.deploy.quantize`); the template graph stays float32."""
 
     name = "int8"
+
+
+def nchw_input(buffers: Dict[Tuple[int, int], np.ndarray], patch: np.ndarray) -> np.ndarray:
+    """uint8 (H, W, 3) BGR -> the (1, 3, H, W) float32 buffer of ``buffers`` for that size (made
+    once, reused per frame): the graphs' input."""
+    height, width = patch.shape[:2]
+    buffer = buffers.get((height, width))
+    if buffer is None:
+        buffer = buffers[(height, width)] = np.empty((1, 3, height, width), np.float32)
+    np.copyto(buffer[0], patch.transpose(2, 0, 1), casting="unsafe")
+    return buffer
 
 
 def _onnx_cache_dir() -> Path:
@@ -291,43 +296,3 @@ def load_exported(directory: Union[str, Path], int8: bool = False, threads: Opti
     backend = backend_class(template, search, threads, feature_origin=manifest.get("search_feature_origin"),
                             feature_stride=manifest.get("feature_stride", 8), directory=directory)
     return backend, manifest.get("tracker_params")
-
-
-def _onnx_on_cpu(name: str, model: torch.nn.Module, device: torch.device, threads: Optional[int]) -> TrackerBackend:
-    if device.type != "cpu":
-        raise InputError(f"the {name} backend runs on the CPU only here (use --device cpu)")
-    if name == "openvino":
-        from hift.deploy.openvino import make_openvino_backend
-
-        return make_openvino_backend(model, threads=threads)
-    return make_onnx_backend(model, int8=name == "int8", threads=threads)
-
-
-def _fastest(model: torch.nn.Module, device: torch.device, threads: Optional[int]) -> TrackerBackend:
-    """``auto``: the backend :func:`hift.deploy.auto.choose_backend` measures fastest for ``model`` here."""
-    from hift.deploy.auto import choose_backend
-
-    chosen, built = choose_backend(model, device, lambda candidate: make_backend(candidate, model, device, threads))
-    return built if built is not None else make_backend(chosen, model, device, threads)
-
-
-#: backend name -> builder(model, device, threads)
-BACKEND_BUILDERS: Dict[str, Callable[[torch.nn.Module, torch.device, Optional[int]], TrackerBackend]] = {
-    "eager": lambda model, device, threads: EagerBackend(model, device),
-    "fused": lambda model, device, threads: FusedBackend(model, device),
-    "onnxruntime": partial(_onnx_on_cpu, "onnxruntime"),
-    "int8": partial(_onnx_on_cpu, "int8"),
-    "openvino": partial(_onnx_on_cpu, "openvino"),
-    "auto": lambda model, device, threads: _fastest(model, device, threads),
-}
-BACKENDS = tuple(BACKEND_BUILDERS)
-
-
-def make_backend(name: str, model: torch.nn.Module, device: Union[str, torch.device] = "cpu",
-                 threads: Optional[int] = None) -> TrackerBackend:
-    """The backend called ``name`` (one of :data:`BACKENDS`) running ``model`` on ``device``;
-    ``threads``: onnxruntime's intra-op threads (default: torch's thread count)."""
-    builder = BACKEND_BUILDERS.get(name)
-    if builder is None:
-        raise InputError(f"unknown backend {name!r} (known: {', '.join(BACKENDS)})")
-    return builder(model, torch.device(device), threads)

@@ -99,13 +99,9 @@ class OpenVinoBackend(TrackerBackend):
         self._bound: Optional[List[np.ndarray]] = None
 
     def _input(self, patch: np.ndarray) -> np.ndarray:
-        """uint8 (H, W, 3) BGR -> a reused (1, 3, H, W) float32 buffer."""
-        height, width = patch.shape[:2]
-        buffer = self._buffers.get((height, width))
-        if buffer is None:
-            buffer = self._buffers[(height, width)] = np.empty((1, 3, height, width), np.float32)
-        np.copyto(buffer[0], patch.transpose(2, 0, 1), casting="unsafe")
-        return buffer
+        from hift.deploy.backends import nchw_input
+
+        return nchw_input(self._buffers, patch)
 
     def _template_outputs(self, patch: np.ndarray) -> List[np.ndarray]:
         """The template graph's three backbone levels of ``patch`` (copies, float32)."""
