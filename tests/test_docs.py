@@ -26,7 +26,7 @@ SETUP_COMMANDS = (
     'python3 -m venv .venv && . .venv/bin/activate && pip install "torch==2.13.0" -e . '
     "&& hift demo --out demo_out",
     'python3 -m venv .venv && . .venv/bin/activate && pip install "torch==2.13.0" '
-    '-e ".[test,onnx,efficientnet,train]" && python -m pytest -q -p no:cacheprovider',
+    '-e ".[test,onnx,openvino,efficientnet,train]" && python -m pytest -q -p no:cacheprovider',
 )
 COMMANDS = ["track", "test", "eval", "train", "prepare", "bench", "export", "demo"]
 
