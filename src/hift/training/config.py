@@ -180,11 +180,15 @@ class FeatureCacheConfig:
     an uncached run and a smaller value reuses them. ``precision``: how the features are stored
     (``float16`` halves memory and disk at about 5e-4 relative error; ``float32`` is exact).
     A cache built from other data, another trunk or another teacher is refused, never mixed in.
+    ``rolling``: each data epoch's shards are built when the first training epoch reading it starts
+    (not all at the run's start), and shards no later epoch of the run reads are deleted; with
+    ``pair_epochs`` 0 every epoch trains on new pairs, on the disk space of one data epoch.
     """
 
     enabled: bool = False
     dir: str = ""
     pair_epochs: int = 0
+    rolling: bool = False
     shard_pairs: int = 512
     precision: Literal["float16", "float32"] = "float16"
 

@@ -13,6 +13,14 @@ a hash of the trunk's and the teacher's weights, the precision and shard size) a
 shard of ``shard_pairs`` consecutive pairs of one data epoch, ``epoch_EEE_shard_SSSS.pt``, each
 written to a temporary file and renamed, so an interrupted build keeps its finished shards and
 goes on from them. A cache whose ``meta.json`` differs from the run's is refused with one line.
+
+Unlimited pairs (``feature_cache.rolling``): the shards of a data epoch are built when the first
+training epoch that reads it starts (:meth:`CachedPairDataset.set_epoch`), and the shards of data
+epochs no later training epoch of the run reads are deleted then. Training epoch e reads data
+epoch e mod P (P = ``pair_epochs``, 0: the run's ``epochs``), and pair i of data epoch d is a
+function of (data seed, d, i) only, so with P = epochs every epoch trains on new pairs, the cache
+never holds more than one data epoch, and a shard rebuilt after a stop holds what it held before:
+a resumed run takes the same steps as an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -22,7 +30,7 @@ import logging
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List, Sequence, Tuple, Union
+from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import torch
 from torch import nn
@@ -83,6 +91,32 @@ def cache_folder(config, out_dir: Path, base_dir: Path) -> Path:
 
 def shard_path(folder: Path, epoch: int, shard: int) -> Path:
     return Path(folder) / f"epoch_{epoch:03d}_shard_{shard:04d}.pt"
+
+
+def data_epoch_of(epoch: int, pair_epochs: int) -> int:
+    """The data epoch training epoch ``epoch`` reads: ``epoch mod pair_epochs``."""
+    return int(epoch) % int(pair_epochs)
+
+
+def read_again(data_epoch: int, epoch: int, pair_epochs: int, epochs: int) -> bool:
+    """Whether a training epoch in [``epoch``, ``epochs``) reads data epoch ``data_epoch``."""
+    first = int(epoch) + (int(data_epoch) - int(epoch)) % int(pair_epochs)
+    return first < int(epochs)
+
+
+def cached_data_epochs(folder: Path) -> List[int]:
+    """The data epochs that have at least one shard in ``folder``, ascending."""
+    return sorted({int(path.name.split("_")[1]) for path in Path(folder).glob("epoch_*_shard_*.pt")})
+
+
+def drop_unread_epochs(folder: Path, epoch: int, pair_epochs: int, epochs: int) -> List[int]:
+    """Delete the shards of the data epochs no training epoch in [``epoch``, ``epochs``) reads;
+    returns those data epochs."""
+    dropped = [d for d in cached_data_epochs(folder) if not read_again(d, epoch, pair_epochs, epochs)]
+    for data_epoch in dropped:
+        for path in Path(folder).glob(f"epoch_{data_epoch:03d}_shard_*.pt"):
+            path.unlink(missing_ok=True)
+    return dropped
 
 
 def _check_description(folder: Path, description: Dict) -> None:
@@ -168,17 +202,21 @@ def _write_shard(config, dataset, writer: _ShardWriter, folder: Path, epoch: int
 
 
 def build_feature_cache(config, data_config, dataset, model: nn.Module, distiller, folder: Path,
-                        device: torch.device, progress: bool = True) -> Dict[str, int]:
+                        device: torch.device, progress: bool = True,
+                        data_epochs: Optional[Sequence[int]] = None) -> Dict[str, int]:
     """Write the missing shards of ``folder`` for the run's pairs (``dataset``: its
     :class:`~hift.data.pairs.PairDataset`, built from ``data_config``; ``config`` and ``model`` as
-    :func:`check_cacheable` accepts them); returns counts of shards ``built`` and ``kept`` and the ``seconds`` taken."""
+    :func:`check_cacheable` accepts them) of ``data_epochs`` (default: all ``pair_epochs``);
+    returns counts of shards ``built`` and ``kept`` and the ``seconds`` taken."""
     cache = config.feature_cache
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     _check_description(folder, cache_description(config, data_config, model, distiller))
     pair_epochs = cache.pair_epochs or config.epochs
+    if data_epochs is None:
+        data_epochs = range(pair_epochs)
     per_epoch = len(dataset)
-    shards = [(e, s) for e in range(pair_epochs) for s in range((per_epoch + cache.shard_pairs - 1) // cache.shard_pairs)]
+    shards = [(e, s) for e in data_epochs for s in range((per_epoch + cache.shard_pairs - 1) // cache.shard_pairs)]
     missing = [(e, s) for e, s in shards if not shard_path(folder, e, s).exists()]
     trunk = model.backbone.trunk
     was_training = trunk.training
@@ -204,25 +242,44 @@ def build_feature_cache(config, data_config, dataset, model: nn.Module, distille
             bar.close()
     seconds = time.perf_counter() - started
     if missing:
-        logger.info("feature cache %s: %d shards built in %.0f s, %d kept (%d data epochs x %d pairs)",
-                    folder, len(missing), seconds, len(shards) - len(missing), pair_epochs, per_epoch)
+        logger.info("feature cache %s: %d shards built in %.0f s, %d kept (data epochs %s of %d, %d pairs each)",
+                    folder, len(missing), seconds, len(shards) - len(missing), _span(data_epochs), pair_epochs,
+                    per_epoch)
     return {"built": len(missing), "kept": len(shards) - len(missing), "seconds": seconds}
+
+
+def _span(data_epochs: Sequence[int]) -> str:
+    epochs = list(data_epochs)
+    if not epochs:
+        return "none"
+    return str(epochs[0]) if len(epochs) == 1 else f"{epochs[0]}-{epochs[-1]}"
 
 
 class CachedPairDataset(torch.utils.data.Dataset):
     """The pairs of a feature cache, indexed like :class:`~hift.data.pairs.PairDataset` (an index of
     the current epoch or an ``(epoch, index)`` tuple); epoch e reads data epoch e mod
-    ``pair_epochs``. Shards are memory-mapped on first use."""
+    ``pair_epochs``. Shards are memory-mapped on first use; a process keeps the shards of one data
+    epoch mapped (those of the data epoch it read last), so deleted shards free their disk space.
+    ``prepare``: called as ``prepare(epoch)`` by :meth:`set_epoch` (a rolling cache builds the
+    epoch's shards and deletes unread ones there); it is not sent to DataLoader worker processes."""
 
     def __init__(self, folder: Union[str, Path], samples_per_epoch: int, pair_epochs: int, shard_pairs: int,
-                 epoch: int = 0):
+                 epoch: int = 0, prepare: Optional[Callable[[int], None]] = None):
         self.folder = Path(folder)
         self.samples_per_epoch, self.pair_epochs, self.shard_pairs = samples_per_epoch, pair_epochs, shard_pairs
         self.epoch = epoch
+        self.prepare = prepare
         self._shards: Dict[Tuple[int, int], Dict[str, torch.Tensor]] = {}
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state.update(prepare=None, _shards={})
+        return state
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
+        if self.prepare is not None:
+            self.prepare(self.epoch)
 
     def __len__(self) -> int:
         return self.samples_per_epoch
@@ -230,6 +287,8 @@ class CachedPairDataset(torch.utils.data.Dataset):
     def _shard(self, epoch: int, shard: int) -> Dict[str, torch.Tensor]:
         key = (epoch, shard)
         if key not in self._shards:
+            if any(old != epoch for old, _ in self._shards):  # another data epoch: unmap the last one's shards
+                self._shards = {k: v for k, v in self._shards.items() if k[0] == epoch}
             path = shard_path(self.folder, epoch, shard)
             try:
                 self._shards[key] = torch.load(path, mmap=True, weights_only=True)
@@ -248,11 +307,52 @@ def prepare_feature_cache(config, data_config, dataset, model: nn.Module, distil
                           device: torch.device, is_main: bool = True, wait=None,
                           progress: bool = True) -> CachedPairDataset:
     """Build what is missing of the cache (on the main process; ``wait`` then synchronises the
-    others) and return its dataset."""
+    others) and return its dataset. A rolling cache builds nothing here: its dataset builds each
+    data epoch when a training epoch starts (:class:`RollingBuild`)."""
     check_cacheable(config, model)
-    if is_main:
-        build_feature_cache(config, data_config, dataset, model, distiller, folder, device, progress)
-    if wait is not None:
-        wait()
     cache = config.feature_cache
-    return CachedPairDataset(folder, len(dataset), cache.pair_epochs or config.epochs, cache.shard_pairs)
+    pair_epochs = cache.pair_epochs or config.epochs
+    build = RollingBuild(config, data_config, dataset, model, distiller, folder, device, is_main, wait, progress)
+    if cache.rolling:
+        build.check()
+        return CachedPairDataset(folder, len(dataset), pair_epochs, cache.shard_pairs, prepare=build)
+    build.run(None)
+    return CachedPairDataset(folder, len(dataset), pair_epochs, cache.shard_pairs)
+
+
+class RollingBuild:
+    """What a rolling cache does when training epoch e starts: delete the shards no epoch from e
+    on reads, then build the missing shards of data epoch e mod ``pair_epochs`` (the main process
+    writes, ``wait`` synchronises the others)."""
+
+    def __init__(self, config, data_config, dataset, model, distiller, folder: Path, device: torch.device,
+                 is_main: bool = True, wait=None, progress: bool = True):
+        self.config, self.data_config, self.dataset = config, data_config, dataset
+        self.model, self.distiller, self.folder, self.device = model, distiller, Path(folder), device
+        self.is_main, self.wait, self.progress = is_main, wait, progress
+
+    def check(self) -> None:
+        """Refuse a folder built from other data, trunk or teacher (written on first use)."""
+        if self.is_main:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            _check_description(self.folder, cache_description(self.config, self.data_config, self.model, self.distiller))
+        self._synchronise()
+
+    def run(self, data_epochs: Optional[Sequence[int]]) -> None:
+        if self.is_main:
+            build_feature_cache(self.config, self.data_config, self.dataset, self.model, self.distiller, self.folder,
+                                self.device, self.progress, data_epochs)
+        self._synchronise()
+
+    def _synchronise(self) -> None:
+        if self.wait is not None:
+            self.wait()
+
+    def __call__(self, epoch: int) -> None:
+        pair_epochs = self.config.feature_cache.pair_epochs or self.config.epochs
+        if self.is_main:
+            dropped = drop_unread_epochs(self.folder, epoch, pair_epochs, self.config.epochs)
+            if dropped:
+                logger.info("feature cache %s: data epochs %s deleted (no later epoch reads them)", self.folder,
+                            _span(dropped))
+        self.run([data_epoch_of(epoch, pair_epochs)])

@@ -665,8 +665,9 @@ class Trainer:
             return None
         from tqdm import tqdm
 
+        # smoothing 0: the remaining time from this sitting's mean rate, feature-cache builds included
         return tqdm(total=goal, initial=self.step, unit="step", desc="hift train", dynamic_ncols=True,
-                    file=sys.stderr)
+                    file=sys.stderr, smoothing=0)
 
     def _begin_epoch(self, epoch: int) -> Tuple[float, object]:
         """Trainable layers, learning rate, sampler position and RNG for ``epoch``; returns the
@@ -736,6 +737,8 @@ class Trainer:
             "best_auc": self.best_auc if math.isfinite(self.best_auc) else None,
             "last_auc": self.last_auc, "skipped_images": self.skipped_images, "skipped_steps": self.skipped_steps,
             "checkpoint": str(self.checkpoint_dir / "latest.pt"), "stopped_by": self.stopped_by,
+            "pairs_seen": self.step * self.config.batch_size,
+            "eta_s": (self.config.epochs * self.steps_per_epoch - self.step) * elapsed / steps_run if steps_run else None,
         }
 
     def _stop_requested(self) -> bool:
@@ -774,7 +777,8 @@ class Trainer:
         if progress is not None:
             progress.update(1)
             progress.set_postfix(loss=f"{values['total']:.4f}", lr=f"{values['lr']:.2e}",
-                                 pairs_s=f"{values['pairs_per_s']:.1f}", refresh=False)
+                                 pairs_s=f"{values['pairs_per_s']:.1f}", pairs=self.step * self.config.batch_size,
+                                 refresh=False)
         every = max(1, self.config.log.every_steps)
         if self.step % every == 0 or self.step == 1:
             row = {"step": self.step, "epoch": epoch, "batch": self.batch_in_epoch, **values,
@@ -795,6 +799,9 @@ def format_summary(summary: Dict) -> str:
              f"best val AUC {best:.3f}" if best is not None else "no validation",
              f"{summary['skipped_images']} unreadable images skipped",
              f"checkpoint {summary['checkpoint']}"]
+    if summary.get("pairs_seen") is not None:
+        eta = summary.get("eta_s")
+        parts.insert(1, f"{summary['pairs_seen']} pairs seen" + (f", about {eta / 3600:.1f} h to the last epoch" if eta else ""))
     if summary.get("skipped_steps"):
         parts.insert(3, f"{summary['skipped_steps']} non-finite steps skipped")
     return ", ".join(parts)
