@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# Start or continue the long distillation run (preset hift_distill_nanotrack_v3) in the background,
+# at the lowest CPU priority, one thread, detached from the terminal; progress (tqdm bar with pairs
+# seen and remaining time, then the summary line) goes to RUN/train.log.
+#
+# usage, from the repository root (../shared beside it):
+#   scripts/distill_long_run.sh [RUN_FOLDER]      # default /work/runs/distill_d64; resumes when RUN holds a run
+# prints the PID; stop it with `kill PID` (it checkpoints and exits; the same command continues it).
+set -euo pipefail
+run=${1:-/work/runs/distill_d64}
+mkdir -p "$run"
+args=(train --out "$run" --threads 1)
+if [ -f "$run/config.yaml" ]; then
+  args+=(--resume)
+else
+  args+=(--config hift_distill_nanotrack_v3)
+fi
+export OMP_NUM_THREADS=1 PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
+nohup nice -n 19 python -m hift "${args[@]}" >>"$run/train.log" 2>&1 </dev/null &
+echo $! | tee "$run/pid"
