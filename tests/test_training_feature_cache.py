@@ -131,3 +131,19 @@ def test_the_teachers_maps_are_cached_as_computed(tmp_path):
     torch.testing.assert_close(cached["teacher_boxes"], expected["boxes"][0], rtol=1e-4, atol=1e-3)
     trainer.train(max_steps=1)
     assert trainer.history[0]["distill_box"] > 0
+
+
+def test_a_rolling_cache_builds_each_data_epoch_when_it_starts_and_drops_it_after(tmp_path):
+    from hift.training.feature_cache import cached_data_epochs
+
+    seen = []
+    config = make_config(tmp_path / "new", "feature_cache.enabled=true", "feature_cache.rolling=true", "epochs=3")
+    trainer = Trainer(config, on_step=lambda t, losses: seen.append(cached_data_epochs(tmp_path / "new" / "feature_cache")))
+    assert cached_data_epochs(tmp_path / "new" / "feature_cache") == []
+    trainer.train()
+    assert seen == [[0], [0], [1], [1], [2], [2]]  # one data epoch on disk at a time, a new one per epoch
+    reused = Trainer(make_config(tmp_path / "reused", "feature_cache.enabled=true", "feature_cache.rolling=true",
+                                 "feature_cache.pair_epochs=2", "epochs=3"))
+    reused.train()
+    # epoch 2 reads data epoch 0 again, so it was kept through epoch 1; data epoch 1 is dropped at epoch 2
+    assert cached_data_epochs(tmp_path / "reused" / "feature_cache") == [0]
