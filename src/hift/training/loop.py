@@ -774,11 +774,11 @@ class Trainer:
     def _log_step(self, epoch: int, values: Dict[str, float], progress) -> None:
         if not self.context.is_main:
             return
-        if progress is not None:
-            progress.update(1)
+        if progress is not None:  # the postfix first: the update shows this step's values
             progress.set_postfix(loss=f"{values['total']:.4f}", lr=f"{values['lr']:.2e}",
                                  pairs_s=f"{values['pairs_per_s']:.1f}", pairs=self.step * self.config.batch_size,
                                  refresh=False)
+            progress.update(1)
         every = max(1, self.config.log.every_steps)
         if self.step % every == 0 or self.step == 1:
             row = {"step": self.step, "epoch": epoch, "batch": self.batch_in_epoch, **values,
