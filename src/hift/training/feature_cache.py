@@ -308,11 +308,11 @@ def prepare_feature_cache(config, data_config, dataset, model: nn.Module, distil
                           progress: bool = True) -> CachedPairDataset:
     """Build what is missing of the cache (on the main process; ``wait`` then synchronises the
     others) and return its dataset. A rolling cache builds nothing here: its dataset builds each
-    data epoch when a training epoch starts (:class:`RollingBuild`)."""
+    data epoch when a training epoch starts (:class:`CacheBuild`)."""
     check_cacheable(config, model)
     cache = config.feature_cache
     pair_epochs = cache.pair_epochs or config.epochs
-    build = RollingBuild(config, data_config, dataset, model, distiller, folder, device, is_main, wait, progress)
+    build = CacheBuild(config, data_config, dataset, model, distiller, folder, device, is_main, wait, progress)
     if cache.rolling:
         build.check()
         return CachedPairDataset(folder, len(dataset), pair_epochs, cache.shard_pairs, prepare=build)
@@ -320,10 +320,11 @@ def prepare_feature_cache(config, data_config, dataset, model: nn.Module, distil
     return CachedPairDataset(folder, len(dataset), pair_epochs, cache.shard_pairs)
 
 
-class RollingBuild:
-    """What a rolling cache does when training epoch e starts: delete the shards no epoch from e
-    on reads, then build the missing shards of data epoch e mod ``pair_epochs`` (the main process
-    writes, ``wait`` synchronises the others)."""
+class CacheBuild:
+    """Builds a run's cache: all of it (:meth:`run` with None), or, called as ``build(e)`` when
+    training epoch e of a rolling cache starts, deletes the shards no epoch from e on reads and
+    builds the missing shards of data epoch e mod ``pair_epochs``. The main process writes,
+    ``wait`` synchronises the others."""
 
     def __init__(self, config, data_config, dataset, model, distiller, folder: Path, device: torch.device,
                  is_main: bool = True, wait=None, progress: bool = True):
