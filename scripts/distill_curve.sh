@@ -5,6 +5,7 @@
 # usage, from the repository root (../shared beside it):
 #   scripts/distill_curve.sh [RUN_FOLDER] [distill_gap.py options]   # default /work/runs/distill_d64
 # e.g. scripts/distill_curve.sh /work/runs/distill_d64 --param lr=0.15
+# EVERY=N measures only the epochs that are multiples of N (default 1: all).
 # Runs at the lowest CPU priority on one thread, beside the training.
 set -euo pipefail
 run=${1:-/work/runs/distill_d64}; shift $(( $# >= 1 ? 1 : 0 ))
@@ -12,6 +13,8 @@ mkdir -p "$run/gap"
 export OMP_NUM_THREADS=1 PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
 for ckpt in "$run"/checkpoints/epoch_*.pt; do
   [ -e "$ckpt" ] || continue
+  epoch=$(basename "$ckpt" .pt); epoch=$((10#${epoch#epoch_}))
+  (( epoch % ${EVERY:-1} == 0 )) || continue
   if [ -f "$run/gap/gap.jsonl" ] && grep -q "\"checkpoint\": \"$ckpt\"" "$run/gap/gap.jsonl"; then continue; fi
   nice -n 19 python scripts/distill_gap.py "$ckpt" --teacher-boxes "$run/gap/teacher_boxes.npz" \
     --json "$run/gap/gap.jsonl" "$@"
