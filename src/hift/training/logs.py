@@ -105,6 +105,9 @@ def format_summary(summary: Dict) -> str:
              f"best val AUC {best:.3f}" if best is not None else "no validation",
              f"{summary['skipped_images']} unreadable images skipped",
              f"checkpoint {summary['checkpoint']}"]
+    if summary.get("pairs_seen") is not None:
+        eta = summary.get("eta_s")
+        parts.insert(1, f"{summary['pairs_seen']} pairs seen" + (f", about {eta / 3600:.1f} h to the last epoch" if eta else ""))
     if summary.get("skipped_steps"):
         parts.insert(3, f"{summary['skipped_steps']} non-finite steps skipped")
     return ", ".join(parts)

@@ -420,8 +420,9 @@ class Trainer:
             return None
         from tqdm import tqdm
 
+        # smoothing 0: the remaining time from this sitting's mean rate, feature-cache builds included
         return tqdm(total=goal, initial=self.step, unit="step", desc="hift train", dynamic_ncols=True,
-                    file=sys.stderr)
+                    file=sys.stderr, smoothing=0)
 
     def _begin_epoch(self, epoch: int) -> Tuple[float, object]:
         """Trainable layers, learning rate, sampler position and RNG for ``epoch``; returns the
@@ -490,6 +491,8 @@ class Trainer:
             "best_auc": self.best_auc if math.isfinite(self.best_auc) else None,
             "last_auc": self.last_auc, "skipped_images": self.skipped_images, "skipped_steps": self.skipped_steps,
             "checkpoint": str(self.checkpoint_dir / "latest.pt"), "stopped_by": self.stopped_by,
+            "pairs_seen": self.step * self.config.batch_size,
+            "eta_s": (self.config.epochs * self.steps_per_epoch - self.step) * elapsed / steps_run if steps_run else None,
         }
 
     def _stop_requested(self) -> bool:
@@ -525,10 +528,11 @@ class Trainer:
     def _log_step(self, epoch: int, values: Dict[str, float], progress) -> None:
         if not self.context.is_main:
             return
-        if progress is not None:
-            progress.update(1)
+        if progress is not None:  # the postfix first: the update shows this step's values
             progress.set_postfix(loss=f"{values['total']:.4f}", lr=f"{values['lr']:.2e}",
-                                 pairs_s=f"{values['pairs_per_s']:.1f}", refresh=False)
+                                 pairs_s=f"{values['pairs_per_s']:.1f}", pairs=self.step * self.config.batch_size,
+                                 refresh=False)
+            progress.update(1)
         every = max(1, self.config.log.every_steps)
         if self.step % every == 0 or self.step == 1:
             row = {"step": self.step, "epoch": epoch, "batch": self.batch_in_epoch, **values,
