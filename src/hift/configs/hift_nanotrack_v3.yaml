@@ -13,8 +13,8 @@
 # splits/nanotrack_v3_train_sequences.txt; Biker, S0310, BMX3 and Gull1
 # (splits/nanotrack_v3_selection_sequences.txt) are held out for choosing checkpoints and tracker
 # parameters. DTB70 mini (Gull2, MountainBike6, Surfing06) takes part in no choice. Paths are
-# relative to the repository root; the trunk's weights are found at $HIFT_NANOTRACK_V3_DIR or
-# ../shared/peers/nanotrack_v3 (or set model.backbone_weights).
+# relative to the repository root; the trunk's weights are found at $HIFT_NANOTRACK_V3_DIR (or set
+# model.backbone_weights).
 model:
   backbone: nanotrack_v3_mobilenet
   backbone_pretrained: true
