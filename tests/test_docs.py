@@ -156,7 +156,8 @@ def test_every_command_and_option_named_exists(path, parser_options):
 # options of other tools that the pages name beside hift's: torchrun, Slurm, pip, and the
 # scripts/gpu_train_check.py and python -m hift.training.bench measurements
 OTHER_TOOLS_OPTIONS = {"--nproc_per_node", "--array", "--cpus-per-task", "--force-reinstall", "--no-deps",
-                       "--steps", "--batch-size", "--warmup", "--train-layers"}
+                       "--steps", "--batch-size", "--warmup", "--train-layers",
+                       "--teacher-boxes"}  # scripts/distill_gap.py
 
 
 @pytest.mark.parametrize("path", OWN_PAGES, ids=lambda p: p.name)
