@@ -4,10 +4,10 @@
 # seen and remaining time, then the summary line) goes to RUN/train.log.
 #
 # usage, from the repository root (../shared beside it):
-#   scripts/distill_long_run.sh [RUN_FOLDER]      # default /work/runs/distill_d64; resumes when RUN holds a run
+#   scripts/distill_long_run.sh [RUN_FOLDER]      # default ../runs/distill_d64; resumes when RUN holds a run
 # prints the PID; stop it with `kill PID` (it checkpoints and exits; the same command continues it).
 set -euo pipefail
-run=${1:-/work/runs/distill_d64}
+run=${1:-../runs/distill_d64}
 mkdir -p "$run"
 args=(train --out "$run" --threads 1)
 if [ -f "$run/config.yaml" ]; then
