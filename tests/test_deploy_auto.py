@@ -115,7 +115,7 @@ def test_the_commands_default_to_auto():
     for name in ("track", "test", "bench", "demo"):
         assert commands[name].get_default("backend") == "auto", name
     assert parser.parse_args(["bench", "--backend", "fused"]).backend == "fused"
-    assert parser.parse_args(["bench", "--compare", "fused", "onnxruntime", "openvino"]).compare == [
+    assert parser.parse_args(["bench", "--compare", "fused,onnxruntime,openvino"]).compare == [
         "fused", "onnxruntime", "openvino"]
 
 

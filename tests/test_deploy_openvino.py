@@ -58,16 +58,15 @@ def test_openvino_blends_templates_and_gives_features_like_eager(model):
     eager, runtime = EagerBackend(model), make_backend("openvino", model, "cpu")
     assert isinstance(runtime, OpenVinoBackend) and runtime.offers_search_features
     assert runtime.feature_origin == model.search_feature_origin and runtime.feature_stride == model.feature_stride
-    for backend in (eager, runtime):
-        backend.set_template(first)
-        backend.blend_template(later, 0.3)
-    want, want_features = eager.predict_with_features(search)
-    got, got_features = runtime.predict_with_features(search)
+    for backend in (eager, runtime):  # the template policy's blend, (1 - w) x first + w x later
+        blended = [0.7 * a + 0.3 * b for a, b in zip(backend.template(first), backend.template(later))]
+        backend.set_template(blended)
+    *want, want_features = eager.predict(search, with_features=True)
+    *got, got_features = runtime.predict(search, with_features=True)
     for a, b in zip(got, want):
         assert a.dtype == np.float32 and a.shape == b.shape
         assert np.all(np.abs(a - b) <= 1e-4 * (1 + np.abs(b))), np.abs(a - b).max()
     for a, b in zip(got_features, want_features):
-        b = b.numpy()
         assert a.shape == b.shape and np.abs(a - b).max() <= 1e-4 * (1 + np.abs(b).max())
     # the outputs are copies: the next inference does not change what the tracker holds
     kept = got[0].copy()

@@ -118,11 +118,11 @@ class _FakeClock:
 
 
 def test_in_place_keeps_the_choice_made_alone_unless_another_is_clearly_faster(monkeypatch):
-    from hift.deploy import fuse
+    from hift.deploy import tuning
     from hift.deploy.fuse import IN_PLACE_MARGIN, choose_in_place
 
     clock = _FakeClock()
-    monkeypatch.setattr(fuse, "time", clock)
+    monkeypatch.setattr(tuning, "time", clock)  # where the in-place choice times the steps
     conv = nn.Conv2d(4, 4, 3)
     conv.algorithms = {(8, 8): "winograd_2x2_3x3"}
     step_ms = {"winograd_2x2_3x3": 20.0, "direct": 20.0 * (1 - IN_PLACE_MARGIN / 3)}  # within noise

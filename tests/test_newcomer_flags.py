@@ -50,9 +50,10 @@ def test_lists_are_comma_separated_everywhere(parser):
     for flag, uses in vocab.flag_uses(parser).items():
         for command, action in uses:
             if isinstance(action, vocab.CommaList):
+                items = list(action.item_choices[:2]) if action.item_choices else ["a", "b"]
                 namespace = argparse.Namespace(**{action.dest: None})
-                action(parser, namespace, ["a,b"], flag)
-                assert getattr(namespace, action.dest) == ["a", "b"], (command, flag)
+                action(parser, namespace, [",".join(items)], flag)
+                assert getattr(namespace, action.dest) == items, (command, flag)
             elif not isinstance(action, argparse._AppendAction):  # a repeatable flag: one value each time
                 assert action.nargs not in ("+", "*"), f"{command} {flag}: a space-separated list"
 

@@ -185,9 +185,9 @@ def test_prepare_out_inside_root_is_refused(tmp_path, capsys):
 def test_eval_tracker_names_are_folder_names(frames, tmp_path, capsys):
     root, _, _ = frames
     code, _, lines = cli(capsys, "eval", "--dataset", "folder", "--root", root, "--results", tmp_path,
-                         "--trackers", "../kcf")
+                         "--tracker", "../kcf")
     assert code == 2
-    _one_error_line(lines, "--trackers", "single folder name")
+    _one_error_line(lines, "--tracker", "single folder name")
 
 
 def test_guard_and_names_directly(tmp_path):

@@ -16,6 +16,8 @@ def _backbones():
 
 
 def add_parser(subparsers):
+    from hift.cli.vocabulary import CommaList
+
     from argparse import SUPPRESS
 
     from hift.cli.peer_options import PEER_NAMES, add_peer_arguments, tracker_lines
@@ -35,9 +37,9 @@ def add_parser(subparsers):
     parser.add_argument("--backend", default="auto", choices=BACKENDS, metavar="BACKEND",
                         help=f"{', '.join(BACKENDS)} (default: auto, the fastest of fused, onnxruntime and openvino "
                              "measured here, cached)")
-    parser.add_argument("--compare", choices=BACKENDS, metavar="BACKEND", nargs="+",
+    parser.add_argument("--compare", action=CommaList, choices=BACKENDS, metavar="A,B",
                         help="also time these backends in the same run (interleaved) and give the ratios of the "
-                             "medians, e.g. --compare eager, or --compare fused onnxruntime openvino")
+                             "medians, e.g. --compare eager, or --compare fused,onnxruntime,openvino")
     parser.add_argument("--published", action="store_true",
                         help="time the published tracker (no online filter, no template update) instead of the "
                              "model's own tracker parameters, which is what hift track runs")

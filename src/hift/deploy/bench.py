@@ -407,7 +407,9 @@ def format_report(result: dict) -> str:
                  f"{k}={params[k]}" for k in ("online_filter", "template_update") if params.get(k)) + ")")
     machine = result["machine"]
     lines = [
-        f"hift bench: backend {result['backend']}, {result['threads']} threads, {result['device']}; "
+        f"hift bench: backend {result['backend']}"
+        + (f" ({result['runs_as']})" if result['runs_as'] != result['backend'] else "")
+        + f", {result['threads']} threads, {result['device']}; "
         f"weights: {result['weights']}",
         f"  machine: {machine['cpu']}, {machine['logical_cores']} logical cores, {' '.join(machine['isa']) or 'no listed ISA flags'}; "
         f"torch {machine['torch']}, onnxruntime {machine['onnxruntime']}",
@@ -426,13 +428,13 @@ def format_report(result: dict) -> str:
                      + ", ".join(f"{count} {name}" for name, count in sorted(counts.items())))
     if "int8_support" in result:
         lines.append(f"  int8: {result['int8_support']}")
-    if "compare" in result:
-        other = result["compare"]
+    for other in result.get("compared", []):
         lines.append(f"  {other['backend']}: {_fps_text(other['fps'])}; {result['backend']} / {other['backend']} = "
-                     f"{other['ratio']:.2f} (medians, same run)")
+                     f"{other['ratio']:.2f} (medians, same run); start-up {other['startup_s']:.2f} s")
     if "peer" in result:
         peer = result["peer"]
         lines.append(f"  peer {peer['name']}: {_fps_text(peer['fps'])}; {result['backend']} / peer = {peer['ratio']:.2f}")
+    lines.append(f"  start-up (construction and first-crop tuning, not in the FPS): {result['startup_s']:.2f} s")
     lines.append(f"hift bench: {_fps_text(result['fps_spread'])} end to end over {result['repeats']} runs")
     return "\n".join(lines)
 

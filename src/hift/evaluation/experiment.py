@@ -86,8 +86,6 @@ def run_benchmark(make_tracker: Callable[[], Tracker], benchmark: Benchmark, res
     sequences run in that many processes of ``threads`` threads each
     (:mod:`hift.evaluation.parallel`; ``make_tracker`` must then pickle), writing the same boxes.
     """
-    from tqdm import tqdm
-
     out_dir = Path(results_dir) / benchmark.name / tracker_name
     summary = RunSummary(benchmark.name, tracker_name, out_dir)
     for sequence in benchmark.sequences:  # a NaN or empty first box fails now, not hours into the run
@@ -125,6 +123,16 @@ def run_benchmark(make_tracker: Callable[[], Tracker], benchmark: Benchmark, res
         track_in_workers(make_tracker, todo, workers, threads_per_worker(workers, threads), finished, label, progress)
         summary.run.sort(key=[s.name for s in todo].index)  # finished in any order; reported in the benchmark's
         return summary
+    _track_in_process(make_tracker, todo, finished, summary, label, progress)
+    return summary
+
+
+def _track_in_process(make_tracker: Callable[[], Tracker], todo: List[Sequence], finished: Callable,
+                      summary: RunSummary, label: str, progress: bool) -> None:
+    """Track the sequences of ``todo`` one after another in this process, ``finished`` after each;
+    the backends' one-time start-up goes into ``summary.startup_seconds``, not the time files."""
+    from tqdm import tqdm
+
     total = tqdm(todo, desc=label, unit="seq", disable=not progress, position=0, dynamic_ncols=True)
     for sequence in total:
         total.set_postfix_str(sequence.name)
@@ -141,4 +149,3 @@ def run_benchmark(make_tracker: Callable[[], Tracker], benchmark: Benchmark, res
                 raise type(error)(f"{sequence.name}: {error}") from None
         finished(sequence, boxes, seconds)
     total.close()
-    return summary

@@ -289,7 +289,7 @@ def _eval(args) -> Dict:
     must hold the results of one run (:func:`hift.io.run_records.check_consistent`)."""
     from hift.io.run_records import check_consistent
 
-    trackers = [check_name(name, "--trackers") for name in _arg(args, "trackers") or ()]
+    trackers = [check_name(name, "--tracker") for name in _arg(args, "trackers") or ()]
     results = _results_folders(args.results)
     for _, folder in results:
         if not trackers or folder.name in trackers:
