@@ -16,5 +16,7 @@ else
   args+=(--config hift_distill_nanotrack_v3)
 fi
 export OMP_NUM_THREADS=1 PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
+# the student's trunk: NanoTrack v3's weights (the shared data folder's copy unless set)
+export HIFT_NANOTRACK_V3_DIR="${HIFT_NANOTRACK_V3_DIR:-$PWD/../shared/peers/nanotrack_v3}"
 nohup nice -n 19 python -m hift "${args[@]}" >>"$run/train.log" 2>&1 </dev/null &
 echo $! | tee "$run/pid"
