@@ -207,12 +207,19 @@ def test_the_head_runs_as_a_trace_with_the_module_outputs(model, reference_run):
     frames, outputs = reference_run
     backend = FusedBackend(model)
     boxes, _ = track_reference_sequence(HiFTTracker(backend=backend), frames[:3], outputs)
-    (traced,) = backend._traced_heads.values()
-    assert traced is not None  # the published head traces
+    assert len(backend._traced_heads) == 1  # one trace (or its refusal) per search-feature shape
     rng = np.random.default_rng(1)
     search = rng.integers(0, 256, (287, 287, 3), dtype=np.uint8)
     with torch.inference_mode():
         features = [torch.from_numpy(level) for level in backend.features(search)]
+    # which algorithms timing chose for the head decides whether its trace matches to 1e-6 (a
+    # Winograd head once differed by 1.2e-6 and was refused): on the direct kernels it must trace
+    for module in backend.model.head.modules():
+        if getattr(module, "algorithms", None):
+            module.algorithms = {size: "direct" for size in module.algorithms}
+    traced = fuse.trace_head(backend.model, features, backend.template_features)
+    assert traced is not None  # the published head traces
+    with torch.inference_mode():
         got = traced(*features, *backend.template_features)
         want = backend.model.head_forward(features, backend.template_features)
     assert fuse.output_error(got, (want["cls1"], want["cls2"], want["loc"])) <= fuse.TRACE_TOLERANCE
