@@ -20,7 +20,8 @@ def add_parser(subparsers):
 
     from argparse import SUPPRESS
 
-    from hift.cli.peer_options import PEER_NAMES, add_peer_arguments, tracker_lines
+    from hift.cli.common import add_tracker_param_argument
+    from hift.cli.peer_options import PEER_NAMES, TRACKERS, add_peer_arguments, tracker_lines
     from hift.cli.vocabulary import deprecated
 
     parser = subparsers.add_parser(
@@ -50,30 +51,41 @@ def add_parser(subparsers):
     parser.add_argument("--repeats", type=int, default=3,
                         help="timed runs; the median, minimum and maximum are reported (default 3)")
     parser.add_argument("--json", metavar="FILE", help="write the results as JSON")
-    parser.add_argument("--tracker", dest="peer", choices=PEER_NAMES, metavar="NAME",
-                        help="also time this peer tracker on the same sequence: " + tracker_lines(PEER_NAMES))
-    parser.add_argument("--peer", dest="peer", choices=PEER_NAMES, action=deprecated("--tracker"), help=SUPPRESS)
+    parser.add_argument("--tracker", dest="trackers", action=CommaList, choices=tuple(TRACKERS), metavar="A,B",
+                        help="the trackers timed in this run, interleaved on the same sequence, e.g. --tracker "
+                             "hift,nano,csrt (hift, with its stages, is always timed; the others beside it): "
+                             + tracker_lines(PEER_NAMES))
+    parser.add_argument("--peer", dest="trackers", choices=PEER_NAMES, action=deprecated("--tracker", CommaList),
+                        help=SUPPRESS)
+    add_tracker_param_argument(parser)
     add_peer_arguments(parser)
     return parser
 
 
-def _peer(args):
-    """(label, maker) of ``--peer`` (a missing model file fails now), or None."""
-    if not args.peer:
-        return None
+def _peers(args):
+    """[(label, maker), ...] of the peers among ``--tracker`` (hift, timed anyway, left out), in
+    their order; a missing model file fails now, before any timing."""
+    from functools import partial
+
+    from hift.cli.common import unique_names
     from hift.cli.peer_options import TRACKERS, peer_files
     from hift.factory import build_peer
 
     files = peer_files(args)
-    build_peer(args.peer, files, args.threads)  # fail early on a missing model file
-    label = f"{args.peer}: {TRACKERS[args.peer]}" + (f", {files.nano3_backend}" if args.peer == "nano3" else "")
-    return label, lambda: build_peer(args.peer, files, args.threads)
+    peers = []
+    for name in unique_names(args.trackers, "--tracker"):
+        if name == "hift":
+            continue
+        build_peer(name, files, args.threads)
+        label = f"{name}: {TRACKERS[name]}" + (f", {files.nano3_backend}" if name == "nano3" else "")
+        peers.append((label, partial(build_peer, name, files, args.threads)))
+    return peers
 
 
 def run(args) -> int:
     from hift.cli.common import set_threads
     from hift.deploy.bench import format_report, run_bench, write_json
-    from hift.factory import build_tracker
+    from hift.factory import build_tracker, parse_params
 
     from hift.io.guard import guard_command
     guard_command("bench", args)
@@ -82,10 +94,13 @@ def run(args) -> int:
     if args.repeats < 1:
         raise InputError(f"--repeats must be at least 1, got {args.repeats}")
     set_threads(args.threads)
+    from hift.tracking.params import TrackerParams
+
+    TrackerParams().with_overrides(parse_params(args.param), "--param")  # a bad name or value fails now
     result = run_bench(build_tracker, weights=args.weights, backend=args.backend, device=args.device,
-                       frames=args.frames, repeats=args.repeats, backbone=args.backbone, peer=_peer(args),
+                       frames=args.frames, repeats=args.repeats, backbone=args.backbone, peer=_peers(args),
                        threads=args.threads, compare=args.compare, published=args.published,
-                       progress=not args.quiet)
+                       progress=not args.quiet, param=parse_params(args.param))
     print(format_report(result))
     if args.json:
         write_json(args.json, result)

@@ -3,7 +3,10 @@
 
 from __future__ import annotations
 
-from typing import Optional
+import os
+import re
+from pathlib import Path
+from typing import List, Optional
 
 from hift.errors import InputError
 
@@ -50,3 +53,43 @@ def load_benchmark_for(dataset: str, root, sequences, segments: Optional[int], f
 
     benchmark = load_benchmark(dataset, root, sequences, frames=frames)
     return temporal_segments(benchmark, segments) if segments is not None else benchmark
+
+
+def short_name(source: str) -> str:
+    """What plots and their files call a source: the sequence folder's name for ``.../Gull2/img``
+    (or ``.../Gull2``), a video's name without its suffix; never the whole path."""
+    path = Path(source)
+    if path.name.lower() in ("img", "imgs", "images", "frames") and path.parent.name:
+        return path.parent.name
+    return path.stem if path.suffix else (path.name or str(source))
+
+
+def output_stem(source) -> str:
+    """The file name (without suffix) that an output folder gives the results of ``source``:
+    :func:`short_name` of a path, ``camera0`` for camera 0, the last part of a stream URL's path
+    (``rtsp://host/live/cam1`` -> ``cam1``, its host when the path is empty); characters a file name
+    cannot hold (separators, control characters) become ``_``."""
+    from hift.io.frames import is_stream_url
+
+    text = str(source)
+    if text.isdigit():
+        stem = f"camera{int(text)}"
+    elif is_stream_url(text):
+        rest = text.partition("://")[2].split("?")[0].split("#")[0]
+        parts = [part for part in rest.split("/") if part]
+        stem = Path(parts[-1]).stem if len(parts) > 1 else (parts[0] if parts else "")
+    else:
+        stem = short_name(os.path.abspath(text))
+    stem = re.sub(r"[\\/:\x00-\x1f\x7f]", "_", stem).strip()
+    return stem if stem.strip(".") else "source"
+
+
+def unique_names(values, flag: str) -> List[str]:
+    """The names of a comma list (``--tracker a,b``) in order; a name given twice is an
+    InputError naming ``flag`` (each name gets its own output)."""
+    seen: List[str] = []
+    for name in values or ():
+        if name in seen:
+            raise InputError(f"{flag}: {name} is named twice; name each once")
+        seen.append(name)
+    return seen

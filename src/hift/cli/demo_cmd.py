@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from hift.cli.common import short_name
 from hift.errors import InputError
 
 SAMPLE_SEED = 20211011  # ICCV 2021; any fixed seed gives the same clip on every machine
@@ -58,15 +59,6 @@ def _init_from_ground_truth(ground_truth, where):
         raise InputError(f"{where}:1: the first ground-truth box {tuple(float(v) for v in first)} cannot "
                          "start the tracker (NaN or empty); pass --init X,Y,W,H")
     return tuple(float(v) for v in first)
-
-
-def short_name(source: str) -> str:
-    """What plots and their files call a source: the sequence folder's name for ``.../Gull2/img``
-    (or ``.../Gull2``), a video's name without its suffix; never the whole path."""
-    path = Path(source)
-    if path.name.lower() in ("img", "imgs", "images", "frames") and path.parent.name:
-        return path.parent.name
-    return path.stem if path.suffix else (path.name or str(source))
 
 
 def _check_video_outputs(args, out: Path) -> Path:

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import signal
 import sys
 import threading
 from pathlib import Path
+from typing import List
 
 from hift.errors import InputError
 from hift.tracking.peers import TRACKERS
@@ -15,6 +17,7 @@ from hift.tracking.peers import TRACKERS
 def add_parser(subparsers):
     from hift.cli.common import add_segments_argument, add_tracker_param_argument
     from hift.cli.peer_options import add_peer_arguments, tracker_lines
+    from hift.cli.vocabulary import CommaList
     from hift.evaluation.benchmarks import DATASETS
 
     parser = subparsers.add_parser(
@@ -24,10 +27,12 @@ def add_parser(subparsers):
                     "(seconds per frame). Evaluate them with `hift eval`.")
     parser.add_argument("--dataset", required=True, metavar="NAME", help=f"benchmark: {', '.join(DATASETS)}")
     parser.add_argument("--root", required=True, metavar="DIR", help="benchmark folder (official or HiFT's flattened layout)")
-    parser.add_argument("--tracker", required=True, choices=TRACKERS, metavar="NAME",
-                        help=f"tracker: {tracker_lines()}")
+    parser.add_argument("--tracker", dest="trackers", required=True, action=CommaList, choices=tuple(TRACKERS),
+                        metavar="A,B", help="tracker, or trackers A,B run one after the other, each into its own "
+                        f"folder as separate runs would be: {tracker_lines()}")
     parser.add_argument("--results", required=True, metavar="DIR", help="results folder (RESULTS)")
-    parser.add_argument("--name", help="folder name of this run under RESULTS/<dataset>/ (default: the tracker name)")
+    parser.add_argument("--name", help="folder name of this run under RESULTS/<dataset>/ (default: the tracker name); "
+                        "with several trackers, the prefix of each one's folder, NAME-<tracker>")
     parser.add_argument("--weights", help="HiFT checkpoint (hift only; default: the shipped model, if any)")
     parser.add_argument("--device", default="auto", help="hift only: auto (CUDA when present), cpu or cuda")
     parser.add_argument("--backend", default="auto", help="hift only: auto (default: the fastest of fused, onnxruntime and openvino measured here, cached), fused (the exact fast "
@@ -155,9 +160,60 @@ def _run_vot(args) -> int:
     return 0
 
 
+def tracker_runs(args) -> List[argparse.Namespace]:
+    """One set of arguments per ``--tracker`` name, each what ``hift test --tracker NAME`` alone
+    would get: with several names, ``--name`` (when given) is the prefix of each folder,
+    ``NAME-<tracker>``, and ``--weights``/``--param`` go to hift only (an error without hift)."""
+    from hift.cli.common import unique_names
+    from hift.io.guard import check_name
+
+    names = unique_names(args.trackers, "--tracker")
+    if len(names) == 1:
+        return [argparse.Namespace(**{**vars(args), "tracker": names[0]})]
+    if (args.weights or args.param) and "hift" not in names:
+        raise InputError(f"--{'weights' if args.weights else 'param'} is for --tracker hift, not {','.join(names)}")
+    prefix = check_name(args.name, "--name") if args.name is not None else None
+    runs = []
+    for name in names:
+        hift_only = {} if name == "hift" else {"weights": None, "param": []}
+        folder = f"{prefix}-{name}" if prefix is not None else None
+        runs.append(argparse.Namespace(**{**vars(args), **hift_only, "tracker": name, "name": folder}))
+    return runs
+
+
+def _prepared(args, benchmark):
+    """The tracker maker of one run, its output folder checked and its tracker built once: a
+    missing model or peer fails now, in this process, before any run starts."""
+    from hift.io.guard import guard_test
+
+    guard_test(args, benchmark.name)
+    make_tracker = _tracker_maker(args)
+    make_tracker()
+    return make_tracker
+
+
+def _run_one(args, make_tracker, benchmark) -> int:
+    """One tracker's run over the benchmark, its summary line printed; 130/143 when interrupted."""
+    name = args.name or args.tracker
+    try:
+        summary = _run_recorded(args, make_tracker, benchmark, name)
+    except KeyboardInterrupt as interrupt:
+        if getattr(args, "debug", False):
+            raise
+        # every result file is written atomically: what exists is complete, the rest is absent
+        print(f"hift: interrupted: finished sequences are kept in {Path(args.results) / benchmark.name / name}; "
+              "run the same command with --resume to finish", file=sys.stderr)
+        return 143 if isinstance(interrupt, _Terminated) else 130
+    print(f"hift test: {summary.line()}", file=sys.stdout)
+    return 0
+
+
 def run(args) -> int:
+    runs = tracker_runs(args)
     if args.protocol == "vot":
-        return _run_vot(args)
+        for one in runs:
+            _run_vot(one)
+        return 0
     from hift.evaluation.results import warnings_to_stderr
 
     with warnings_to_stderr():
@@ -165,20 +221,9 @@ def run(args) -> int:
         benchmark = _benchmark_of(args)
         if benchmark is None:
             return 0
-        from hift.io.guard import guard_test
-
-        guard_test(args, benchmark.name)
-        make_tracker = _tracker_maker(args)
-        make_tracker()  # a missing model or peer fails now, in this process
-        name = args.name or args.tracker
-        try:
-            summary = _run_recorded(args, make_tracker, benchmark, name)
-        except KeyboardInterrupt as interrupt:
-            if getattr(args, "debug", False):
-                raise
-            # every result file is written atomically: what exists is complete, the rest is absent
-            print(f"hift: interrupted: finished sequences are kept in {Path(args.results) / benchmark.name / name}; "
-                  "run the same command with --resume to finish", file=sys.stderr)
-            return 143 if isinstance(interrupt, _Terminated) else 130
-    print(f"hift test: {summary.line()}", file=sys.stdout)
+        makers = [_prepared(one, benchmark) for one in runs]
+        for one, make_tracker in zip(runs, makers):
+            code = _run_one(one, make_tracker, benchmark)
+            if code:
+                return code
     return 0

@@ -4,30 +4,40 @@ from __future__ import annotations
 
 import os
 import sys
+from pathlib import Path
 
 from hift.errors import InputError
 
+RECORD_SUFFIX = ".run.json"  # OUT/<name>.run.json: what made the boxes OUT/<name>.txt
 SOURCE_HELP = ("video file, folder of frames (sorted by name; a folder holding img/ is read from img/), one "
                "image, a camera index (0, 1, ...) or a stream URL (rtsp://..., http://..., https://...)")
 
 
 def add_parser(subparsers):
     from hift.cli.common import add_tracker_param_argument
+    from hift.cli.vocabulary import folder_or_old_file
     from hift.io.display import SHOW_HELP
     from hift.io.overlay import OVERLAY_HELP, OVERLAYS
 
     parser = subparsers.add_parser(
         "track", help="track an object in a video, frame folder, camera or stream",
         description="Track one object. Prints one x,y,w,h line per frame (pysot format, the first being the "
-                    "init box) to standard output, or writes them to --out. Ctrl-C (or kill) stops the run: "
+                    "init box) to standard output, or writes them to --boxes FILE or into the folder --out DIR. Ctrl-C (or kill) stops the run: "
                     "the boxes of the frames done are kept, exit 130 (143 for SIGTERM).")
     parser.add_argument("source", help=SOURCE_HELP)
     parser.add_argument("--init", metavar="X,Y,W,H", help="initial box on the first frame (0-based pixels); "
                         "without it, select the box with the mouse (needs a display and an OpenCV build with a "
                         "GUI: the gui extra)")
     parser.add_argument("--weights", help="checkpoint (released HiFT file or one hift wrote); default: the shipped model")
-    parser.add_argument("--out", help="result file: one x,y,w,h line per frame, the first being the init box; "
-                        "'-' or none: standard output")
+    parser.add_argument("--boxes", metavar="FILE", help="box file: one x,y,w,h line per frame, the first being the "
+                        "init box; '-': standard output, where they go without --boxes and --out")
+    parser.add_argument("--out", metavar="DIR", action=folder_or_old_file("old_boxes", "--boxes"),
+                        help="output folder: NAME.txt (the boxes, unless --boxes names their file) and "
+                             f"NAME{RECORD_SUFFIX} (the run record: source, init box, weights, --param, backend, "
+                             "frames, FPS, how the run ended), NAME being the source's (clip for clip.mp4, Gull2 for "
+                             "Gull2/img, camera0); the video goes where --save-video says. An existing folder, or "
+                             "one written DIR/; any other path is read as --boxes FILE, for one release")
+    parser.set_defaults(old_boxes=None)
     parser.add_argument("--save-video", metavar="FILE", help="write the frames with the box drawn (e.g. out.mp4; "
                         "H.264 where the OpenCV build has an encoder, else mp4v, said when written)")
     parser.add_argument("--overlay", choices=OVERLAYS, default="box", help=OVERLAY_HELP)
@@ -52,13 +62,35 @@ def _select_box(first_frame):
     return BoxSelection(first_frame).run()
 
 
+def resolve_outputs(args) -> None:
+    """Where the boxes and the run record go: ``args.box_file`` (None or ``-``: standard output),
+    ``args.record`` (None without ``--out``) and ``args.out_files``, the files made inside
+    ``--out`` (labelled for the output guard). ``--out FILE``, the old spelling, is ``--boxes FILE``."""
+    from hift.cli.common import output_stem
+
+    if args.old_boxes is not None:
+        if args.boxes is not None:
+            raise InputError(f"--boxes {args.boxes} and --out {args.old_boxes} (a file, the old spelling of --boxes) "
+                             "both name the box file; give --boxes only")
+        args.boxes = args.old_boxes
+    args.box_file, args.record, args.out_files = args.boxes, None, []
+    if args.out:
+        stem = output_stem(args.source)
+        args.record = str(Path(args.out) / f"{stem}{RECORD_SUFFIX}")
+        args.out_files = [("--out", args.record)]
+        if args.boxes is None:
+            args.box_file = str(Path(args.out) / f"{stem}.txt")
+            args.out_files.append(("--out", args.box_file))
+
+
 def _check_outputs(args) -> None:
     """Fail before the model loads if an output cannot be written."""
     from hift.io.atomic import check_writable, is_stdout
     from hift.io.video import check_video_path
 
-    if args.out and not is_stdout(args.out):
-        check_writable(args.out, "--out")
+    for label, path in [("--boxes", args.box_file), ("--out", args.record)]:
+        if path and not is_stdout(path):
+            check_writable(path, label)
     if args.save_video:
         check_video_path(args.save_video)
     if args.show:
@@ -100,8 +132,8 @@ def _first_frame(source, frames):
 
 
 class _Outputs:
-    """Where each tracked frame goes: standard output or ``--out``, the video, the window, the bar.
-    ``done`` keeps the boxes of the frames handled, whatever ends the run."""
+    """Where each tracked frame goes: standard output or the box file, the video, the window, the
+    bar. ``done`` keeps the boxes of the frames handled, whatever ends the run."""
 
     def __init__(self, args, tracker, source, window=None):
         import sys
@@ -112,7 +144,7 @@ class _Outputs:
         from hift.io.video import AnnotatedVideoWriter
 
         self.args, self.tracker = args, tracker
-        self.to_stdout = not args.out or is_standard_output(args.out)
+        self.to_stdout = not args.box_file or is_standard_output(args.box_file)
         self.writer = AnnotatedVideoWriter(args.save_video, source.fps) if args.save_video else None
         self.window = window
         self.progress = tqdm(total=len(source) or None, unit="frame", desc="hift track", dynamic_ncols=True,
@@ -120,10 +152,12 @@ class _Outputs:
         self.done = []  # boxes of the frames handled
         self.drawn = []  # whether each frame in ``done`` went into the video (a skipped bad frame does not)
         self.reader_gone = False  # standard output was closed by its reader
+        self.init_box = None  # the box the tracker started from
+        self.video_kept = False  # the video was closed holding the frames of the boxes kept
 
     @property
     def where(self) -> str:
-        return "standard output" if self.to_stdout else self.args.out
+        return "standard output" if self.to_stdout else self.args.box_file
 
     def on_frame(self, index, frame, box) -> None:
         from hift.io.overlay import write_overlaid
@@ -152,13 +186,18 @@ class _Outputs:
     def wants_more(self, stop) -> bool:
         return not (stop.requested or self.reader_gone or (self.window is not None and self.window.closed_by_user))
 
-    def keep_boxes(self) -> None:
-        """Write the boxes done to ``--out`` (standard output has them already)."""
+    def keep(self, ended: str, result=None) -> None:
+        """Write the boxes done to their file (standard output has them already) and, with
+        ``--out``, the run record saying how the run ``ended``."""
+        import json
+
         from hift.io.atomic import write_text_atomic
         from hift.tracking.run import format_boxes
 
         if self.done and not self.to_stdout:
-            write_text_atomic(self.args.out, format_boxes(self.done))
+            write_text_atomic(self.args.box_file, format_boxes(self.done))
+        if self.args.record:
+            write_text_atomic(self.args.record, json.dumps(run_record(self, ended, result), indent=2) + "\n")
 
     def close(self) -> None:
         self.progress.close()
@@ -173,11 +212,46 @@ class _Outputs:
             return ""
         if writer.frames == sum(self.drawn) and writer.frames:
             writer.close()
+            self.video_kept = True
             if writer.codec_note:
                 print(f"hift track: note: {writer.codec_note}", file=sys.stderr)
             return f"; video of those frames in {self.args.save_video}"
         writer.discard()  # stopped between drawing a frame and keeping its box
         return "; no video written (it would not match the boxes)" if writer.frames else ""
+
+
+def run_record(outputs: _Outputs, ended: str, result=None) -> dict:
+    """What made the boxes of a run and how it ended (``OUT/<name>.run.json``): the source, the
+    init box (0-based x, y, w, h), where the boxes and video went, the tracker as ``hift test``
+    records it (weights by content, ``--param``, backend) and the backend that ran; the FPS
+    counts the tracker only."""
+    from hift import __version__
+    from hift.evaluation.run_record import make_record
+
+    args = outputs.args
+    tracker = {**make_record("hift", args.weights, args.param, args.backend),
+               "runs_as": getattr(outputs.tracker.backend, "name", "")}
+    return {"source": str(args.source), "init_box": [float(v) for v in outputs.init_box or ()],
+            "boxes": outputs.where, "video": args.save_video if outputs.video_kept else None,
+            "frames": len(outputs.done), "ended": ended,
+            "fps": None if result is None else round(result.fps, 3),
+            "skipped_frames": 0 if result is None else len(result.skipped),
+            "tracker": tracker, "hift": __version__}
+
+
+def _ending(outputs: _Outputs, stopped, result) -> str:
+    """How a run ended, in the run record's words."""
+    import signal
+
+    if stopped:
+        return f"interrupted by {signal.Signals(stopped).name}"
+    if result is not None and result.error is not None:
+        return f"error: {result.error}"
+    if outputs.reader_gone:
+        return "standard output closed by its reader"
+    if outputs.window is not None and outputs.window.closed_by_user:
+        return "stopped in the window"
+    return "finished"
 
 
 def _track(args, tracker, source, first, frames, outputs, init_box):
@@ -200,10 +274,10 @@ def _track(args, tracker, source, first, frames, outputs, init_box):
                                  frame_name=source.name, on_frame=outputs.on_frame)
         except Interrupted as error:  # a second signal: stop inside the frame
             return None, error.signum
-        except BaseException:  # a failure of the tracker itself: keep the boxes, drop the video
+        except BaseException as error:  # a failure of the tracker itself: keep the boxes, drop the video
             if outputs.writer is not None:
                 outputs.writer.discard()
-            outputs.keep_boxes()
+            outputs.keep(f"failed: {type(error).__name__}: {error}")
             raise
         finally:
             outputs.close()
@@ -234,7 +308,8 @@ def _report(args, source, result, outputs, video_note: str) -> int:
         return 0
     if outputs.window is not None and outputs.window.closed_by_user:
         summary += ", stopped in the window"
-    print(summary + ("" if outputs.to_stdout else f"; boxes in {args.out}") + video_note,
+    print(summary + ("" if outputs.to_stdout else f"; boxes in {args.box_file}") + video_note
+          + (f"; run record in {args.record}" if args.record else ""),
           file=sys.stderr if outputs.to_stdout else sys.stdout)
     if result.error is not None:
         kept = f"; results of the {result.frames} frames before it are in {outputs.where}{video_note}" if outputs.done else ""
@@ -250,6 +325,7 @@ def run(args) -> int:
 
     from hift.io.guard import guard_command
 
+    resolve_outputs(args)
     guard_command("track", args)
     set_threads(args.threads)
     init_box = parse_box(args.init) if args.init else None
@@ -263,9 +339,10 @@ def run(args) -> int:
     window = _open_window(args, first[1], init_box)
     tracker = build_tracker(args.weights, backend=args.backend, device=args.device, params=args.param)
     outputs = _Outputs(args, tracker, source, window)
+    outputs.init_box = init_box
     result, stopped = _track(args, tracker, source, first, frames, outputs, init_box)
     video_note = outputs.finish_video()
-    outputs.keep_boxes()
+    outputs.keep(_ending(outputs, stopped, result), result)
     if stopped:
         return _report_interrupted(outputs, stopped, video_note)
     return _report(args, source, result, outputs, video_note)

@@ -10,12 +10,14 @@ tests/test_newcomer_flags.py checks every command against it.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from typing import Dict, List, Sequence, Tuple
 
 MEANINGS: Dict[str, str] = {
     "--attributes": "also per-attribute results",
     "--backbone": "the backbone of a model built without --weights",
+    "--boxes": "box file: one x,y,w,h line per frame ('-': standard output)",
     "--backend": "how the network runs: auto (the fastest measured here), fused, eager, onnxruntime, openvino or int8",
     "--calibration-data": "data root with train/sequences for int8 calibration",
     "--calibration-frames": "number of int8 calibration crops",
@@ -38,13 +40,13 @@ MEANINGS: Dict[str, str] = {
     "--limit": "only the first N items (a quick check)",
     "--markdown": "Markdown tables file",
     "--max-steps": "stop after this many training steps",
-    "--name": "folder name of this run under RESULTS/<dataset>/",
+    "--name": "folder name of this run under RESULTS/<dataset>/ (several trackers: NAME-<tracker>)",
     "--nano-backbone": "NanoTrack v2 backbone ONNX file",
     "--nano-dir": "folder of the NanoTrack v2 ONNX files",
     "--nano-head": "NanoTrack v2 neck/head ONNX file",
     "--nano3-backend": "how NanoTrack v3 runs: torch or onnxruntime",
     "--nano3-dir": "folder of the NanoTrack v3 weights",
-    "--out": "output folder; in track, the box file",
+    "--out": "output folder",
     "--overlay": "what videos and the window draw: none, box or score",
     "--overwrite": "start anew in a folder that holds a run",
     "--param": "a tracker parameter NAME=VALUE (may repeat)",
@@ -67,15 +69,13 @@ MEANINGS: Dict[str, str] = {
     "--source": "video file or folder of frames",
     "--splits": "dataset splits, A,B",
     "--threads": "CPU threads",
-    "--tracker": "tracker name (eval: names, A,B)",
+    "--tracker": "trackers, A,B (test: a folder each; bench: timed in one run; eval: scored)",
     "--vit-dir": "folder (or file) of the VitTrack ONNX model",
     "--weights": "checkpoint (default: the shipped model)",
     "--workers": "processes",
 }
 DIFFERENCES: Dict[str, str] = {  # flags whose value differs between commands, and why
-    "--out": "track writes the box file there, the other commands a folder",
     "--resume": "train may name the checkpoint to resume from",
-    "--tracker": "test and bench run one tracker per call, eval scores several",
 }
 UNLISTED = ("-h", "--help", "--debug")  # argparse's own and the global --debug: in every command
 ONE_RELEASE = "goes in the next release"
@@ -92,6 +92,15 @@ def split_list(values: Sequence[str]) -> List[str]:
     return [item.strip() for value in values for item in str(value).split(",") if item.strip()]
 
 
+class ItemChoices(tuple):
+    """The choices of a :class:`CommaList`: they iterate as the items one may name (help texts,
+    tests), while argparse's own check of a whole value ``A,B`` lets every value through, since
+    :class:`CommaList` checks each item and names the one that is not a choice."""
+
+    def __contains__(self, value) -> bool:
+        return True
+
+
 class CommaList(argparse.Action):
     """A list flag, ``--flag A,B`` (repeats add up); the older space-separated ``--flag A B``
     still works with one warning line. ``choices`` are checked per item."""
@@ -99,6 +108,7 @@ class CommaList(argparse.Action):
     def __init__(self, option_strings, dest, nargs=None, choices=None, **kwargs):
         super().__init__(option_strings, dest, nargs="+", **kwargs)
         self.item_choices = tuple(choices) if choices else None
+        self.choices = ItemChoices(choices) if choices else None
 
     def __call__(self, parser, namespace, values, option_string=None):
         if len(values) > 1:
@@ -127,6 +137,31 @@ def deprecated(replacement: str, action=None):
             super().__call__(parser, namespace, values, option_string)
 
     return Deprecated
+
+
+def is_folder_spelling(path: str) -> bool:
+    """Whether an output path names a folder: an existing folder, or one written with a trailing
+    separator (``runs/``)."""
+    return os.path.isdir(path) or path.endswith(("/", os.sep))
+
+
+def folder_or_old_file(file_dest: str, replacement: str, old_form: str = "FILE"):
+    """An action class for ``--out DIR`` in a command where ``--out`` named a file before: a
+    folder (:func:`is_folder_spelling`) is the output folder; anything else is the old spelling
+    of ``replacement`` (one warning line) and goes to ``file_dest``."""
+
+    class FolderOrOldFile(argparse._StoreAction):
+        old_spelling = (old_form, replacement)
+
+        def __call__(self, parser, namespace, values, option_string=None):
+            if is_folder_spelling(values):
+                setattr(namespace, self.dest, values)
+                return
+            warn(f"{option_string} {old_form} (not an existing folder: {values}) {ONE_RELEASE}: use "
+                 f"{replacement} {old_form}; {option_string} is the output folder (an existing one, or DIR/)")
+            setattr(namespace, file_dest, values)
+
+    return FolderOrOldFile
 
 
 def deprecated_flag(replacement: str):
@@ -177,6 +212,8 @@ def flag_table(parser: argparse.ArgumentParser) -> str:
     spellings that still work (with a warning) and what replaces them."""
     rows, old = [], []
     for flag, uses in sorted(flag_uses(parser).items()):
+        old += [f"{flag} {action.old_spelling[0]} -> {action.old_spelling[1]} ({command})"
+                for command, action in uses if hasattr(action, "old_spelling")]
         replaces = getattr(uses[0][1], "replaces", None)
         if replaces is not None or uses[0][1].help == argparse.SUPPRESS:
             old.append(f"{flag} -> {replaces or '(hidden)'} ({', '.join(command for command, _ in uses)})")

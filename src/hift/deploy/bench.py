@@ -288,9 +288,11 @@ def _onnx_split(backend, params, sequence, init_box, threads) -> float:
 def run_bench(make_tracker: Callable, weights: Optional[str] = None, backend: str = "fused", device: str = "cpu",
               frames: int = 100, repeats: int = 3, backbone: Optional[str] = None,
               peer: Optional[Tuple[str, Callable]] = None, threads: Optional[int] = None,
-              compare=None, published: bool = False, progress: bool = True) -> dict:
+              compare=None, published: bool = False, progress: bool = True, param=None) -> dict:
     """Run the benchmark; returns the result dict (the JSON schema plus details). ``compare``: a
-    backend name or a list of them, each timed interleaved with ``backend``.
+    backend name or a list of them, each timed interleaved with ``backend``; ``peer``: a (label,
+    maker) pair or a list of them, each timed interleaved too; ``param``: tracker parameters
+    (name: value, as ``--param`` gives) over the model's or the published ones.
 
     ``make_tracker(model, backend=, device=, params=)`` builds each timed tracker
     (:func:`hift.build_tracker`, which sits above this layer, is what ``hift bench`` passes)."""
@@ -303,6 +305,8 @@ def run_bench(make_tracker: Callable, weights: Optional[str] = None, backend: st
     model, data, weights_description = load_bench_model(weights, backbone)
     model = model.to(torch_device).eval()
     params = TrackerParams() if published or data is None else tracker_params_from_checkpoint(data)
+    params = params.with_overrides(param or {}, "--param")
+    peers = [peer] if isinstance(peer, tuple) else list(peer or [])
     sequence, ground_truth, generator = bench_sequence(frames + 1)
     init_box = tuple(float(v) for v in ground_truth[0])
     gflop = count_gflop_per_frame(model)
@@ -315,7 +319,7 @@ def run_bench(make_tracker: Callable, weights: Optional[str] = None, backend: st
     for name, tracker in trackers.items():  # first use: the fused backend measures its convolutions here
         time_tracker(tracker, warm, init_box)
         startup[name] += getattr(tracker.backend, "startup_seconds", 0.0)
-    runs, peer_runs, peaks = _timed_runs(trackers, sequence, init_box, repeats, peer, progress,
+    runs, peer_runs, peaks = _timed_runs(trackers, sequence, init_box, repeats, peers, progress,
                                          torch_device.type == "cpu")
     peak = statistics.median(peaks) if peaks else float("nan")
     entries = {name: {**_summary(name, runs[name], shares.get(name), gflop, peak, trackers[name].backend),
@@ -325,22 +329,25 @@ def run_bench(make_tracker: Callable, weights: Optional[str] = None, backend: st
     compared = [{**entries[name], "ratio": result["fps"] / entries[name]["fps"]["median"]} for name in names[1:]]
     if compared:
         result["compare"], result["compared"] = compared[0], compared
-    if peer is not None:
-        result["peer"] = {"name": peer[0], "fps": spread(peer_runs), "fps_runs": peer_runs,
-                          "ratio": result["fps"] / statistics.median(peer_runs)}
+    if peers:  # "peer": the first, as before several could be timed
+        result["peers"] = [{"name": label, "fps": spread(fps), "fps_runs": fps,
+                            "ratio": result["fps"] / statistics.median(fps)} for (label, _), fps in zip(peers, peer_runs)]
+        result["peer"] = result["peers"][0]
+    if param:  # the values as the tracker took them
+        result["param"] = {name: getattr(params, name) for name in param}
     return result
 
 
 def _timed_runs(trackers: Dict[str, object], sequence: np.ndarray, init_box, repeats: int,
-                peer: Optional[Tuple[str, Callable]], progress: bool, gemm_peaks: bool):
-    """(runs per backend name, peer fps per repeat, GEMM peaks), the backends interleaved run by
-    run so that the load on the machine falls on every backend alike."""
+                peers: List[Tuple[str, Callable]], progress: bool, gemm_peaks: bool):
+    """(runs per backend name, fps per repeat of each peer, GEMM peaks), the backends and peers
+    interleaved run by run so that the load on the machine falls on every one alike."""
     from tqdm import tqdm
 
     runs: Dict[str, list] = {name: [] for name in trackers}
-    peer_runs: List[float] = []
+    peer_runs: List[List[float]] = [[] for _ in peers]
     peaks: List[float] = []
-    bar = tqdm(total=repeats * (len(trackers) + (peer is not None)), desc="hift bench", unit="run",
+    bar = tqdm(total=repeats * (len(trackers) + len(peers)), desc="hift bench", unit="run",
                disable=not progress, leave=False)
     for _ in range(repeats):
         if gemm_peaks:
@@ -348,8 +355,8 @@ def _timed_runs(trackers: Dict[str, object], sequence: np.ndarray, init_box, rep
         for name, tracker in trackers.items():
             runs[name].append(time_tracker(tracker, sequence, init_box))
             bar.update()
-        if peer is not None:
-            peer_runs.append(time_peer(sequence, init_box, peer[1]))
+        for (_, make_peer), fps in zip(peers, peer_runs):
+            fps.append(time_peer(sequence, init_box, make_peer))
             bar.update()
     bar.close()
     return runs, peer_runs, peaks
@@ -405,6 +412,8 @@ def format_report(result: dict) -> str:
     timed = ("the published tracker" if params == "published" else
              "the model's tracker parameters (" + ", ".join(
                  f"{k}={params[k]}" for k in ("online_filter", "template_update") if params.get(k)) + ")")
+    if result.get("param"):
+        timed += " with --param " + ",".join(f"{k}={v}" for k, v in result["param"].items())
     machine = result["machine"]
     lines = [
         f"hift bench: backend {result['backend']}"
@@ -431,8 +440,7 @@ def format_report(result: dict) -> str:
     for other in result.get("compared", []):
         lines.append(f"  {other['backend']}: {_fps_text(other['fps'])}; {result['backend']} / {other['backend']} = "
                      f"{other['ratio']:.2f} (medians, same run); start-up {other['startup_s']:.2f} s")
-    if "peer" in result:
-        peer = result["peer"]
+    for peer in result.get("peers", []):
         lines.append(f"  peer {peer['name']}: {_fps_text(peer['fps'])}; {result['backend']} / peer = {peer['ratio']:.2f}")
     lines.append(f"  start-up (construction and first-crop tuning, not in the FPS): {result['startup_s']:.2f} s")
     lines.append(f"hift bench: {_fps_text(result['fps_spread'])} end to end over {result['repeats']} runs")

@@ -227,7 +227,8 @@ def _weights_folder(args) -> Contents:
 
 def _track(args) -> Dict:
     files, folders = _source("SOURCE", args.source)
-    return dict(files=[("--out", args.out), ("--save-video", args.save_video)],
+    written = [("--boxes", args.boxes), ("--save-video", args.save_video)] + list(_arg(args, "out_files") or ())
+    return dict(files=written, folders=[("--out", args.out)],  # out_files: those made inside --out
                 inputs=files + _weights(args), input_contents=folders + _weights_folder(args))
 
 
