@@ -30,7 +30,7 @@ def test_track_on_cuda_gives_the_cpu_boxes(tmp_path, backend):
     for device in ("cpu", "cuda"):
         out = tmp_path / f"{device}.txt"
         proc = subprocess.run([sys.executable, "-m", "hift", "track", str(tmp_path), "--init", init, "--device", device,
-                               "--backend", backend, "--out", str(out)], capture_output=True, text=True, timeout=600)
+                               "--backend", backend, "--boxes", str(out)], capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0, proc.stderr
         boxes[device] = np.loadtxt(out, delimiter=",")
     np.testing.assert_allclose(boxes["cuda"], boxes["cpu"], atol=0.05)

@@ -186,7 +186,7 @@ def test_track_runs_an_exported_folder_with_its_manifest(exported, tmp_path, cap
     for index, frame in enumerate(frames):
         cv2.imwrite(str(tmp_path / f"{index:04d}.png"), frame)
     args = ["track", str(tmp_path), "--init", "100,80,40,30", "--weights", str(out), "--device", "cpu"]
-    assert main(args + ["--backend", "onnxruntime", "--out", str(tmp_path / "boxes.txt")]) == 0
+    assert main(args + ["--backend", "onnxruntime", "--boxes", str(tmp_path / "boxes.txt")]) == 0
     assert len((tmp_path / "boxes.txt").read_text().splitlines()) == 5
     capsys.readouterr()
     assert main(args + ["--backend", "fused"]) == 2

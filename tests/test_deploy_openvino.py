@@ -90,5 +90,5 @@ def test_track_runs_an_exported_folder_with_openvino(exported, tmp_path):
         cv2.imwrite(str(tmp_path / f"{index:04d}.png"), frame)
     out = tmp_path / "boxes.txt"
     assert main(["track", str(tmp_path), "--init", "100,80,40,30", "--weights", str(exported), "--device", "cpu",
-                 "--backend", "openvino", "--out", str(out)]) == 0
+                 "--backend", "openvino", "--boxes", str(out)]) == 0
     assert len(out.read_text().splitlines()) == 4

@@ -88,7 +88,7 @@ def test_track_writes_the_score_overlay(tmp_path, capsys):
     for overlay in ("none", "box", "score"):
         videos[overlay] = tmp_path / f"{overlay}.mp4"
         assert main(["track", str(clip), "--init", ",".join(map(str, init)), "--save-video", str(videos[overlay]),
-                     "--overlay", overlay, "--out", str(tmp_path / f"{overlay}.txt"), "--quiet",
+                     "--overlay", overlay, "--boxes", str(tmp_path / f"{overlay}.txt"), "--quiet",
                      "--threads", "1"]) == 0
     err = capsys.readouterr().err
     probe = AnnotatedVideoWriter(tmp_path / "probe.mp4")

@@ -1,6 +1,8 @@
 """One vocabulary of flags: every flag of every command is in the table of `hift --help` (built
 from the parsers), a flag takes one form of value everywhere (the listed differences aside),
-lists are comma-separated, and old spellings still work with one warning line."""
+lists are comma-separated, `--out` is a folder and `--tracker` a list in every command that takes
+them, every command that builds hift takes `--param`, and old spellings still work with one
+warning line."""
 
 from __future__ import annotations
 
@@ -58,11 +60,41 @@ def test_lists_are_comma_separated_everywhere(parser):
                 assert action.nargs not in ("+", "*"), f"{command} {flag}: a space-separated list"
 
 
-def test_new_spellings_parse_without_a_word_on_standard_error(parser, capsys):
+def test_out_is_a_folder_and_tracker_a_list_in_every_command(parser):
+    uses = vocab.flag_uses(parser)
+    assert {command for command, _ in uses["--out"]} >= {"track", "demo", "train", "prepare"}
+    for command, action in uses["--out"]:
+        assert vocab.value_form(action) == "DIR", command
+    assert {command for command, _ in uses["--tracker"]} == {"test", "bench", "eval"}
+    for command, action in uses["--tracker"]:
+        assert isinstance(action, vocab.CommaList) and vocab.value_form(action) == "A,B", command
+    # every command that builds a hift tracker from --weights takes its tracker parameters
+    weights = {command for command, _ in uses["--weights"]}
+    assert weights == {command for command, _ in uses["--param"]} and {"track", "test", "bench"} <= weights
+
+
+def test_the_table_lists_the_old_meaning_of_track_out(parser):
+    table = vocab.flag_table(parser)
+    old = table[table.index("old spellings"):]
+    assert "--out FILE -> --boxes (track)" in old and "--peer -> --tracker (bench)" in old
+    assert "--out DIR " in table and "--boxes FILE " in table
+    assert "--out" not in vocab.DIFFERENCES and "--tracker" not in vocab.DIFFERENCES
+
+
+def test_new_spellings_parse_without_a_word_on_standard_error(parser, capsys, tmp_path):
     args = parser.parse_args(["eval", "--dataset", "DTB70", "--root", "r", "--results", "x", "--tracker", "a,b",
                               "--tracker", "c"])
     assert args.trackers == ["a", "b", "c"]
-    assert parser.parse_args(["bench", "--tracker", "csrt"]).peer == "csrt"
+    assert parser.parse_args(["bench", "--tracker", "csrt"]).trackers == ["csrt"]
+    assert parser.parse_args(["bench", "--tracker", "hift,nano", "--param", "lr=0.2"]).trackers == ["hift", "nano"]
+    test = parser.parse_args(["test", "--dataset", "DTB70", "--root", "r", "--results", "x", "--tracker",
+                              "hift,nano,csrt"])
+    assert test.trackers == ["hift", "nano", "csrt"]
+    for folder in (str(tmp_path), str(tmp_path / "new") + "/"):  # an existing folder, or one written DIR/
+        track = parser.parse_args(["track", "clip.mp4", "--out", folder])
+        assert (track.out, track.boxes, track.old_boxes) == (folder, None, None)
+    track = parser.parse_args(["track", "clip.mp4", "--boxes", "b.txt"])
+    assert (track.out, track.boxes) == (None, "b.txt")
     assert parser.parse_args(["prepare", "vid", "--root", "r", "--out", "o", "--splits", "train,val"]).splits == [
         "train", "val"]
     assert capsys.readouterr().err == ""
@@ -71,7 +103,9 @@ def test_new_spellings_parse_without_a_word_on_standard_error(parser, capsys):
 @pytest.mark.parametrize("argv, dest, value, replacement", [
     (["eval", "--dataset", "DTB70", "--root", "r", "--results", "x", "--trackers", "a", "b"], "trackers", ["a", "b"],
      "--tracker A,B"),
-    (["bench", "--peer", "csrt"], "peer", "csrt", "--tracker"),
+    (["bench", "--peer", "csrt"], "trackers", ["csrt"], "--tracker"),
+    (["bench", "--peer", "nano", "csrt"], "trackers", ["nano", "csrt"], "--tracker"),
+    (["track", "clip.mp4", "--out", "no_such_folder/boxes.txt"], "old_boxes", "no_such_folder/boxes.txt", "--boxes"),
     (["train", "--no-progress"], "quiet", True, "--quiet"),
     (["prepare", "vid", "--root", "r", "--out", "o", "--splits", "train", "val"], "splits", ["train", "val"],
      "--splits train,val"),
@@ -80,6 +114,14 @@ def test_old_spellings_work_with_one_warning_line(parser, capsys, argv, dest, va
     assert getattr(parser.parse_args(argv), dest) == value
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("hift: deprecated: ") and replacement in err[0], err
+
+
+def test_a_tracker_outside_the_list_is_refused_naming_it(parser, capsys):
+    for argv in (["bench", "--tracker", "hift,bogus"],
+                 ["test", "--dataset", "DTB70", "--root", "r", "--results", "x", "--tracker", "csrt,bogus"]):
+        with pytest.raises(SystemExit):
+            parser.parse_args(argv)
+        assert "invalid choice: 'bogus'" in capsys.readouterr().err, argv
 
 
 def test_a_list_item_outside_the_choices_is_refused(capsys):

@@ -113,7 +113,7 @@ def test_hift_track_cli_on_png_folder(weights_path, reference_run, tmp_path):
     out = tmp_path / "result.txt"
     init = ",".join(repr(v) for v in outputs["init_box_xywh"])
     proc = subprocess.run([sys.executable, "-m", "hift", "track", str(folder), "--init", init, "--weights",
-                           str(weights_path), "--out", str(out), "--device", "cpu", "--threads", "2"],
+                           str(weights_path), "--boxes", str(out), "--device", "cpu", "--threads", "2"],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert "FPS" in proc.stdout.strip().splitlines()[-1]

@@ -91,7 +91,7 @@ def test_an_init_box_reaching_outside_the_frame_is_clipped_with_a_warning(tmp_pa
     frames = _frames(tmp_path / "f", (48, 64, 3))
     out = tmp_path / "boxes.txt"
     code, _, lines = cli(capsys, "track", frames, "--init", "0,0,1e9,1e9", "--weights", random_checkpoint,
-                         "--backend", "eager", "--out", out, "--quiet")
+                         "--backend", "eager", "--boxes", out, "--quiet")
     assert code == 0, lines
     assert "hift track: warning: --init 0,0,1e+09,1e+09 reaches outside the first frame (64x48 pixels); " \
            "clipped to 0,0,64,48" in lines

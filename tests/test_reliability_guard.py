@@ -32,9 +32,9 @@ def test_track_refuses_to_write_its_boxes_over_an_input_frame(frames, random_che
     frame = sorted(img.iterdir())[4]
     before = frame.read_bytes()
     code, out, lines = cli(capsys, "track", img, "--init", "10,10,12,12", "--weights", random_checkpoint,
-                           "--out", frame)
+                           "--boxes", frame)
     assert code == 2 and out == ""
-    _one_error_line(lines, "--out", "is a file of the input SOURCE")
+    _one_error_line(lines, "--boxes", "is a file of the input SOURCE")
     assert frame.read_bytes() == before
     new_frame = img / "9999.png"  # a new image there would be read as a frame next time
     code, _, lines = cli(capsys, "track", img, "--init", "10,10,12,12", "--weights", random_checkpoint,
@@ -52,7 +52,7 @@ def test_track_refuses_to_write_over_its_weights_even_through_a_link(frames, ran
     hard = tmp_path / "hard.txt"
     os.link(weights, hard)
     for out in (weights, link, hard):
-        code, _, lines = cli(capsys, "track", img, "--init", "10,10,12,12", "--weights", weights, "--out", out)
+        code, _, lines = cli(capsys, "track", img, "--init", "10,10,12,12", "--weights", weights, "--boxes", out)
         assert code == 2
         _one_error_line(lines, "is the input --weights")
     assert weights.read_bytes() == random_checkpoint.read_bytes()
@@ -110,14 +110,14 @@ def test_a_dangling_link_as_output_is_refused_and_creates_nothing(frames, random
     dangling = tmp_path / "dangling.txt"
     dangling.symlink_to(nowhere)
     code, _, lines = cli(capsys, "track", img, "--init", "10,10,12,12", "--weights", random_checkpoint,
-                         "--out", dangling)
+                         "--boxes", dangling)
     assert code == 2
     _one_error_line(lines, "does not exist", "does not follow it")
     assert not (tmp_path / "nonexistent").exists() and dangling.is_symlink()
     folder_link = tmp_path / "gone"  # a dangling link as a folder above the output
     folder_link.symlink_to(tmp_path / "nonexistent")
     code, _, lines = cli(capsys, "track", img, "--init", "10,10,12,12", "--weights", random_checkpoint,
-                         "--out", folder_link / "boxes.txt")
+                         "--boxes", folder_link / "boxes.txt")
     assert code == 2 and not (tmp_path / "nonexistent").exists()
 
 
@@ -126,9 +126,9 @@ def test_a_looping_link_as_output_is_refused_and_kept(frames, random_checkpoint,
     loop = tmp_path / "loop.txt"
     loop.symlink_to(loop)
     code, _, lines = cli(capsys, "track", img, "--init", "10,10,12,12", "--weights", random_checkpoint,
-                         "--out", loop)
+                         "--boxes", loop)
     assert code == 2
-    _one_error_line(lines, "--out", "is a symbolic link that loops")
+    _one_error_line(lines, "--boxes", "is a symbolic link that loops")
     assert loop.is_symlink() and os.readlink(loop) == str(loop)
 
 

@@ -142,7 +142,7 @@ def test_track_without_out_prints_the_boxes(tmp_path, checkpoint, capsys):
 def test_track_out_dash_is_standard_output(tmp_path, checkpoint, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     folder = _frames(tmp_path / "f", count=2)
-    code, out, err = _track(capsys, folder, "--init", "10,10,20,16", "--weights", checkpoint, "--out", "-")
+    code, out, err = _track(capsys, folder, "--init", "10,10,20,16", "--weights", checkpoint, "--boxes", "-")
     assert code == 0, err
     assert len(out.splitlines()) == 2 and not (tmp_path / "-").exists()
 
@@ -153,7 +153,7 @@ def test_track_out_to_a_link_to_its_standard_output_reaches_the_reader(tmp_path,
     link = tmp_path / "stdout"
     link.symlink_to("/proc/self/fd/1")
     proc = subprocess.run([sys.executable, "-m", "hift", "track", str(folder), "--init", "10,10,20,16",
-                           "--weights", str(checkpoint), "--device", "cpu", "--quiet", "--out", str(link)],
+                           "--weights", str(checkpoint), "--device", "cpu", "--quiet", "--boxes", str(link)],
                           capture_output=True, text=True, timeout=300, env=_env())
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.splitlines()[:2] == ["10.0,10.0,20.0,16.0", proc.stdout.splitlines()[1]]
@@ -165,8 +165,8 @@ def test_unwritable_outputs_are_refused_before_the_model_loads(tmp_path, capsys)
     folder = _frames(tmp_path / "f", count=2)
     missing_weights = tmp_path / "no_such.pt"
     code, _, err = _track(capsys, folder, "--init", "10,10,20,16", "--weights", missing_weights,
-                          "--out", tmp_path)
-    assert code == 2 and "is a folder" in err[-1] and "--out" in err[-1], err
+                          "--boxes", tmp_path)
+    assert code == 2 and "is a folder" in err[-1] and "--boxes" in err[-1], err
     keep = tmp_path / "keep.xyz"
     keep.write_text("precious\n")
     code, _, err = _track(capsys, folder, "--init", "10,10,20,16", "--weights", missing_weights,
@@ -210,7 +210,7 @@ def _start_track(tmp_path, checkpoint, frames=300):
     out, video, log = tmp_path / "out.txt", tmp_path / "v.mp4", tmp_path / "stderr.txt"
     with open(log, "w") as stderr:
         proc = subprocess.Popen([sys.executable, "-m", "hift", "track", str(folder), "--init", "10,10,20,16",
-                                 "--weights", str(checkpoint), "--device", "cpu", "--out", str(out),
+                                 "--weights", str(checkpoint), "--device", "cpu", "--boxes", str(out),
                                  "--save-video", str(video)], stdout=subprocess.PIPE, stderr=stderr, env=_env())
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None:
@@ -244,7 +244,7 @@ def test_a_bad_frame_keeps_boxes_and_video_and_names_both(tmp_path, checkpoint, 
     folder = _frames(tmp_path / "f", count=5)
     (folder / "0003.png").write_bytes(b"\x89PNG broken")
     out, video = tmp_path / "o.txt", tmp_path / "v.mp4"
-    code, _, err = _track(capsys, folder, "--init", "10,10,20,16", "--weights", checkpoint, "--out", out,
+    code, _, err = _track(capsys, folder, "--init", "10,10,20,16", "--weights", checkpoint, "--boxes", out,
                           "--save-video", video)
     assert code == 1
     assert "0003.png" in err[-1] and str(out) in err[-1] and str(video) in err[-1] and "3 frames" in err[-1]

@@ -61,12 +61,12 @@ def test_undecodable_middle_frame_stops_naming_it_and_keeps_results(tmp_path, ch
     bad = folder / "0002.png"
     bad.write_bytes(b"\x89PNG broken")
     out = tmp_path / "out.txt"
-    code, _, lines = _track(capsys, folder, "--init", "10,10,20,16", "--weights", checkpoint, "--out", out)
+    code, _, lines = _track(capsys, folder, "--init", "10,10,20,16", "--weights", checkpoint, "--boxes", out)
     assert code == 1
     _one_line_error(lines, str(bad))
     assert len(out.read_text().splitlines()) == 2  # frames 0 and 1 were tracked and kept
 
-    code, stdout, _ = _track(capsys, folder, "--init", "10,10,20,16", "--weights", checkpoint, "--out", out,
+    code, stdout, _ = _track(capsys, folder, "--init", "10,10,20,16", "--weights", checkpoint, "--boxes", out,
                              "--skip-bad-frames")
     assert code == 0
     assert "1 bad frames skipped" in stdout
@@ -93,7 +93,7 @@ def test_gray_rgba_and_16_bit_frames_are_accepted(channels, dtype, tmp_path, che
 def test_partly_outside_or_larger_boxes_are_tracked(box, tmp_path, checkpoint, capsys):
     folder = _frames(tmp_path / "f", count=3)
     out = tmp_path / "o.txt"
-    code, _, lines = _track(capsys, folder, "--init", box, "--weights", checkpoint, "--out", out)
+    code, _, lines = _track(capsys, folder, "--init", box, "--weights", checkpoint, "--boxes", out)
     assert code == 0, lines
     assert len(out.read_text().splitlines()) == 3
 

@@ -92,7 +92,7 @@ def test_track_uses_the_parameters(checkpoint, frames, tmp_path, capsys):
     for influence in ("0", "1"):
         out = tmp_path / f"wi{influence}.txt"
         assert main(["track", str(folder), "--init", init, "--weights", str(checkpoint), "--device", "cpu",
-                     "--param", f"window_influence={influence}", "--out", str(out)]) == 0
+                     "--param", f"window_influence={influence}", "--boxes", str(out)]) == 0
         results[influence] = np.loadtxt(out, delimiter=",")
     assert results["0"].shape == results["1"].shape == (6, 4)
     # window influence 1 ranks the cells by the cosine window alone, 0 by the network alone
