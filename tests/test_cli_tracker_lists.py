@@ -101,3 +101,14 @@ def test_bench_times_a_tracker_list_in_one_run_with_param(random_checkpoint, tmp
     assert main(["bench", "--weights", str(random_checkpoint), "--param", "window_influence=7"]) == 2
     errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("hift: error:")]
     assert len(errors) == 1 and "--param" in errors[0] and "window_influence" in errors[0], errors
+
+
+def test_a_list_under_the_vot_protocol_writes_each_trackers_trajectories(mini, tmp_path, capsys):
+    assert _test(mini, tmp_path / "list", "--protocol", "vot", "--tracker", "kcf,csrt") == 0
+    assert _test(mini, tmp_path / "alone", "--protocol", "vot", "--tracker", "csrt") == 0
+    assert len(capsys.readouterr().out.splitlines()) == 3
+    for name in SEQUENCES:
+        trajectory = f"baseline/{name}/{name}_001.txt"
+        assert (tmp_path / "list" / "folder" / "kcf" / trajectory).is_file()
+        listed = (tmp_path / "list" / "folder" / "csrt" / trajectory).read_bytes()
+        assert listed == (tmp_path / "alone" / "folder" / "csrt" / trajectory).read_bytes()
