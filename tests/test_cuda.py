@@ -17,8 +17,9 @@ def _clip(tmp_path, frames=6):
     import cv2
 
     sequence = np.load(shared_path("reference", "sequence.npz"))
+    (tmp_path / "frames").mkdir()  # the boxes go beside the frame folder: nothing is written into an input
     for index, frame in enumerate(sequence["frames"][:frames]):
-        cv2.imwrite(str(tmp_path / f"{index:04d}.png"), frame)
+        cv2.imwrite(str(tmp_path / "frames" / f"{index:04d}.png"), frame)
     x, y, w, h = sequence["groundtruth"][0]
     return f"{x},{y},{w},{h}"
 
@@ -29,8 +30,8 @@ def test_track_on_cuda_gives_the_cpu_boxes(tmp_path, backend):
     boxes = {}
     for device in ("cpu", "cuda"):
         out = tmp_path / f"{device}.txt"
-        proc = subprocess.run([sys.executable, "-m", "hift", "track", str(tmp_path), "--init", init, "--device", device,
-                               "--backend", backend, "--out", str(out)], capture_output=True, text=True, timeout=600)
+        proc = subprocess.run([sys.executable, "-m", "hift", "track", str(tmp_path / "frames"), "--init", init,
+                               "--device", device, "--backend", backend, "--out", str(out)], capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0, proc.stderr
         boxes[device] = np.loadtxt(out, delimiter=",")
     np.testing.assert_allclose(boxes["cuda"], boxes["cpu"], atol=0.05)

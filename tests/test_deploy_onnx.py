@@ -183,9 +183,11 @@ def test_track_runs_an_exported_folder_with_its_manifest(exported, tmp_path, cap
 
     out, _ = exported
     frames = np.load(shared_path("reference", "sequence.npz"))["frames"][:5]
+    folder = tmp_path / "frames"  # the boxes go beside the frame folder: nothing is written into an input
+    folder.mkdir()
     for index, frame in enumerate(frames):
-        cv2.imwrite(str(tmp_path / f"{index:04d}.png"), frame)
-    args = ["track", str(tmp_path), "--init", "100,80,40,30", "--weights", str(out), "--device", "cpu"]
+        cv2.imwrite(str(folder / f"{index:04d}.png"), frame)
+    args = ["track", str(folder), "--init", "100,80,40,30", "--weights", str(out), "--device", "cpu"]
     assert main(args + ["--backend", "onnxruntime", "--out", str(tmp_path / "boxes.txt")]) == 0
     assert len((tmp_path / "boxes.txt").read_text().splitlines()) == 5
     capsys.readouterr()

@@ -86,9 +86,11 @@ def test_track_runs_an_exported_folder_with_openvino(exported, tmp_path):
     from hift.cli.main import main
 
     frames = np.load(shared_path("reference", "sequence.npz"))["frames"][:4]
+    folder = tmp_path / "frames"  # the boxes go beside the frame folder: nothing is written into an input
+    folder.mkdir()
     for index, frame in enumerate(frames):
-        cv2.imwrite(str(tmp_path / f"{index:04d}.png"), frame)
+        cv2.imwrite(str(folder / f"{index:04d}.png"), frame)
     out = tmp_path / "boxes.txt"
-    assert main(["track", str(tmp_path), "--init", "100,80,40,30", "--weights", str(exported), "--device", "cpu",
+    assert main(["track", str(folder), "--init", "100,80,40,30", "--weights", str(exported), "--device", "cpu",
                  "--backend", "openvino", "--out", str(out)]) == 0
     assert len(out.read_text().splitlines()) == 4

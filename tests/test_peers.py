@@ -165,14 +165,16 @@ def test_peer_options_on_test_and_bench(tmp_path, capsys):
 
     root = shared_path("data", "benchmarks", "DTB70")
     base = ["--dataset", "DTB70", "--root", str(root), "--results", str(tmp_path / "res"), "--sequences", "Gull2"]
+    peer = tmp_path / "peer"  # the results go beside the peer folder: nothing is written into an input
+    peer.mkdir()
     cases = [
-        (["test", *base, "--tracker", "nano3", "--nano3-dir", str(tmp_path)], "no NanoTrack v3 weights file"),
-        (["test", *base, "--tracker", "vit", "--vit-dir", str(tmp_path)], "vit: no ONNX file"),
-        (["test", *base, "--tracker", "nano", "--nano-dir", str(tmp_path)], "nano: no ONNX file"),
+        (["test", *base, "--tracker", "nano3", "--nano3-dir", str(peer)], "no NanoTrack v3 weights file"),
+        (["test", *base, "--tracker", "vit", "--vit-dir", str(peer)], "vit: no ONNX file"),
+        (["test", *base, "--tracker", "nano", "--nano-dir", str(peer)], "nano: no ONNX file"),
         (["test", *base, "--tracker", "nano", "--nano-head", str(tmp_path / "h.onnx")], "nano: no ONNX file"),
-        (["bench", "--peer", "nano3", "--nano3-dir", str(tmp_path)], "no NanoTrack v3 weights file"),
-        (["bench", "--peer", "nano", "--nano-dir", str(tmp_path)], "nano: no ONNX file"),
-        (["bench", "--peer", "vit", "--vit-dir", str(tmp_path)], "vit: no ONNX file"),
+        (["bench", "--peer", "nano3", "--nano3-dir", str(peer)], "no NanoTrack v3 weights file"),
+        (["bench", "--peer", "nano", "--nano-dir", str(peer)], "nano: no ONNX file"),
+        (["bench", "--peer", "vit", "--vit-dir", str(peer)], "vit: no ONNX file"),
     ]
     for argv, needle in cases:
         assert main(argv) == 2, argv

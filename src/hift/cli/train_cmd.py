@@ -222,12 +222,13 @@ def _train(args, config, out_dir: Path, changes: str, context):
 def run(args) -> int:
     from hift.cli.common import set_threads
     from hift.training.distributed import cleanup, init_distributed
-    from hift.io.guard import guard_command
+    from hift.io.guard import guard_command, guard_train
     from hift.training.loop import format_summary
 
     guard_command("train", args)
     set_threads(args.threads)
     config, out_dir, changes = _run_config(args, _cli_overrides(args))
+    guard_train(args, config, out_dir, _base_dir(args))  # the data folders, weights and cache the config names
     if args.dry_run:
         from hift.training.config import config_to_yaml
         from hift.training.schedule import format_schedule

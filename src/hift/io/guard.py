@@ -6,9 +6,9 @@ Rules (each broken rule is one :class:`~hift.errors.InputError` line, exit 2):
   to any input: frames, a video, weights, a config, annotations, the results being scored;
 - an output may not lie inside an input dataset folder (a benchmark, training or calibration
   data, a results folder being scored), nor be one;
-- in a folder whose files are inputs (a frame folder given as SOURCE, an exported model, a peer
-  tracker's model folder) an output may not be an existing file, nor a new file of a kind that
-  would be read as an input (an image in a frame folder);
+- nor may it lie inside a folder whose files are inputs (a frame folder given as SOURCE, an
+  exported model, a peer tracker's model folder), whatever its name and whether or not it exists
+  yet; the line says whether it is one of the input files, or an image a frame folder would read;
 - a dangling or looping symbolic link, as the output or as a folder above it, is refused: it is
   never followed to create folders;
 - an output file may not be an existing folder, an output folder not an existing file;
@@ -91,6 +91,8 @@ def _check_against_inputs(label: str, path: str, inputs, input_folders) -> None:
 
 
 def _check_against_contents(label: str, path: str, contents: Contents) -> None:
+    """InputError when ``path`` is, or lies anywhere inside, one of the folders of input files
+    (existing or not: a new file there could be read with them, a new folder could hold more)."""
     for folder_label, folder, suffixes in contents:
         if not (folder and os.path.isdir(str(folder)) and _inside(path, str(folder))):
             continue
@@ -102,6 +104,8 @@ def _check_against_contents(label: str, path: str, contents: Contents) -> None:
         if Path(path).suffix.lower() in suffixes:
             raise InputError(f"{label} {path}: would be read as part of the input {folder_label} {folder} (its "
                              f"{Path(path).suffix} files are); write elsewhere")
+        raise InputError(f"{label} {path}: lies inside the input {folder_label} {folder}; refusing to write into "
+                         "an input folder (write elsewhere)")
 
 
 def _check_output_file(label: str, path: str) -> None:
@@ -255,20 +259,79 @@ def _export(args) -> Dict:
 TRAIN_RUN_FILES = ("config.yaml", "train_log.csv", "validation.csv", "checkpoints", "tensorboard")
 
 
-def _train(args) -> Dict:
+def _train_inputs_of_args(args) -> Tuple[Labelled, Optional[object]]:
+    """(the config file and ``--resume`` checkpoint given, ``--out``) of ``hift train``."""
     config = _arg(args, "config")
     inputs = [("--config", config)] if config and os.path.isfile(str(config)) else []
     resume = _arg(args, "resume")
     if resume:
         inputs.append(("--resume", resume))
-    out = _arg(args, "out")
-    if out and _arg(args, "overwrite"):  # --overwrite removes the run's files, which may be this run's inputs
-        removed = [os.path.join(str(out), name) for name in TRAIN_RUN_FILES]
-        for label, path in inputs:
-            if any(_inside(str(path), run_file) for run_file in removed):
-                raise InputError(f"--overwrite would remove the input {label} {path}, inside --out {out}; copy it "
-                                 "out first")
+    return inputs, _arg(args, "out")
+
+
+def _train(args) -> Dict:
+    inputs, out = _train_inputs_of_args(args)
+    _refuse_overwriting_inputs(args, out, inputs)
     return dict(folders=[("--out", out)], inputs=inputs)
+
+
+def _refuse_overwriting_inputs(args, out, inputs: Labelled) -> None:
+    """InputError when ``hift train --overwrite`` would remove one of ``inputs``: it deletes the
+    run's files in ``out`` (:data:`TRAIN_RUN_FILES`)."""
+    if not (out and _arg(args, "overwrite")):
+        return
+    removed = [os.path.join(str(out), name) for name in TRAIN_RUN_FILES]
+    for label, path in inputs:
+        if any(_inside(str(path), run_file) for run_file in removed):
+            raise InputError(f"--overwrite would remove the input {label} {path}, inside --out {out}; copy it "
+                             "out first")
+
+
+def _config_path(value, base_dir) -> Path:
+    """A path of a training config: ``~`` expanded, relative ones taken from ``base_dir`` (the
+    config file's folder; the current directory for presets), as training reads them."""
+    path = Path(str(value)).expanduser()
+    return path if path.is_absolute() else Path(base_dir) / path
+
+
+def train_inputs(config, base_dir) -> Tuple[Labelled, Labelled]:
+    """(input files, input dataset folders) a training config names: each data source's root
+    (or, for image sources without one, its annotation's folder, where the images are), its
+    annotation and split files, ``validation.root`` and the weights it starts from."""
+    files, folders = [], []
+    for index, source in enumerate(config.data.sources):
+        where = f"data.sources.{index}"
+        if source.root:
+            folders.append((f"{where}.root", _config_path(source.root, base_dir)))
+        if source.annotation:
+            annotation = _config_path(source.annotation, base_dir)
+            files.append((f"{where}.annotation", annotation))
+            if not source.root and source.kind in ("image_boxes", "images"):
+                folders.append((f"{where}.annotation's folder", annotation.parent))
+        if source.split:
+            files.append((f"{where}.split", _config_path(source.split, base_dir)))
+    if config.validation.root:
+        folders.append(("validation.root", _config_path(config.validation.root, base_dir)))
+    for key, value in (("init_weights", config.init_weights), ("init_backbone", config.init_backbone),
+                       ("model.backbone_weights", config.model.backbone_weights),
+                       ("distillation.teacher_weights", config.distillation.teacher_weights)):
+        if value:
+            path = _config_path(value, base_dir)
+            (folders if path.is_dir() else files).append((key, path))
+    return files, folders
+
+
+def guard_train(args, config, out_dir, base_dir) -> None:
+    """The guard of ``hift train`` once its config is read (before any data or model): the run
+    folder ``out_dir`` and ``feature_cache.dir`` against every data folder and file the config
+    names, the config file itself and ``--resume``'s checkpoint."""
+    files, folders = train_inputs(config, base_dir)
+    own, _ = _train_inputs_of_args(args)
+    outputs = [("--out", out_dir)]
+    if config.feature_cache.dir:
+        outputs.append(("feature_cache.dir", _config_path(config.feature_cache.dir, base_dir)))
+    _refuse_overwriting_inputs(args, out_dir, files + folders)
+    guard(folders=outputs, inputs=own + files, input_folders=folders)
 
 
 def _prepare(args) -> Dict:
@@ -284,6 +347,12 @@ def _results_folders(results) -> Labelled:
             for tracker in sorted(dataset.iterdir()) if tracker.is_dir()]
 
 
+def _results_datasets(trackers: Labelled) -> Labelled:
+    """The dataset folders ``RESULTS/<dataset>/`` above ``trackers``: a folder written there would be
+    scored as a tracker by the next ``hift eval``."""
+    return [("results folder", folder) for folder in sorted({Path(tracker).parent for _, tracker in trackers})]
+
+
 def _eval(args) -> Dict:
     """The outputs of ``hift eval``; and, its inputs being results, each tracker folder it scores
     must hold the results of one run (:func:`hift.io.run_records.check_consistent`)."""
@@ -297,7 +366,8 @@ def _eval(args) -> Dict:
     files = [(f"--{name}", _arg(args, name)) for name in ("json", "markdown", "latex", "html")]
     roots = [("--root", root) for root in args.root]
     # the scores print first, then a write that fails says so: eval's outputs are not tried up front
-    return dict(files=files, folders=[("--plots", args.plots)], input_folders=roots + results, writable=False)
+    return dict(files=files, folders=[("--plots", args.plots)], input_folders=roots + results + _results_datasets(results),
+                writable=False)
 
 
 def test_output_folder(args, dataset: str) -> Path:
