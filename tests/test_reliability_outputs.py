@@ -305,6 +305,7 @@ def test_a_stream_url_that_does_not_open_is_one_line_exit_2(capsys, checkpoint):
 def test_windows_on_a_headless_opencv_name_the_gui_extra(args, tmp_path, checkpoint, capsys, monkeypatch):
     from hift.io import display
 
+    monkeypatch.setattr(display, "pygame_installed", lambda: False)  # OpenCV's windows are all there is
     if display.opencv_has_gui():
         pytest.skip("this OpenCV build has a GUI")
     if args and display.window_system() is not None:

@@ -23,8 +23,7 @@ def add_parser(subparsers):
                     "the boxes of the frames done are kept, exit 130 (143 for SIGTERM).")
     parser.add_argument("source", help=SOURCE_HELP)
     parser.add_argument("--init", metavar="X,Y,W,H", help="initial box on the first frame (0-based pixels); "
-                        "without it, select the box with the mouse (needs a display and an OpenCV build with a "
-                        "GUI: the gui extra)")
+                        "without it, select the box with the mouse (needs a display and the gui extra, pygame)")
     parser.add_argument("--weights", help="checkpoint (released HiFT file or one hift wrote); default: the shipped model")
     parser.add_argument("--out", help="result file: one x,y,w,h line per frame, the first being the init box; "
                         "'-' or none: standard output")
@@ -44,12 +43,9 @@ def add_parser(subparsers):
 
 
 def _select_box(first_frame):
-    from hift.io.display import require_gui
+    from hift.io.display import select_box
 
-    require_gui("selecting the first box with the mouse (no --init given)", "pass --init X,Y,W,H")
-    from hift.io.display import BoxSelection
-
-    return BoxSelection(first_frame).run()
+    return select_box(first_frame)
 
 
 def _check_outputs(args) -> None:

@@ -1,5 +1,6 @@
-"""Windows: the live view (``hift track --show``, ``hift demo --show``) and, where OpenCV has a
-GUI, mouse selection of the first box.
+"""Windows: the live view (``hift track --show``, ``hift demo --show``) and mouse selection of
+the first box (``hift track`` without ``--init``), both in pygame where the ``gui`` extra is
+installed, else in OpenCV's windows where its build has them.
 
 The live view draws with pygame, the ``gui`` extra: pygame brings its own window system (SDL)
 and no module ``cv2``, so it installs beside the headless OpenCV the package depends on, and
@@ -24,8 +25,6 @@ import numpy as np
 
 from hift.errors import InputError
 
-GUI_HINT = ("pip install \"hift-tracker[gui]\" && pip uninstall -y opencv-contrib-python-headless && "
-            "pip install --force-reinstall --no-deps opencv-contrib-python (README, Track)")
 LIVE_VIEW_HINT = "pip install \"hift-tracker[gui]\" (pygame; it keeps working whatever else is installed)"
 WINDOW_ENV = "HIFT_WINDOW"
 WINDOW_SYSTEMS = ("pygame", "opencv")
@@ -69,15 +68,6 @@ def has_display_for(system: Optional[str]) -> bool:
     """Whether ``system`` can open a window here; for pygame also where ``SDL_VIDEODRIVER`` names
     a driver (a console's ``kmsdrm``, the ``dummy`` of headless tests)."""
     return has_display() or (system == "pygame" and bool(os.environ.get("SDL_VIDEODRIVER")))
-
-
-def require_gui(what: str, instead: str = "") -> None:
-    """InputError naming ``what`` (and what to do ``instead``) when OpenCV's windows cannot be shown here."""
-    alternative = f"; or {instead}" if instead else ""
-    if not opencv_has_gui():
-        raise InputError(f"{what} needs an OpenCV build with a GUI, this one is headless: {GUI_HINT}{alternative}")
-    if not has_display():
-        raise InputError(f"{what} needs a display (no DISPLAY or WAYLAND_DISPLAY is set){alternative}")
 
 
 def require_live_view(what: str = "--show") -> str:
@@ -244,6 +234,7 @@ class LiveWindow:
 SELECT_HELP = ("drag a box around the target with the mouse, then ENTER or SPACE to start; "
                "c clears it; Esc or Ctrl-C cancels")
 ESCAPE, ENTER, RETURN, SPACE = 27, 13, 10, 32
+SELECT_TITLE = "hift: select the target"
 
 
 class BoxSelection:
@@ -255,10 +246,10 @@ class BoxSelection:
 
     WAIT_MS = 50
 
-    def __init__(self, frame: np.ndarray, title: str = "hift: select the target", gui=None):
+    def __init__(self, frame: np.ndarray, title: str = "", gui=None):
         if gui is None:
             import cv2 as gui
-        self.gui, self.frame, self.title = gui, frame, title
+        self.gui, self.frame, self.title = gui, frame, title or SELECT_TITLE
         self.start = self.end = None
         self.dragging = False
 
@@ -314,3 +305,87 @@ class BoxSelection:
                 self.gui.destroyWindow(self.title)
             except Exception:  # the window may be gone already (closed by the user)
                 pass
+
+
+class PygameSelectionWindow:
+    """The OpenCV window calls :class:`BoxSelection` makes (``imshow``, ``waitKey``,
+    ``setMouseCallback``, ``destroyWindow``; drawing by OpenCV's ``rectangle`` and ``putText``,
+    which the headless build has) on a pygame window: left-button presses, moves and releases
+    become OpenCV's mouse events in frame pixels (the window may show the frame scaled), a key its
+    code (Enter 13, Space 32, Esc 27, c 99), and closing the window is Esc."""
+
+    MOUSE_DOWN, MOUSE_MOVE, MOUSE_UP = 1, 0, 4  # cv2.EVENT_LBUTTONDOWN, EVENT_MOUSEMOVE, EVENT_LBUTTONUP
+
+    def __init__(self):
+        import cv2
+
+        self.rectangle, self.putText = cv2.rectangle, cv2.putText
+        self.screen: Optional[_PygameScreen] = None
+        self.callback = None
+        self.scale = (1.0, 1.0)  # frame pixels per window pixel
+
+    def imshow(self, title: str, image: np.ndarray) -> None:
+        if self.screen is None:
+            size = (image.shape[1], image.shape[0])
+            self.screen = _PygameScreen(title, size)
+            self.scale = (size[0] / self.screen.size[0], size[1] / self.screen.size[1])
+        self.screen.draw(image)
+
+    def setMouseCallback(self, title: str, callback) -> None:  # noqa: N802 (OpenCV's name)
+        self.callback = callback
+
+    def _mouse(self, event, kind: int) -> None:
+        if self.callback is not None:
+            x, y = event.pos
+            self.callback(kind, int(x * self.scale[0]), int(y * self.scale[1]))
+
+    def _key_of(self, event) -> int:
+        """The OpenCV key code of one pygame event (-1: none), mouse events passed on."""
+        pygame = self.screen.pygame
+        left = getattr(event, "button", None) == 1
+        if event.type == pygame.MOUSEBUTTONDOWN and left:
+            self._mouse(event, self.MOUSE_DOWN)
+        elif event.type == pygame.MOUSEMOTION:
+            self._mouse(event, self.MOUSE_MOVE)
+        elif event.type == pygame.MOUSEBUTTONUP and left:
+            self._mouse(event, self.MOUSE_UP)
+        elif event.type == pygame.QUIT:
+            return ESCAPE
+        elif event.type == pygame.KEYDOWN:
+            return ENTER if event.key == pygame.K_KP_ENTER else event.key if event.key < 256 else -1
+        return -1
+
+    def waitKey(self, ms: int) -> int:  # noqa: N802 (OpenCV's name)
+        """The first key pressed within ``ms`` milliseconds (-1: none); the wait is one short call
+        into SDL, so that Ctrl-C is handled as soon as it returns."""
+        pygame = self.screen.pygame
+        events = [pygame.event.wait(ms)] + pygame.event.get()
+        keys = [key for key in (self._key_of(event) for event in events) if key != -1]
+        return keys[0] if keys else -1
+
+    def destroyWindow(self, title: str) -> None:  # noqa: N802 (OpenCV's name)
+        if self.screen is not None:
+            self.screen.close()
+            self.screen = None
+
+
+def select_box(frame: np.ndarray, what: str = "selecting the first box with the mouse (no --init given)",
+               instead: str = "pass --init X,Y,W,H") -> tuple:
+    """The box (x, y, w, h) dragged on ``frame`` (:class:`BoxSelection`) in the window system of
+    the live view (:func:`window_system`: pygame where installed); an InputError naming ``what``
+    and the fix where no window can be shown here."""
+    system = window_system()
+    if system is None:
+        raise InputError(f"{what} needs a window: {LIVE_VIEW_HINT}; this OpenCV build is headless and pygame "
+                         f"is not installed; or {instead}")
+    if not has_display_for(system):
+        raise InputError(f"{what} needs a display (no DISPLAY or WAYLAND_DISPLAY is set); or {instead}")
+    if system == "opencv":
+        return BoxSelection(frame).run()
+    window = PygameSelectionWindow()
+    try:
+        window.imshow(SELECT_TITLE, frame)  # opened here, so that a display that does not answer is one line
+    except Exception as error:  # pygame.error / RuntimeError: no usable display behind DISPLAY
+        why = str(error).strip() or type(error).__name__
+        raise InputError(f"{what}: cannot open a window with pygame ({why}); or {instead}") from None
+    return BoxSelection(frame, title=SELECT_TITLE, gui=window).run()
