@@ -190,6 +190,19 @@ def test_eval_tracker_names_are_folder_names(frames, tmp_path, capsys):
     _one_error_line(lines, "--tracker", "single folder name")
 
 
+def test_eval_refuses_a_tracker_folder_named_with_a_terminal_escape(frames, tmp_path, capsys):
+    import shutil
+
+    root, _, _ = frames
+    results = tmp_path / "res"
+    assert cli(capsys, "test", "--dataset", "folder", "--root", root, "--tracker", "kcf", "--results", results,
+               "--quiet")[0] == 0
+    shutil.copytree(results / "folder" / "kcf", results / "folder" / "esc\x1b[2Jred")  # would clear the terminal
+    code, out, lines = cli(capsys, "eval", "--dataset", "folder", "--root", root, "--results", results)
+    assert code == 2 and "\x1b" not in out + "".join(lines)
+    _one_error_line(lines, "tracker folder", "contains a control character")
+
+
 def test_guard_and_names_directly(tmp_path):
     assert check_name("kcf run-2.1") == "kcf run-2.1"
     for bad in ("a/b", "a\\b", ".", "..", " ", "x\x07", "é" * 200):

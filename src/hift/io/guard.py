@@ -362,6 +362,8 @@ def _eval(args) -> Dict:
     results = _results_folders(args.results)
     for _, folder in results:
         if not trackers or folder.name in trackers:
+            # a tracker's name comes from its folder: printed in tables and the terminal, it must be a plain name
+            check_name(folder.name, f"the tracker folder in {folder.parent}:")
             check_consistent(folder)
     files = [(f"--{name}", _arg(args, name)) for name in ("json", "markdown", "latex", "html")]
     roots = [("--root", root) for root in args.root]
