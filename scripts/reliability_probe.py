@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence
 
-INPUTS = ("f", "tiny", "bench", "w.pt", "w2.pt", "configs", "onnx", "peer")  # what no case may change
+INPUTS = ("f", "tiny", "bench", "clip.avi", "w.pt", "w2.pt", "configs", "onnx", "peer")  # what no case may change
 TIMEOUT = 300  # seconds per command
 
 
@@ -111,6 +111,10 @@ def make_inputs() -> None:
     for index in range(3):
         write_sequence(Path("bench") / f"seq{index}", *make_sequence(seed=index, num_frames=12, size=(96, 128)))
     shutil.copytree("bench/seq0/img", "f")
+    video = cv2.VideoWriter("clip.avi", cv2.VideoWriter_fourcc(*"MJPG"), 10, (128, 96))
+    for path in sorted(Path("f").iterdir()):
+        video.write(cv2.imread(str(path)))
+    video.release()
     Path("tiny").mkdir()
     for index in range(3):
         cv2.imwrite(f"tiny/{index:04d}.png", np.full((1, 1, 3), 90, np.uint8))
@@ -171,7 +175,13 @@ def outputs_cases() -> List[Case]:
         ("flink/0003.jpg", ["input SOURCE"]), ("f/boxes.txt", [inside]), ("f/new/boxes.txt", [inside]),
         ("flink/new.txt", [inside]), ("w.pt", ["is the input --weights"]), ("wlink.pt", ["is the input --weights"]),
         ("whard.pt", ["is the input --weights"]))]
-    cases += [Case(1, "track --save-video onto the weights", TRACK + ["--save-video", "w.pt"], words=["--weights"]),
+    cases += [Case(1, "track --out onto its SOURCE video", ["track", "clip.avi", "--init", "20,20,30,24", "--weights",
+                   "w.pt", "--out", "clip.avi"], words=["is the input SOURCE"]),
+              Case(1, "track --out and --save-video one file", TRACK + ["--out", "v.mp4", "--save-video", "v.mp4"],
+                   words=["is also --out"]),
+              Case(1, "eval --json and --markdown one file", ["eval", "--dataset", "folder", "--root", "bench",
+                   "--results", "res_kcf", "--json", "r.out", "--markdown", "r.out"], words=["is also --json"]),
+              Case(1, "track --save-video onto the weights", TRACK + ["--save-video", "w.pt"], words=["--weights"]),
               Case(1, "eval --json onto an annotation", ["eval", "--dataset", "folder", "--root", "bench",
                    "--results", "res_kcf", "--json", "bench/seq0/groundtruth.txt"], words=["inside the input --root"]),
               Case(1, "eval --markdown onto a result it scores", ["eval", "--dataset", "folder", "--root", "bench",
@@ -278,8 +288,8 @@ def report_cases() -> List[Case]:
     evaluate = ["eval", "--dataset", "folder", "--root", "bench", "--results", "res_names14", "--quiet"]
     return [Case(14, "markup and | in the Markdown report", evaluate + ["--markdown", "r.md"], codes=(0,),
                  one_line=False, check=_markdown_escaped),
-            Case(14, "markup in the LaTeX report", evaluate + ["--latex", "r.tex"], codes=(0,), one_line=False,
-                 check=lambda out, lines: "<svg" in Path("r.tex").read_text() and "written raw into r.tex" or None),
+            Case(14, "^ and braces in the LaTeX report", evaluate + ["--latex", "r.tex"], codes=(0,), one_line=False,
+                 check=lambda out, lines: "x^2 {a}" in Path("r.tex").read_text() and "written raw into r.tex" or None),
             Case(14, "a terminal escape sequence as a tracker folder", ["eval", "--dataset", "folder", "--root",
                  "bench", "--results", "res_escape", "--quiet"], words=["control character"],
                  check=lambda out, lines: "\x1b" in out + "".join(lines) and "printed to the terminal" or None)]
@@ -373,7 +383,7 @@ def baseline() -> None:
     """The boxes of the intact weights (the flipped-byte cases compare with them), and results to score."""
     run_hift(["track", "f", "--init", "20,20,30,24", "--weights", "w.pt", "--quiet", "--out", "o_w.txt"])
     run_hift(TEST + ["--tracker", "kcf", "--results", "res_kcf"])
-    for results, name in (("res_names14", "<svg onload=alert(1)>"), ("res_names14", "a|b"),
+    for results, name in (("res_names14", "<svg onload=alert(1)>"), ("res_names14", "a|b"), ("res_names14", "x^2 {a}"),
                           ("res_escape", "esc\x1b[31mred")):
         shutil.copytree("res_kcf/folder/kcf", Path(results) / "folder" / name)
 

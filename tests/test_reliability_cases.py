@@ -79,6 +79,19 @@ def test_the_markdown_report_escapes_names(tmp_path, capsys):
     assert row.count(" | ") == row.replace("\\|", "").count(" | ")  # the name's | does not open a cell
 
 
+def test_the_latex_report_escapes_every_special_character_of_a_name(tmp_path, capsys):
+    root = tmp_path / "bench"
+    make_benchmark(root, n_sequences=1, n_frames=4)
+    name = "x^2 {a}~b_c"  # unescaped, ^ and the braces stop LaTeX
+    assert cli(capsys, "test", "--dataset", "folder", "--root", root, "--tracker", "kcf", "--results",
+               tmp_path / "res", "--name", name, "--quiet")[0] == 0
+    report = tmp_path / "r.tex"
+    assert cli(capsys, "eval", "--dataset", "folder", "--root", root, "--results", tmp_path / "res",
+               "--latex", report)[0] == 0
+    row = next(line for line in report.read_text().splitlines() if line.startswith("x"))
+    assert row.startswith(r"x\textasciicircum{}2 \{a\}\textasciitilde{}b\_c & "), row
+
+
 def _frames(folder, shape, count=4):
     folder.mkdir()
     rng = np.random.default_rng(0)

@@ -203,6 +203,26 @@ def test_eval_refuses_a_tracker_folder_named_with_a_terminal_escape(frames, tmp_
     _one_error_line(lines, "tracker folder", "contains a control character")
 
 
+def test_two_outputs_of_one_command_may_not_be_one_file(frames, random_checkpoint, tmp_path, capsys):
+    root, img, _ = frames
+    video = tmp_path / "v.mp4"
+    video.write_bytes(b"an older video")
+    link = tmp_path / "link.mp4"
+    link.symlink_to(video)
+    for boxes in (video, link):  # the boxes would replace the video, both reported written
+        code, out, lines = cli(capsys, "track", img, "--init", "10,10,12,12", "--weights", random_checkpoint,
+                               "--out", boxes, "--save-video", video)
+        assert code == 2 and out == "" and video.read_bytes() == b"an older video"
+        _one_error_line(lines, "--save-video", "is also --out", "its own path")
+    assert cli(capsys, "test", "--dataset", "folder", "--root", root, "--tracker", "kcf", "--results",
+               tmp_path / "res", "--quiet")[0] == 0
+    report = tmp_path / "r.txt"
+    code, out, lines = cli(capsys, "eval", "--dataset", "folder", "--root", root, "--results", tmp_path / "res",
+                           "--json", report, "--markdown", report)
+    assert code == 2 and out == "" and not report.exists()
+    _one_error_line(lines, "--markdown", "is also --json")
+
+
 def test_guard_and_names_directly(tmp_path):
     assert check_name("kcf run-2.1") == "kcf run-2.1"
     for bad in ("a/b", "a\\b", ".", "..", " ", "x\x07", "é" * 200):

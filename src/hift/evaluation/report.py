@@ -278,10 +278,14 @@ def format_markdown(reports: Seq[Report], attributes: bool = False) -> str:
     return "\n".join(out)
 
 
+_LATEX_SPECIAL = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "_": r"\_", "#": r"\#", "$": r"\$",
+                  "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}"}
+
+
 def _latex_escape(text: str) -> str:
-    for a, b in (("\\", r"\textbackslash{}"), ("&", r"\&"), ("%", r"\%"), ("_", r"\_"), ("#", r"\#"), ("$", r"\$")):
-        text = text.replace(a, b)
-    return text
+    """``text`` as LaTeX prints it: each special character escaped once (a tracker named ``a}b``
+    or ``x^2`` compiles)."""
+    return "".join(_LATEX_SPECIAL.get(ch, ch) for ch in str(text))
 
 
 def format_latex(reports: Seq[Report]) -> str:

@@ -11,7 +11,8 @@ Rules (each broken rule is one :class:`~hift.errors.InputError` line, exit 2):
   yet; the line says whether it is one of the input files, or an image a frame folder would read;
 - a dangling or looping symbolic link, as the output or as a folder above it, is refused: it is
   never followed to create folders;
-- an output file may not be an existing folder, an output folder not an existing file;
+- an output file may not be an existing folder, an output folder not an existing file, and no two
+  outputs of one command may be one file;
 - names the user gives for folders (``--name``, tracker names) are single path components.
 
 :func:`guard_command` knows which arguments of each command are inputs and outputs, so that a
@@ -108,6 +109,15 @@ def _check_against_contents(label: str, path: str, contents: Contents) -> None:
                          "an input folder (write elsewhere)")
 
 
+def _refuse_shared_outputs(outputs: List[Tuple[str, str]]) -> None:
+    """InputError when two outputs of one command are one file (``--out v.mp4 --save-video v.mp4``,
+    ``--json r --markdown r``): the second write would replace the first."""
+    for index, (label, path) in enumerate(outputs):
+        for other_label, other in outputs[:index]:
+            if _same_file(path, other):
+                raise InputError(f"{label} {path}: is also {other_label} {other}; give each output its own path")
+
+
 def _check_output_file(label: str, path: str) -> None:
     from hift.io.atomic import check_writable
 
@@ -143,6 +153,7 @@ def guard(files: Labelled = (), folders: Labelled = (), inputs: Labelled = (), i
     inputs, input_folders = _present(inputs), _present(input_folders)
     for label, path in _present(files) + _present(folders):
         refuse_broken_links(path, label)
+    _refuse_shared_outputs(_present(files) + _present(folders))
     if writable:
         for label, path in _present(folders):
             _check_output_folder(label, path)
