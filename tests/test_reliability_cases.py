@@ -52,6 +52,37 @@ def test_a_fifo_as_source_is_refused_saying_what_it_is(tmp_path, capsys):
     assert "no such file" not in lines[0]
 
 
+def test_a_socket_or_a_device_as_source_is_refused_saying_what_it_is(tmp_path, capsys):
+    import socket
+
+    sock = socket.socket(socket.AF_UNIX)
+    sock.bind(str(tmp_path / "srcsock"))
+    sock.close()
+    for source, kind in ((tmp_path / "srcsock", "is a socket"), ("/dev/zero", "is a device")):
+        if not os.path.exists(source):
+            continue
+        code, out, lines = cli(capsys, "track", source, "--init", "1,1,10,10")
+        assert code == 2 and out == ""  # at once: nothing is read from the device
+        _only_error(lines, str(source), kind)
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full (Linux)")
+def test_boxes_to_a_full_device_are_one_line_exit_1(tmp_path, random_checkpoint, capsys):
+    frames = _frames(tmp_path / "f", (48, 64, 3))
+    code, _, lines = cli(capsys, "track", frames, "--init", "10,10,20,16", "--weights", random_checkpoint,
+                         "--backend", "eager", "--quiet", "--out", "/dev/full")
+    assert code == 1
+    _only_error(lines, "/dev/full", "no space left on the device")
+
+
+@pytest.mark.parametrize("box", ["nan,1,5,5", "1,1,inf,5"])
+def test_a_non_finite_init_box_is_refused(tmp_path, random_checkpoint, capsys, box):
+    frames = _frames(tmp_path / "f", (48, 64, 3))
+    code, _, lines = cli(capsys, "track", frames, "--init", box, "--weights", random_checkpoint)
+    assert code == 2
+    _only_error(lines, "--init", "non-finite")
+
+
 @pytest.mark.parametrize("shard", ["", "-1/2", "0/2", "3/2", "a/b"])
 def test_bad_shards_are_one_line_exit_2(tmp_path, capsys, shard):
     root = tmp_path / "bench"
