@@ -170,15 +170,15 @@ TEST = ["test", "--dataset", "folder", "--root", "bench", "--quiet"]
 def outputs_cases() -> List[Case]:
     """Defects 1-3 and 7: outputs onto inputs, into input folders, out of --results, through links."""
     inside = "lies inside the input"
-    cases = [Case(1, f"track --out {out}", TRACK + ["--out", out], words=words) for out, words in (
-        ("f/0003.jpg", ["--out", "input SOURCE"]), ("f/../f/0003.jpg", ["input SOURCE"]),
+    cases = [Case(1, f"track --boxes {out}", TRACK + ["--boxes", out], words=words) for out, words in (
+        ("f/0003.jpg", ["--boxes", "input SOURCE"]), ("f/../f/0003.jpg", ["input SOURCE"]),
         ("flink/0003.jpg", ["input SOURCE"]), ("f/boxes.txt", [inside]), ("f/new/boxes.txt", [inside]),
         ("flink/new.txt", [inside]), ("w.pt", ["is the input --weights"]), ("wlink.pt", ["is the input --weights"]),
         ("whard.pt", ["is the input --weights"]))]
-    cases += [Case(1, "track --out onto its SOURCE video", ["track", "clip.avi", "--init", "20,20,30,24", "--weights",
-                   "w.pt", "--out", "clip.avi"], words=["is the input SOURCE"]),
-              Case(1, "track --out and --save-video one file", TRACK + ["--out", "v.mp4", "--save-video", "v.mp4"],
-                   words=["is also --out"]),
+    cases += [Case(1, "track --boxes onto its SOURCE video", ["track", "clip.avi", "--init", "20,20,30,24", "--weights",
+                   "w.pt", "--boxes", "clip.avi"], words=["is the input SOURCE"]),
+              Case(1, "track --boxes and --save-video one file", TRACK + ["--boxes", "v.mp4", "--save-video", "v.mp4"],
+                   words=["is also --boxes"]),
               Case(1, "eval --json and --markdown one file", ["eval", "--dataset", "folder", "--root", "bench",
                    "--results", "res_kcf", "--json", "r.out", "--markdown", "r.out"], words=["is also --json"]),
               Case(1, "track --save-video onto the weights", TRACK + ["--save-video", "w.pt"], words=["--weights"]),
@@ -206,12 +206,12 @@ def outputs_cases() -> List[Case]:
               for name in ("../../escaped", "/abs/path", "<script>alert(1)</script>", "..", ".", "", " ", "a\nb")]
     cases += [Case(3, f"{what} a {kind} link", [a.replace("{link}", link) for a in template], words=[label, word])
               for what, label, template in (
-                  ("track --out", "--out", TRACK + ["--out", "{link}"]),
+                  ("track --boxes", "--boxes", TRACK + ["--boxes", "{link}"]),
                   ("track --save-video", "--save-video", TRACK + ["--save-video", "{link}"]),
                   ("bench --json", "--json", ["bench", "--json", "{link}"]),
                   ("export OUT", "OUT", ["export", "{link}", "--weights", "w.pt"]))
               for kind, link, word in (("dangling", "dangling.txt", "does not exist"), ("looping", "loop.txt", "loops"))]
-    cases += [Case(3, "track --out under a dangling folder link", TRACK + ["--out", "gone/boxes.txt"],
+    cases += [Case(3, "track --boxes under a dangling folder link", TRACK + ["--boxes", "gone/boxes.txt"],
                    words=["does not exist"], check=_nothing_at("nowhere_folder"))]
     cases += [Case(7, "bench --json a folder, before benchmarking", ["bench", "--weights", "missing.pt", "--json",
                    "outdir"], words=["--json", "is a folder"]),
@@ -242,11 +242,11 @@ def runs_cases() -> List[Case]:
 def checkpoint_cases() -> List[Case]:
     """Defects 6, 8, 9: damaged checkpoints, full devices, whole one-line messages."""
     cases = [Case(6, f"one flipped byte ({name})", ["track", "f", "--init", "20,20,30,24", "--weights", name,
-                                                     "--quiet", "--out", f"o_{name}.txt"], codes=(0, 2),
+                                                     "--quiet", "--boxes", f"o_{name}.txt"], codes=(0, 2),
                   check=_same_boxes_or_refused(f"o_{name}.txt")) for name in (f"flip{i}.pt" for i in range(4))]
     cases += [Case(8, "export a checkpoint to /dev/full", ["export", "--format", "checkpoint", "/dev/full", "--weights",
                    "w.pt"], codes=(1,), words=["/dev/full", "no space left"]),
-              Case(8, "track --out /dev/full", TRACK + ["--out", "/dev/full"], codes=(1,), words=["/dev/full"]),
+              Case(8, "track --boxes /dev/full", TRACK + ["--boxes", "/dev/full"], codes=(1,), words=["/dev/full"]),
               Case(9, "random bytes as --weights", ["track", "f", "--init", "20,20,30,24", "--weights", "noise.pt"],
                    words=["noise.pt", "not a PyTorch checkpoint"], check=_ends_whole),
               Case(9, "a raw pickle as --weights", ["track", "f", "--init", "20,20,30,24", "--weights", "raw.pt"],
@@ -303,9 +303,9 @@ def _markdown_escaped(out, lines):
 def box_cases() -> List[Case]:
     """Defect 16: boxes reaching outside the frame, tiny frames, more segments than frames."""
     track = ["track", "f", "--weights", "w.pt", "--quiet", "--backend", "eager", "--threads", "1"]
-    return [Case(16, "--init 0,0,1e9,1e9", track + ["--init", "0,0,1e9,1e9", "--out", "o16.txt"], codes=(0,),
+    return [Case(16, "--init 0,0,1e9,1e9", track + ["--init", "0,0,1e9,1e9", "--boxes", "o16.txt"], codes=(0,),
                  words=["clipped"], one_line=False, check=_inside_frame("o16.txt", 128, 96)),
-            Case(16, "--init -50,-50,80,80", track + ["--init", "-50,-50,80,80", "--out", "o16b.txt"], codes=(0,),
+            Case(16, "--init -50,-50,80,80", track + ["--init", "-50,-50,80,80", "--boxes", "o16b.txt"], codes=(0,),
                  words=["clipped"], one_line=False),
             Case(16, "--init nan,1,5,5", track + ["--init", "nan,1,5,5"], words=["--init"]),
             Case(16, "--init 1,1,inf,5", track + ["--init", "1,1,inf,5"], words=["--init"]),
@@ -381,7 +381,7 @@ def selection_interrupt() -> Optional[str]:
 
 def baseline() -> None:
     """The boxes of the intact weights (the flipped-byte cases compare with them), and results to score."""
-    run_hift(["track", "f", "--init", "20,20,30,24", "--weights", "w.pt", "--quiet", "--out", "o_w.txt"])
+    run_hift(["track", "f", "--init", "20,20,30,24", "--weights", "w.pt", "--quiet", "--boxes", "o_w.txt"])
     run_hift(TEST + ["--tracker", "kcf", "--results", "res_kcf"])
     for results, name in (("res_names14", "<svg onload=alert(1)>"), ("res_names14", "a|b"), ("res_names14", "x^2 {a}"),
                           ("res_escape", "esc\x1b[31mred")):

@@ -176,6 +176,17 @@ def test_unwritable_outputs_are_refused_before_the_model_loads(tmp_path, capsys)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f", "keep.xyz"]
 
 
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs Linux's /proc, where no file can be made")
+def test_a_folder_where_no_file_can_be_made_is_refused_before_the_model_loads(tmp_path, capsys):
+    # permission bits allow it (root may write anywhere by them); only making a file tells
+    folder = _frames(tmp_path / "f", count=2)
+    code, _, err = _track(capsys, folder, "--init", "10,10,20,16", "--weights", tmp_path / "no_such.pt",
+                          "--boxes", "/proc/boxes.txt")
+    assert code == 2 and err == ["hift: error: /proc/boxes.txt: cannot write there "
+                                 "(--boxes: No such file or directory)"], err
+
+
 def test_a_failed_video_leaves_the_old_file_untouched(tmp_path, checkpoint):
     from hift.errors import InputError
     from hift.io.video import AnnotatedVideoWriter

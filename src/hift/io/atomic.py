@@ -118,6 +118,15 @@ def check_writable(path: str | Path, what: str = "output") -> None:
         raise InputError(f"{path}: {folder} is not a folder ({what})")
     if not os.access(folder, os.W_OK | os.X_OK):
         raise InputError(f"{path}: cannot write there ({what}: the folder {folder} is not writable)")
+    # permission bits do not tell everything (root, /proc, read-only mounts): make the temporary
+    # file the atomic write will make, and remove it again
+    try:
+        fd, probe = tempfile.mkstemp(prefix=f".{target.stem}.probe-", dir=folder)
+    except OSError as error:
+        raise InputError(f"{path}: cannot write there ({what}: {_reason(error)})") from None
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(probe)
 
 
 @contextlib.contextmanager
