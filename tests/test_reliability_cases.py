@@ -70,7 +70,7 @@ def test_a_socket_or_a_device_as_source_is_refused_saying_what_it_is(tmp_path, c
 def test_boxes_to_a_full_device_are_one_line_exit_1(tmp_path, random_checkpoint, capsys):
     frames = _frames(tmp_path / "f", (48, 64, 3))
     code, _, lines = cli(capsys, "track", frames, "--init", "10,10,20,16", "--weights", random_checkpoint,
-                         "--backend", "eager", "--quiet", "--out", "/dev/full")
+                         "--backend", "eager", "--quiet", "--boxes", "/dev/full")
     assert code == 1
     _only_error(lines, "/dev/full", "no space left on the device")
 

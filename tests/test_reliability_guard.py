@@ -211,9 +211,9 @@ def test_two_outputs_of_one_command_may_not_be_one_file(frames, random_checkpoin
     link.symlink_to(video)
     for boxes in (video, link):  # the boxes would replace the video, both reported written
         code, out, lines = cli(capsys, "track", img, "--init", "10,10,12,12", "--weights", random_checkpoint,
-                               "--out", boxes, "--save-video", video)
+                               "--boxes", boxes, "--save-video", video)
         assert code == 2 and out == "" and video.read_bytes() == b"an older video"
-        _one_error_line(lines, "--save-video", "is also --out", "its own path")
+        _one_error_line(lines, "--save-video", "is also --boxes", "its own path")
     assert cli(capsys, "test", "--dataset", "folder", "--root", root, "--tracker", "kcf", "--results",
                tmp_path / "res", "--quiet")[0] == 0
     report = tmp_path / "r.txt"

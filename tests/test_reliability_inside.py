@@ -27,7 +27,7 @@ def bench(tmp_path):
     return root
 
 
-@pytest.mark.parametrize("option, name", [("--out", "boxes.txt"), ("--out", "new/deeper/boxes.txt"),
+@pytest.mark.parametrize("option, name", [("--boxes", "boxes.txt"), ("--boxes", "new/deeper/boxes.txt"),
                                           ("--save-video", "clip.mp4")])
 def test_track_writes_nothing_into_its_frame_folder(bench, random_checkpoint, capsys, option, name):
     img = bench / "seq0" / "img"
@@ -42,7 +42,7 @@ def test_track_writes_nothing_into_its_frame_folder(bench, random_checkpoint, ca
 def test_track_of_a_sequence_folder_keeps_its_annotation_folder_closed(bench, random_checkpoint, capsys):
     sequence = bench / "seq0"  # SOURCE a sequence folder: frames in img/, the annotation beside
     code, _, lines = cli(capsys, "track", sequence, "--init", "10,10,12,12", "--weights", random_checkpoint,
-                         "--out", sequence / "boxes.txt")
+                         "--boxes", sequence / "boxes.txt")
     assert code == 2 and not (sequence / "boxes.txt").exists()
     _one_error_line(lines, "inside the input SOURCE")
 
