@@ -1,4 +1,5 @@
 """``hift export --format onnx OUT_DIR``: the model as two ONNX graphs (template; search + head);
+``hift export --format openvino OUT_DIR``: the same graphs and beside them their OpenVINO IR;
 ``hift export --format checkpoint OUT.pt``: an inference-only checkpoint with tracker parameters."""
 
 from __future__ import annotations
@@ -10,14 +11,17 @@ def add_parser(subparsers):
     from hift.cli.common import add_tracker_param_argument
 
     parser = subparsers.add_parser(
-        "export", help="export the network for deployment (ONNX, or an inference-only checkpoint)",
+        "export", help="export the network for deployment (ONNX, OpenVINO IR, or an inference-only checkpoint)",
         description="Export HiFT as two ONNX graphs: template.onnx (template branch, run once per target) and "
                     "search.onnx (search branch + head, taking the template features as inputs). "
+                    "--format openvino also writes their OpenVINO IR (template.xml/.bin, search.xml/.bin), "
+                    "which --backend openvino then loads without converting the ONNX graphs. "
                     "--int8 also writes search_int8.onnx, statically quantized on real frames. "
                     "--format checkpoint writes OUT as a checkpoint with only the weights, the model config and "
                     "the tracker parameters (--param), e.g. a training run's best.pt made shippable.")
-    parser.add_argument("out_dir", metavar="OUT", help="folder for the ONNX graphs, or the checkpoint file")
-    parser.add_argument("--format", default="onnx", choices=("onnx", "checkpoint"), help="export format (onnx)")
+    parser.add_argument("out_dir", metavar="OUT", help="folder for the graphs, or the checkpoint file")
+    parser.add_argument("--format", default="onnx", choices=("onnx", "openvino", "checkpoint"),
+                        help="export format (onnx; openvino: the ONNX graphs and their OpenVINO IR)")
     parser.add_argument("--weights", help="checkpoint; default: the shipped model")
     parser.add_argument("--half", action="store_true", help="checkpoint: store float16 weights")
     add_tracker_param_argument(parser)
@@ -44,7 +48,7 @@ def run(args) -> int:
         raise InputError(f"--{'param' if args.param else 'half'} is for --format checkpoint")
     if args.calibration_frames < 1:
         raise InputError(f"--calibration-frames must be at least 1, got {args.calibration_frames}")
-    _require_onnx_extra(args.int8)  # before the model loads
+    _require_extras(args.format, args.int8)  # before the model loads
     from tqdm import tqdm
 
     from hift.io.checkpoint import read_checkpoint
@@ -57,10 +61,15 @@ def run(args) -> int:
         model = load_model(source)
         params = tracker_params_from_checkpoint(read_checkpoint(source), source)
         steps.update(1)
-        steps.set_postfix_str("ONNX graphs")
+        steps.set_postfix_str("ONNX graphs" + (" and OpenVINO IR" if args.format == "openvino" else ""))
         paths = export_onnx(model, args.out_dir, tracker_params=params.to_dict())
-        steps.update(1)
         written = [paths["template"], paths["search"]]
+        if args.format == "openvino":
+            from hift.deploy.openvino import export_openvino_ir
+
+            ir = export_openvino_ir(model, args.out_dir, onnx_paths=paths)
+            written += [path for xml in ir.values() for path in (xml, xml.with_suffix(".bin"))]
+        steps.update(1)
         if args.int8:
             from hift.deploy.quantize import quantize_search_graph
 
@@ -75,14 +84,17 @@ def run(args) -> int:
     return 0
 
 
-def _require_onnx_extra(int8: bool) -> None:
-    """InputError naming the onnx extra where onnx (or, for ``int8``, onnxruntime) does not import."""
-    for module in ("onnx",) + (("onnxruntime",) if int8 else ()):
+def _require_extras(export_format: str, int8: bool) -> None:
+    """InputError naming the extra where a module the export needs does not import: onnx (the
+    ``onnx`` extra; also onnxruntime for ``int8``), and openvino for ``--format openvino``."""
+    needed = [("onnx", export_format)] + [("onnxruntime", "onnx")] * int8
+    needed += [("openvino", "openvino")] * (export_format == "openvino")
+    for module, extra in needed:
         try:
             __import__(module)
         except ImportError:
-            raise InputError(f"--format onnx{' --int8' if int8 else ''} needs {module}, the onnx extra: "
-                             "pip install \"hift-tracker[onnx]\"") from None
+            raise InputError(f"--format {export_format}{' --int8' if int8 else ''} needs {module}, the {extra} "
+                             f"extra: pip install \"hift-tracker[{extra}]\"") from None
 
 
 def _export_checkpoint(args) -> int:

@@ -67,6 +67,8 @@ def _export(module: nn.Module, inputs, path: Path, input_names, output_names) ->
 
 
 MANIFEST = "hift_onnx.json"
+#: the manifest's ``format``: ONNX graphs only, or with their OpenVINO IR (``hift export --format openvino``)
+ONNX_FORMAT, IR_FORMAT = "hift-onnx", "hift-openvino-ir"
 
 
 def export_onnx(model: nn.Module, out_dir: Union[str, Path], exemplar_size: int = 127,
@@ -108,7 +110,7 @@ def export_onnx(model: nn.Module, out_dir: Union[str, Path], exemplar_size: int 
     finally:
         model.train(was_training)
     description = {
-        "format": "hift-onnx",
+        "format": ONNX_FORMAT,
         "opset": OPSET,
         "layout_version": LAYOUT_VERSION,
         "template": {"file": "template.onnx", "input": {"template": [1, 3, exemplar_size, exemplar_size]},
@@ -126,6 +128,22 @@ def export_onnx(model: nn.Module, out_dir: Union[str, Path], exemplar_size: int 
     }
     write_text_atomic(out_dir / MANIFEST, json.dumps(description, indent=2) + "\n")
     return paths
+
+
+def record_openvino_ir(out_dir: Union[str, Path], files: Dict[str, Dict[str, str]], openvino_version: str) -> dict:
+    """Name the OpenVINO IR of each graph (``files``: {"template"|"search": {"xml": name, "bin":
+    name}}) in ``out_dir``'s manifest and mark its format ``hift-openvino-ir``; the ONNX entries stay,
+    so onnxruntime still runs the folder. Returns the manifest written."""
+    from hift.io.atomic import write_text_atomic
+
+    path = Path(out_dir) / MANIFEST
+    description = json.loads(path.read_text())
+    description["format"] = IR_FORMAT
+    description["openvino_version"] = openvino_version
+    for branch, names in files.items():
+        description[branch]["ir"] = dict(names)
+    write_text_atomic(path, json.dumps(description, indent=2) + "\n")
+    return description
 
 
 def _config_dict(model) -> dict:

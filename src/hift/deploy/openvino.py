@@ -86,8 +86,7 @@ class OpenVinoBackend(TrackerBackend):
             self.template_model = core.compile_model(str(template_path), "CPU", settings)
             self.search_model = core.compile_model(str(search_path), "CPU", settings)
         except Exception as error:  # OpenVINO raises its own exception types
-            reason = str(error).splitlines()[0][:160] if str(error) else type(error).__name__
-            raise HiftError(f"{search_path}: OpenVINO cannot compile the graph ({reason})") from None
+            raise HiftError(f"{search_path}: OpenVINO cannot compile the graph ({_first_line(error)})") from None
         self.template_path, self.search_path = Path(template_path), Path(search_path)
         self.feature_origin, self.feature_stride = feature_origin, feature_stride
         self.output_names = [output.get_any_name() for output in self.search_model.outputs]
@@ -157,19 +156,89 @@ def make_openvino_backend(model, threads: Optional[int] = None, directory: Optio
     return backend
 
 
+def export_openvino_ir(model, out_dir: Union[str, Path], tracker_params: Optional[dict] = None,
+                       onnx_paths: Optional[Dict[str, Path]] = None) -> Dict[str, Path]:
+    """Write the two ONNX graphs of :func:`hift.deploy.onnx_export.export_onnx` into ``out_dir``
+    (``onnx_paths``: those it already wrote there) and beside them their OpenVINO IR
+    (``template.xml``/``.bin``, ``search.xml``/``.bin``, float32 weights), and name the IR in the
+    manifest; returns {"template": xml path, "search": xml path}.
+
+    The IR is what OpenVINO reads without its ONNX frontend's conversion; the ONNX graphs stay for
+    onnxruntime and for programs without OpenVINO."""
+    ov = require_openvino()
+    from hift.deploy.onnx_export import export_onnx, record_openvino_ir
+
+    if onnx_paths is None:
+        onnx_paths = export_onnx(model, out_dir, tracker_params=tracker_params)
+    written, files = {}, {}
+    for branch, onnx_path in onnx_paths.items():
+        try:
+            graph = ov.convert_model(str(onnx_path))
+        except Exception as error:  # OpenVINO raises its own exception types
+            raise HiftError(f"{onnx_path}: OpenVINO cannot convert the graph ({_first_line(error)})") from None
+        written[branch] = _save_ir(ov, graph, onnx_path.with_suffix(".xml"))
+        files[branch] = {"xml": written[branch].name, "bin": written[branch].with_suffix(".bin").name}
+    record_openvino_ir(out_dir, files, ov.__version__)
+    return written
+
+
+def _save_ir(ov, graph, xml_path: Path) -> Path:
+    """Save ``graph`` as ``xml_path`` and its ``.bin`` (float32 weights: OpenVINO would store
+    float16 by default), written in a temporary folder beside them and renamed into place, the
+    weights first, so that no reader meets an ``.xml`` without its ``.bin``."""
+    import os
+    import tempfile
+
+    try:
+        with tempfile.TemporaryDirectory(prefix=f".{xml_path.stem}-ir-", dir=xml_path.parent) as folder:
+            staged = Path(folder) / xml_path.name
+            ov.save_model(graph, str(staged), compress_to_fp16=False)
+            os.replace(staged.with_suffix(".bin"), xml_path.with_suffix(".bin"))
+            os.replace(staged, xml_path)
+    except OSError as error:
+        raise InputError(f"{xml_path}: cannot write the OpenVINO IR ({error.strerror or error})") from None
+    return xml_path
+
+
+def _first_line(error: Exception) -> str:
+    """The first line of ``error``'s message (at most 160 characters), or its type's name."""
+    return str(error).splitlines()[0][:160] if str(error).strip() else type(error).__name__
+
+
+def exported_graphs(directory: Union[str, Path], manifest: dict) -> Tuple[Path, Path]:
+    """(template, search) graph paths of an exported folder as its manifest names them: the
+    OpenVINO IR ``.xml`` files where the manifest names IR (``hift export --format openvino``),
+    else the ONNX graphs. InputError naming the first named file (``.xml``, ``.bin`` or ``.onnx``)
+    that is missing."""
+    directory = Path(directory)
+    graphs, needed = [], []
+    for branch in ("template", "search"):
+        entry = manifest.get(branch) or {}
+        ir = entry.get("ir")
+        if ir:
+            graphs.append(directory / ir.get("xml", f"{branch}.xml"))
+            needed += [graphs[-1], directory / ir.get("bin", f"{branch}.bin")]
+        else:
+            graphs.append(directory / entry.get("file", f"{branch}.onnx"))
+            needed.append(graphs[-1])
+    for path in needed:
+        if not path.is_file():
+            raise InputError(f"{path}: not found in the exported folder (the manifest {MANIFEST} names it)")
+    return graphs[0], graphs[1]
+
+
 def load_exported_openvino(directory: Union[str, Path], threads: Optional[int] = None):
     """(backend, the manifest's tracker parameters or None) of a folder ``hift export --format
-    onnx`` wrote, its graphs compiled by OpenVINO and placed on the crop as the manifest says."""
+    onnx|openvino`` wrote: its IR (where the manifest names IR) or ONNX graphs compiled by OpenVINO
+    and placed on the crop as the manifest says."""
     directory = Path(directory)
     try:
         manifest = json.loads((directory / MANIFEST).read_text())
     except (OSError, ValueError) as error:
         raise InputError(f"{directory / MANIFEST}: cannot read the export manifest ({error})") from None
-    template = directory / manifest.get("template", {}).get("file", "template.onnx")
-    search = directory / manifest.get("search", {}).get("file", "search.onnx")
-    for path in (template, search):
-        if not path.is_file():
-            raise InputError(f"{path}: not found in the exported folder")
+    if not isinstance(manifest, dict):
+        raise InputError(f"{directory / MANIFEST}: not an export manifest (expected a JSON object)")
+    template, search = exported_graphs(directory, manifest)
     backend = OpenVinoBackend(template, search, threads, feature_origin=manifest.get("search_feature_origin"),
                               feature_stride=manifest.get("feature_stride", 8))
     backend.directory = directory
