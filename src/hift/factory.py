@@ -22,11 +22,11 @@ from typing import Any, Mapping, Optional, Sequence, Union
 from hift.errors import InputError
 
 #: the backend names (``hift.deploy.registry.BACKEND_BUILDERS`` holds their builders)
-BACKEND_NAMES = ("auto", "eager", "fused", "onnxruntime", "openvino", "int8")
+BACKEND_NAMES = ("auto", "eager", "fused", "onnxruntime", "openvino", "int8", "tensorrt")
 #: the fastest of fused, onnxruntime and openvino for the model on this machine, measured once (deploy/auto.py)
 DEFAULT_BACKEND = "auto"
 #: the backends that run an exported ONNX folder (auto runs one with onnxruntime)
-EXPORTED_BACKENDS = ("onnxruntime", "openvino", "int8")
+EXPORTED_BACKENDS = ("onnxruntime", "openvino", "int8", "tensorrt")
 
 
 def parse_params(items) -> dict:
@@ -116,9 +116,14 @@ def _exported_tracker(folder: str, backend: str, device: str, overrides: dict, w
     if backend not in EXPORTED_BACKENDS:
         raise InputError(f"{folder}: an exported ONNX folder runs with --backend onnxruntime or int8 (or openvino), "
                          f"not {backend}")
-    if device not in ("auto", "cpu"):
+    if backend == "tensorrt":  # the GPU's: its own checks of the extra and the device
+        from hift.deploy.tensorrt import load_exported_tensorrt
+        from hift.tracking.device import resolve_device
+
+        runtime, stored = load_exported_tensorrt(folder, resolve_device(device))
+    elif device not in ("auto", "cpu"):
         raise InputError(f"the {backend} backend runs on the CPU only here (use --device cpu)")
-    if backend == "openvino":
+    elif backend == "openvino":
         from hift.deploy.openvino import load_exported_openvino
 
         runtime, stored = load_exported_openvino(folder, threads=threads)

@@ -10,6 +10,7 @@ from typing import Callable, Dict, Optional, Union
 import torch
 
 from hift.deploy.backends import EagerBackend, FusedBackend, make_onnx_backend
+from hift.deploy.tensorrt import make_tensorrt_backend
 from hift.errors import InputError
 from hift.tracking.backend import TrackerBackend
 
@@ -39,6 +40,7 @@ BACKEND_BUILDERS: Dict[str, Callable[[torch.nn.Module, torch.device, Optional[in
     "onnxruntime": partial(_onnx_on_cpu, "onnxruntime"),
     "int8": partial(_onnx_on_cpu, "int8"),
     "openvino": partial(_onnx_on_cpu, "openvino"),
+    "tensorrt": make_tensorrt_backend,
     "auto": lambda model, device, threads: _fastest(model, device, threads),
 }
 BACKENDS = tuple(BACKEND_BUILDERS)
