@@ -92,3 +92,26 @@ def test_track_runs_an_exported_folder_with_openvino(exported, tmp_path):
     assert main(["track", str(tmp_path), "--init", "100,80,40,30", "--weights", str(exported), "--device", "cpu",
                  "--backend", "openvino", "--out", str(out)]) == 0
     assert len(out.read_text().splitlines()) == 4
+
+
+def test_bench_times_any_list_of_backends_interleaved_in_one_run():
+    from itertools import groupby
+
+    from hift.deploy.bench import run_bench
+    from hift.factory import build_tracker
+
+    calls = []
+
+    def recording(model, backend, **kwargs):  # each search step says which backend ran it
+        tracker = build_tracker(model, backend=backend, **kwargs)
+        predict = tracker.backend.predict
+        tracker.backend.predict = lambda *a, **k: calls.append(backend) or predict(*a, **k)
+        return tracker
+
+    result = run_bench(recording, backend="fused", compare=["onnxruntime", "openvino"], frames=2, repeats=2,
+                       threads=1, progress=False)
+    assert result["backend"] == "fused" and [c["backend"] for c in result["compared"]] == ["onnxruntime", "openvino"]
+    for other in result["compared"]:
+        assert len(other["fps_runs"]) == 2 and other["ratio"] == pytest.approx(result["fps"] / other["fps"]["median"])
+    # the warm-up pass, then each repeat runs every backend in turn
+    assert [name for name, _ in groupby(calls)] == ["fused", "onnxruntime", "openvino"] * 3

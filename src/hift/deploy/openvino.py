@@ -9,6 +9,10 @@ fuses the depth-wise blocks of the shipped EfficientNet-Lite0 model better. Comp
 (default: torch's thread count, so ``--threads`` governs every engine) and float32 inference
 precision (on CPUs with AMX the plugin would otherwise choose bfloat16, a different arithmetic).
 
+``hift export --format openvino`` writes the graphs' OpenVINO IR (``.xml``/``.bin``) beside them
+and names it in the manifest (:func:`export_openvino_ir`); an exported folder with IR is compiled
+from the IR, which skips OpenVINO's ONNX conversion (:func:`load_exported_openvino`).
+
 Compiled blobs are cached by OpenVINO (its ``CACHE_DIR``, which keys them by graph, plugin
 version and compile settings) under ``$HIFT_CACHE_DIR/openvino/<CPU model>``; the ONNX graphs
 themselves share the onnxruntime backend's cache (``$HIFT_CACHE_DIR/onnx/<model fingerprint>``).
