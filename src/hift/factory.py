@@ -114,7 +114,7 @@ def _exported_tracker(folder: str, backend: str, device: str, overrides: dict, w
 
     backend = "onnxruntime" if backend == "auto" else backend
     if backend not in EXPORTED_BACKENDS:
-        raise InputError(f"{folder}: an exported ONNX folder runs with --backend onnxruntime or int8 (or openvino), "
+        raise InputError(f"{folder}: an exported ONNX folder runs with --backend onnxruntime or int8 (or openvino, tensorrt), "
                          f"not {backend}")
     if backend == "tensorrt":  # the GPU's: its own checks of the extra and the device
         from hift.deploy.tensorrt import load_exported_tensorrt
