@@ -260,3 +260,23 @@ def test_hift_track_with_tensorrt_absent_is_one_line_exit_2(random_checkpoint, t
                  "--backend", "tensorrt", "--out", str(tmp_path / "boxes.txt")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "tensorrt' extra" in err[0], err
+
+
+def test_tensorrt_tracks_the_reference_sequence_near_eager_on_a_gpu(published_model, module_cache):
+    # runs where a GPU and the tensorrt extra are present (scripts/gpu_speed.sh's machine); FP16
+    # engines are not held to the float32 backends' 5e-4 px: half a pixel on a 41 x 28 px target
+    pytest.importorskip("tensorrt", reason="the 'tensorrt' extra is not installed")
+    if not torch.cuda.is_available():
+        pytest.skip("needs a CUDA GPU")
+    from conftest import shared_path, track_reference_sequence
+    from hift.deploy.backends import EagerBackend
+    from hift.tracking.tracker import HiFTTracker
+
+    frames = np.load(shared_path("reference", "sequence.npz"))["frames"]
+    outputs = json.loads(shared_path("reference", "tracker_outputs.json").read_text())
+    engines = trt_backend.make_tensorrt_backend(published_model.to("cuda"), "cuda")
+    got, _ = track_reference_sequence(HiFTTracker(backend=engines), frames, outputs)
+    want, _ = track_reference_sequence(HiFTTracker(backend=EagerBackend(published_model.to("cpu"))), frames, outputs)
+    distance = float(np.abs(np.array(got) - np.array(want)).max())
+    print(f"tensorrt fp16: boxes within {distance:.2e} px of eager float32")
+    assert distance <= 0.5

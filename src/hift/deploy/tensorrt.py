@@ -24,6 +24,7 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+from functools import lru_cache
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 
@@ -213,10 +214,16 @@ class TensorRTBackend(TrackerBackend):
         return Prediction(*(outputs[name][0] for name in OUTPUT_NAMES), features)
 
 
+@lru_cache(maxsize=None)
+def _logger(trt):
+    """The process's one TensorRT logger (warnings and errors), shared by builders and runtimes."""
+    return trt.Logger(trt.Logger.WARNING)
+
+
 def build_engine_bytes(trt, graph_path: Union[str, Path], precision: str = PRECISION) -> bytes:
     """A serialized TensorRT engine of the ONNX graph ``graph_path``, FP16 allowed (``precision``
     ``fp16``) or float32 only (``fp32``)."""
-    logger = trt.Logger(trt.Logger.WARNING)
+    logger = _logger(trt)
     builder = trt.Builder(logger)
     network = builder.create_network(0)  # explicit batch: the graphs' shapes are fixed
     parser = trt.OnnxParser(network, logger)
@@ -247,7 +254,7 @@ def tensorrt_runner(trt, graph_path: Path, device: torch.device, precision: str 
     built (minutes for the search graph) and cached."""
     gpu = f"{torch.cuda.get_device_name(device)} sm{''.join(map(str, torch.cuda.get_device_capability(device)))}"
     path = engine_cache_path(graph_path, gpu, trt.__version__, precision)
-    runtime = trt.Runtime(trt.Logger(trt.Logger.WARNING))
+    runtime = trt.Runtime(_logger(trt))
     with torch.cuda.device(device):
         engine, _ = load_or_build(path, lambda: build_engine_bytes(trt, graph_path, precision),
                                   runtime.deserialize_cuda_engine)
