@@ -92,6 +92,21 @@ def test_a_manifest_naming_a_missing_ir_file_is_one_line_exit_2(ir_folder, tmp_p
     assert not (tmp_path / "boxes.txt").exists()
 
 
+def test_a_damaged_ir_file_is_one_line_naming_it(ir_folder, tmp_path):
+    from hift.deploy.openvino import load_exported_openvino
+    from hift.errors import HiftError
+
+    folder = tmp_path / "exported"
+    shutil.copytree(ir_folder, folder, copy_function=os.link)
+    (folder / "template.xml").unlink()
+    (folder / "template.xml").write_text("<net")  # cut short
+    with pytest.raises(HiftError) as raised:
+        load_exported_openvino(folder, threads=1)
+    message = str(raised.value)
+    assert message.startswith(f"{folder / 'template.xml'}: OpenVINO cannot compile the graph (") and "\n" not in message
+    assert "Exception from" not in message  # OpenVINO's source locations are left out
+
+
 def test_format_openvino_without_the_extra_fails_before_the_model_loads(tmp_path, capsys, monkeypatch):
     import hift.io.checkpoint
     from hift.cli.main import main

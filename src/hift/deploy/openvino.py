@@ -86,11 +86,7 @@ class OpenVinoBackend(TrackerBackend):
         if cache:
             core.set_property({"CACHE_DIR": str(blob_cache_dir())})
         settings = compile_settings(threads)
-        try:
-            self.template_model = core.compile_model(str(template_path), "CPU", settings)
-            self.search_model = core.compile_model(str(search_path), "CPU", settings)
-        except Exception as error:  # OpenVINO raises its own exception types
-            raise HiftError(f"{search_path}: OpenVINO cannot compile the graph ({_first_line(error)})") from None
+        self.template_model, self.search_model = (_compile(core, path, settings) for path in (template_path, search_path))
         self.template_path, self.search_path = Path(template_path), Path(search_path)
         self.feature_origin, self.feature_stride = feature_origin, feature_stride
         self.output_names = [output.get_any_name() for output in self.search_model.outputs]
@@ -134,6 +130,14 @@ class OpenVinoBackend(TrackerBackend):
         outputs = self._search_outputs(search_patch)
         features = [outputs[name] for name in SEARCH_FEATURE_NAMES] if with_features else None
         return Prediction(*(outputs[name][0] for name in OUTPUT_NAMES), features)
+
+
+def _compile(core, path: Union[str, Path], settings: Dict[str, object]):
+    """``path``'s graph (ONNX or IR ``.xml``) compiled for the CPU; HiftError naming it where OpenVINO cannot."""
+    try:
+        return core.compile_model(str(path), "CPU", settings)
+    except Exception as error:  # OpenVINO raises its own exception types
+        raise HiftError(f"{path}: OpenVINO cannot compile the graph ({_first_line(error)})") from None
 
 
 def _tensor(array: np.ndarray):
@@ -205,8 +209,11 @@ def _save_ir(ov, graph, xml_path: Path) -> Path:
 
 
 def _first_line(error: Exception) -> str:
-    """The first line of ``error``'s message (at most 160 characters), or its type's name."""
-    return str(error).splitlines()[0][:160] if str(error).strip() else type(error).__name__
+    """The first line of ``error``'s message that says something (at most 160 characters; OpenVINO
+    begins with ``Exception from <source file>:<line>:`` lines), or the error type's name."""
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    telling = [line for line in lines if not re.fullmatch(r"Exception from \S+:\d+:", line)]
+    return (telling or lines or [type(error).__name__])[0][:160]
 
 
 def exported_graphs(directory: Union[str, Path], manifest: dict) -> Tuple[Path, Path]:
