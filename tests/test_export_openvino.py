@@ -46,6 +46,7 @@ def test_the_manifest_names_the_ir_and_keeps_the_onnx_graphs(ir_folder):
 def test_the_ir_tracks_like_the_onnx_graphs_and_eager(ir_folder, published_model):
     from hift.deploy.backends import EagerBackend
     from hift.deploy.openvino import OpenVinoBackend, load_exported_openvino
+    from hift.factory import build_tracker
     from hift.tracking.tracker import HiFTTracker
 
     sequence = np.load(shared_path("reference", "sequence.npz"))["frames"]
@@ -53,6 +54,8 @@ def test_the_ir_tracks_like_the_onnx_graphs_and_eager(ir_folder, published_model
     from_ir, params = load_exported_openvino(ir_folder, threads=2)
     assert from_ir.template_path.name == "template.xml" and from_ir.search_path.name == "search.xml"
     assert from_ir.offers_search_features and params is not None
+    built = build_tracker(str(ir_folder), backend="openvino", threads=2).backend  # the factory's way there
+    assert isinstance(built, OpenVinoBackend) and built.search_path == ir_folder / "search.xml"
     from_onnx = OpenVinoBackend(ir_folder / "template.onnx", ir_folder / "search.onnx", threads=2,
                                 feature_origin=published_model.search_feature_origin)
     boxes = {name: np.array(track_reference_sequence(HiFTTracker(backend=backend), sequence, outputs)[0])
