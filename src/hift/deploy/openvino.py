@@ -9,6 +9,10 @@ fuses the depth-wise blocks of the shipped EfficientNet-Lite0 model better. Comp
 (default: torch's thread count, so ``--threads`` governs every engine) and float32 inference
 precision (on CPUs with AMX the plugin would otherwise choose bfloat16, a different arithmetic).
 
+``hift export --format openvino`` writes the graphs' OpenVINO IR (``.xml``/``.bin``) beside them
+and names it in the manifest (:func:`export_openvino_ir`); an exported folder with IR is compiled
+from the IR, which skips OpenVINO's ONNX conversion (:func:`load_exported_openvino`).
+
 Compiled blobs are cached by OpenVINO (its ``CACHE_DIR``, which keys them by graph, plugin
 version and compile settings) under ``$HIFT_CACHE_DIR/openvino/<CPU model>``; the ONNX graphs
 themselves share the onnxruntime backend's cache (``$HIFT_CACHE_DIR/onnx/<model fingerprint>``).
@@ -82,12 +86,7 @@ class OpenVinoBackend(TrackerBackend):
         if cache:
             core.set_property({"CACHE_DIR": str(blob_cache_dir())})
         settings = compile_settings(threads)
-        try:
-            self.template_model = core.compile_model(str(template_path), "CPU", settings)
-            self.search_model = core.compile_model(str(search_path), "CPU", settings)
-        except Exception as error:  # OpenVINO raises its own exception types
-            reason = str(error).splitlines()[0][:160] if str(error) else type(error).__name__
-            raise HiftError(f"{search_path}: OpenVINO cannot compile the graph ({reason})") from None
+        self.template_model, self.search_model = (_compile(core, path, settings) for path in (template_path, search_path))
         self.template_path, self.search_path = Path(template_path), Path(search_path)
         self.feature_origin, self.feature_stride = feature_origin, feature_stride
         self.output_names = [output.get_any_name() for output in self.search_model.outputs]
@@ -133,6 +132,14 @@ class OpenVinoBackend(TrackerBackend):
         return Prediction(*(outputs[name][0] for name in OUTPUT_NAMES), features)
 
 
+def _compile(core, path: Union[str, Path], settings: Dict[str, object]):
+    """``path``'s graph (ONNX or IR ``.xml``) compiled for the CPU; HiftError naming it where OpenVINO cannot."""
+    try:
+        return core.compile_model(str(path), "CPU", settings)
+    except Exception as error:  # OpenVINO raises its own exception types
+        raise HiftError(f"{path}: OpenVINO cannot compile the graph ({_first_line(error)})") from None
+
+
 def _tensor(array: np.ndarray):
     """An OpenVINO tensor sharing ``array``'s memory (no copy)."""
     return require_openvino().Tensor(array, shared_memory=True)
@@ -157,19 +164,92 @@ def make_openvino_backend(model, threads: Optional[int] = None, directory: Optio
     return backend
 
 
+def export_openvino_ir(model, out_dir: Union[str, Path], tracker_params: Optional[dict] = None,
+                       onnx_paths: Optional[Dict[str, Path]] = None) -> Dict[str, Path]:
+    """Write the two ONNX graphs of :func:`hift.deploy.onnx_export.export_onnx` into ``out_dir``
+    (``onnx_paths``: those it already wrote there) and beside them their OpenVINO IR
+    (``template.xml``/``.bin``, ``search.xml``/``.bin``, float32 weights), and name the IR in the
+    manifest; returns {"template": xml path, "search": xml path}.
+
+    The IR is what OpenVINO reads without its ONNX frontend's conversion; the ONNX graphs stay for
+    onnxruntime and for programs without OpenVINO."""
+    ov = require_openvino()
+    from hift.deploy.onnx_export import export_onnx, record_openvino_ir
+
+    if onnx_paths is None:
+        onnx_paths = export_onnx(model, out_dir, tracker_params=tracker_params)
+    written, files = {}, {}
+    for branch, onnx_path in onnx_paths.items():
+        try:
+            graph = ov.convert_model(str(onnx_path))
+        except Exception as error:  # OpenVINO raises its own exception types
+            raise HiftError(f"{onnx_path}: OpenVINO cannot convert the graph ({_first_line(error)})") from None
+        written[branch] = _save_ir(ov, graph, onnx_path.with_suffix(".xml"))
+        files[branch] = {"xml": written[branch].name, "bin": written[branch].with_suffix(".bin").name}
+    record_openvino_ir(out_dir, files, ov.__version__)
+    return written
+
+
+def _save_ir(ov, graph, xml_path: Path) -> Path:
+    """Save ``graph`` as ``xml_path`` and its ``.bin`` (float32 weights: OpenVINO would store
+    float16 by default), written in a temporary folder beside them and renamed into place, the
+    weights first, so that no reader meets an ``.xml`` without its ``.bin``."""
+    import os
+    import tempfile
+
+    try:
+        with tempfile.TemporaryDirectory(prefix=f".{xml_path.stem}-ir-", dir=xml_path.parent) as folder:
+            staged = Path(folder) / xml_path.name
+            ov.save_model(graph, str(staged), compress_to_fp16=False)
+            os.replace(staged.with_suffix(".bin"), xml_path.with_suffix(".bin"))
+            os.replace(staged, xml_path)
+    except OSError as error:
+        raise InputError(f"{xml_path}: cannot write the OpenVINO IR ({error.strerror or error})") from None
+    return xml_path
+
+
+def _first_line(error: Exception) -> str:
+    """The first line of ``error``'s message that says something (at most 160 characters; OpenVINO
+    begins with ``Exception from <source file>:<line>:`` lines), or the error type's name."""
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    telling = [line for line in lines if not re.fullmatch(r"Exception from \S+:\d+:", line)]
+    return (telling or lines or [type(error).__name__])[0][:160]
+
+
+def exported_graphs(directory: Union[str, Path], manifest: dict) -> Tuple[Path, Path]:
+    """(template, search) graph paths of an exported folder as its manifest names them: the
+    OpenVINO IR ``.xml`` files where the manifest names IR (``hift export --format openvino``),
+    else the ONNX graphs. InputError naming the first named file (``.xml``, ``.bin`` or ``.onnx``)
+    that is missing."""
+    directory = Path(directory)
+    graphs, needed = [], []
+    for branch in ("template", "search"):
+        entry = manifest.get(branch) or {}
+        ir = entry.get("ir")
+        if ir:
+            graphs.append(directory / ir.get("xml", f"{branch}.xml"))
+            needed += [graphs[-1], directory / ir.get("bin", f"{branch}.bin")]
+        else:
+            graphs.append(directory / entry.get("file", f"{branch}.onnx"))
+            needed.append(graphs[-1])
+    for path in needed:
+        if not path.is_file():
+            raise InputError(f"{path}: not found in the exported folder (the manifest {MANIFEST} names it)")
+    return graphs[0], graphs[1]
+
+
 def load_exported_openvino(directory: Union[str, Path], threads: Optional[int] = None):
     """(backend, the manifest's tracker parameters or None) of a folder ``hift export --format
-    onnx`` wrote, its graphs compiled by OpenVINO and placed on the crop as the manifest says."""
+    onnx|openvino`` wrote: its IR (where the manifest names IR) or ONNX graphs compiled by OpenVINO
+    and placed on the crop as the manifest says."""
     directory = Path(directory)
     try:
         manifest = json.loads((directory / MANIFEST).read_text())
     except (OSError, ValueError) as error:
         raise InputError(f"{directory / MANIFEST}: cannot read the export manifest ({error})") from None
-    template = directory / manifest.get("template", {}).get("file", "template.onnx")
-    search = directory / manifest.get("search", {}).get("file", "search.onnx")
-    for path in (template, search):
-        if not path.is_file():
-            raise InputError(f"{path}: not found in the exported folder")
+    if not isinstance(manifest, dict):
+        raise InputError(f"{directory / MANIFEST}: not an export manifest (expected a JSON object)")
+    template, search = exported_graphs(directory, manifest)
     backend = OpenVinoBackend(template, search, threads, feature_origin=manifest.get("search_feature_origin"),
                               feature_stride=manifest.get("feature_stride", 8))
     backend.directory = directory
