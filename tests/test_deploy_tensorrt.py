@@ -255,9 +255,11 @@ def test_hift_track_with_tensorrt_absent_is_one_line_exit_2(random_checkpoint, t
     from hift.cli.main import main
 
     monkeypatch.setitem(sys.modules, "tensorrt", None)
-    cv2.imwrite(str(tmp_path / "0000.png"), np.zeros((120, 160, 3), np.uint8))
-    code = main(["track", str(tmp_path), "--init", "50,40,30,20", "--weights", str(random_checkpoint),
-                 "--backend", "tensorrt", "--out", str(tmp_path / "boxes.txt")])
+    frames = tmp_path / "frames"  # the boxes go beside the frame folder: nothing is written into an input
+    frames.mkdir()
+    cv2.imwrite(str(frames / "0000.png"), np.zeros((120, 160, 3), np.uint8))
+    code = main(["track", str(frames), "--init", "50,40,30,20", "--weights", str(random_checkpoint),
+                 "--backend", "tensorrt", "--boxes", str(tmp_path / "boxes.txt")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "tensorrt' extra" in err[0], err
 

@@ -88,7 +88,7 @@ def test_a_manifest_naming_a_missing_ir_file_is_one_line_exit_2(ir_folder, tmp_p
 
     cv2.imwrite(str(frames / "0000.png"), np.zeros((120, 160, 3), np.uint8))
     code = main(["track", str(frames), "--init", "50,40,30,20", "--weights", str(folder), "--backend", "openvino",
-                 "--device", "cpu", "--out", str(tmp_path / "boxes.txt")])
+                 "--device", "cpu", "--boxes", str(tmp_path / "boxes.txt")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1, err
     assert str(folder / missing) in err[0] and "not found" in err[0] and "Traceback" not in err[0]

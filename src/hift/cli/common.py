@@ -24,6 +24,15 @@ def set_threads(threads: Optional[int]) -> None:
     cv2.setNumThreads(threads)
 
 
+BACKEND_HELP = ("auto (default: the fastest of fused, onnxruntime and openvino measured here, cached), fused "
+                "(the exact fast path), eager (plain PyTorch), onnxruntime, openvino, int8, or tensorrt (a CUDA GPU)")
+
+
+def add_backend_argument(parser, hift_only: bool = False) -> None:
+    """``--backend``: how the HiFT network runs (:data:`BACKEND_HELP`); ``hift_only`` where peers are run too."""
+    parser.add_argument("--backend", default="auto", help=("hift only: " if hift_only else "") + BACKEND_HELP)
+
+
 def add_tracker_param_argument(parser) -> None:
     """``--param NAME=VALUE`` (repeatable): override a tracker parameter of the checkpoint."""
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",

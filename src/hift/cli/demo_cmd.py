@@ -14,7 +14,7 @@ SAMPLE_SIZE = (240, 320)
 
 
 def add_parser(subparsers):
-    from hift.cli.common import add_tracker_param_argument
+    from hift.cli.common import add_backend_argument, add_tracker_param_argument
     from hift.io.display import SHOW_HELP
     from hift.io.overlay import OVERLAY_HELP, OVERLAYS
 
@@ -33,8 +33,7 @@ def add_parser(subparsers):
     parser.add_argument("--weights", help="checkpoint instead of the shipped model")
     parser.add_argument("--device", default="auto", help="auto, cpu or cuda")
     parser.add_argument("--threads", type=int, help="CPU threads")
-    parser.add_argument("--backend", default="auto", help="auto (default: the fastest of fused, onnxruntime and openvino measured here, cached), fused (the exact fast path), "
-                        "eager, onnxruntime, openvino or int8")
+    add_backend_argument(parser)
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     add_tracker_param_argument(parser)
     return parser

@@ -137,17 +137,18 @@ def importable(module: str) -> Tuple[bool, str]:
 
 
 def backend_lines() -> List[str]:
-    """One line per backend (and openvino, which hift does not use): importable or why not."""
+    """One line per backend: importable, or why not and which extra installs it."""
     checks = [("fused", "hift.deploy.fuse", "torch", ""), ("eager", "torch", "torch", ""),
               ("onnxruntime", "onnxruntime", "onnxruntime", "the onnx extra"),
               ("int8", "onnxruntime.quantization", "onnxruntime", "the onnx extra"),
-              ("openvino", "openvino", "openvino", "not a hift backend")]
+              ("openvino", "openvino", "openvino", "the openvino extra"),
+              ("tensorrt", "tensorrt", "tensorrt", "the tensorrt extra and a CUDA GPU")]
     lines = []
     for name, module, distribution, note in checks:
         ok, why = importable(module)
         version = installed_version(distribution) if ok else None
         state = f"yes ({distribution} {version})" if ok else f"no ({why})"
-        lines.append(f"backend {name}: {state}" + (f"; {note}" if note and not ok or name == "openvino" else ""))
+        lines.append(f"backend {name}: {state}" + (f"; {note}" if note and not ok else ""))
     return lines
 
 

@@ -15,7 +15,7 @@ from hift.tracking.peers import TRACKERS
 
 
 def add_parser(subparsers):
-    from hift.cli.common import add_segments_argument, add_tracker_param_argument
+    from hift.cli.common import add_backend_argument, add_segments_argument, add_tracker_param_argument
     from hift.cli.peer_options import add_peer_arguments, tracker_lines
     from hift.cli.vocabulary import CommaList
     from hift.evaluation.benchmarks import DATASETS
@@ -35,8 +35,7 @@ def add_parser(subparsers):
                         "with several trackers, the prefix of each one's folder, NAME-<tracker>")
     parser.add_argument("--weights", help="HiFT checkpoint (hift only; default: the shipped model, if any)")
     parser.add_argument("--device", default="auto", help="hift only: auto (CUDA when present), cpu or cuda")
-    parser.add_argument("--backend", default="auto", help="hift only: auto (default: the fastest of fused, onnxruntime and openvino measured here, cached), fused (the exact fast "
-                        "path), eager (plain PyTorch), onnxruntime, openvino or int8")
+    add_backend_argument(parser, hift_only=True)
     add_tracker_param_argument(parser)
     parser.add_argument("--sequences", action="append", metavar="A,B",
                         help="only these sequences (comma-separated, may repeat)")

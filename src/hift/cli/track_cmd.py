@@ -14,7 +14,7 @@ SOURCE_HELP = ("video file, folder of frames (sorted by name; a folder holding i
 
 
 def add_parser(subparsers):
-    from hift.cli.common import add_tracker_param_argument
+    from hift.cli.common import add_backend_argument, add_tracker_param_argument
     from hift.cli.vocabulary import folder_or_old_file
     from hift.io.display import SHOW_HELP
     from hift.io.overlay import OVERLAY_HELP, OVERLAYS
@@ -43,8 +43,7 @@ def add_parser(subparsers):
     parser.add_argument("--show", action="store_true", help=SHOW_HELP)
     parser.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
     parser.add_argument("--threads", type=int, help="CPU threads for PyTorch and OpenCV")
-    parser.add_argument("--backend", default="auto", help="auto (default: the fastest of fused, onnxruntime and openvino measured here, cached), fused (the exact fast path), "
-                        "eager (plain PyTorch), onnxruntime, openvino or int8")
+    add_backend_argument(parser)
     add_tracker_param_argument(parser)
     parser.add_argument("--skip-bad-frames", action="store_true",
                         help="repeat the last box for frames that do not decode (counted) instead of stopping")
