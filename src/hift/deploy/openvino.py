@@ -24,6 +24,7 @@ from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
+from hift.deploy.auto import free_cores, threads_beside_load
 from hift.deploy.onnx_export import FEATURE_NAMES, MANIFEST, OUTPUT_NAMES, SEARCH_FEATURE_NAMES
 from hift.errors import HiftError, InputError
 from hift.tracking.backend import Prediction, TrackerBackend
@@ -56,15 +57,18 @@ def blob_cache_dir() -> Path:
     return cache_dir() / "openvino" / (re.sub(r"[^A-Za-z0-9._-]+", "_", cpu_model()).strip("_") or "cpu")
 
 
-def compile_settings(threads: Optional[int] = None) -> Dict[str, object]:
-    """OpenVINO CPU compile settings: latency hint, ``threads`` inference threads (default:
-    torch's thread count), float32 precision."""
+def compile_settings(threads: Optional[int] = None, free_cores: Optional[float] = None) -> Dict[str, object]:
+    """OpenVINO CPU compile settings: latency hint, float32 precision, ``threads`` inference threads
+    (default: torch's thread count) or fewer when only ``free_cores`` cores are free
+    (:func:`hift.deploy.auto.threads_beside_load`: OpenVINO's threads wait for each other without
+    giving their core away, so beside busy programs one thread keeps more of its speed), and
+    threads not pinned to cores (a pinned thread waits for its own core while another is idle)."""
     if threads is None:
         import torch
 
         threads = torch.get_num_threads()
-    return {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": int(threads),
-            "INFERENCE_PRECISION_HINT": "f32"}
+    return {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": threads_beside_load(int(threads), free_cores),
+            "INFERENCE_PRECISION_HINT": "f32", "ENABLE_CPU_PINNING": False}
 
 
 class OpenVinoBackend(TrackerBackend):
@@ -81,7 +85,7 @@ class OpenVinoBackend(TrackerBackend):
         core = ov.Core()
         if cache:
             core.set_property({"CACHE_DIR": str(blob_cache_dir())})
-        settings = compile_settings(threads)
+        settings = compile_settings(threads, free_cores())
         try:
             self.template_model = core.compile_model(str(template_path), "CPU", settings)
             self.search_model = core.compile_model(str(search_path), "CPU", settings)
