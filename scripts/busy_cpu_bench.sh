@@ -67,10 +67,11 @@ cli.share_cpu_fairly()  # as `hift` does, before torch loads
 settings = os.environ.get("BUSY_OV_SETTINGS")
 if settings:
     import hift.deploy.openvino as ov
-    def replaced(threads=None, _settings=json.loads(settings)):
+    fixed = json.loads(settings)
+    def replaced(threads=None, free_cores=None):  # free_cores ignored: the settings are fixed
         import torch
         count = int(threads or torch.get_num_threads())
-        return {k: (count if v == "T" else v) for k, v in _settings.items()}
+        return {key: (count if value == "T" else value) for key, value in fixed.items()}
     ov.compile_settings = replaced
 sys.exit(cli.main(sys.argv[1:]))
 '
