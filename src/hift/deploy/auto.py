@@ -11,15 +11,16 @@ torch, threads) plus the model's architecture (class and config: weights do not 
 speed) and the candidate set. One line on stderr says which
 backend was chosen. An explicit ``--backend`` never comes here. On a GPU, ``auto`` is ``fused``.
 
-Threads beside other programs: OpenVINO's worker threads (oneTBB) wait for each other between the
-graph's layers without giving their core away, so when another program takes one of the two cores,
-every layer waits for the thread it preempted (beside two busy processes on 2 cores the 2-thread
-OpenVINO backend kept 0.27-0.30 of its quiet FPS, BENCHMARKS.md S18, below the half a fair share
-would leave). :func:`free_cores` counts the cores this process may use that are idle or running
-only niced (background) work, over :data:`FREE_CORES_WINDOW_S` at start, and
-:func:`threads_beside_load` gives OpenVINO no more inference threads than that (at least one): on
-a quiet machine the requested count, beside busy programs one thread, which never waits for a
-preempted partner.
+Threads beside other programs: OpenVINO splits each layer of the graph over its inference threads
+and starts the next layer when the last thread is done. Beside busy programs the partner thread
+often waits in the run queue behind one of them, and every layer waits for it: on the 2-core EPYC
+beside two busy processes the 2-thread backend took the CPU time per search step that one thread
+takes (it does not spin: 1% of its samples in oneTBB), but 2 to 3.6 times the context switches and
+1.3 to 1.4 times the wall time (BENCHMARKS.md S19). :func:`free_cores` counts the cores this
+process may use that are idle or running only niced (background) work, over
+:data:`FREE_CORES_WINDOW_S` at start, and :func:`threads_beside_load` gives OpenVINO no more
+inference threads than that (at least one): on a quiet machine the requested count, beside busy
+programs one thread, which runs whenever it is scheduled.
 """
 
 from __future__ import annotations
