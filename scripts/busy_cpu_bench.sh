@@ -7,12 +7,14 @@
 # Each round runs every variant in each condition back to back (interleaved, so drift in the
 # machine's other load touches all of them alike):
 #   quiet  nothing added;
-#   busy   beside two busy processes (`python -c "while 1: pass"`, nice 0);
+#   busy1  beside one busy process (`python -c "while 1: pass"`, nice 0);
+#   busy   beside two busy processes (nice 0);
 #   nice   beside two busy processes at nice 19 (like a background training run).
 # One run is `hift bench --threads 2 --frames 40 --repeats 3` (its median FPS); this script's own
 # busy processes are ended by their ids on exit. The summary ($OUT_DIR/summary.txt) gives per
-# variant the median over rounds of: FPS per condition, busy/quiet and nice/quiet ratios (each
-# round's pair), and quiet FPS against the `openvino_prev` variant of the same round.
+# variant the median over rounds of: FPS per condition, its ratio to quiet (each round's pair),
+# and quiet FPS against the `openvino_prev` variant of the same round. runs.txt has one line per
+# run: round, variant, condition, FPS, 1-minute load average before it, OpenVINO inference threads.
 #
 # Variants (VARIANTS to pick some, space separated; CONDITIONS likewise):
 #   default        the library as it is (`--backend openvino`, its compile_settings)
@@ -30,7 +32,7 @@ cd "$(dirname "$0")/.."
 OUT_DIR=${1:-busy_cpu_bench_out}
 ROUNDS=${2:-3}
 VARIANTS=${VARIANTS:-"default openvino_prev pin_off threads1 part_auto part_static streams1 ht_off fused"}
-CONDITIONS=${CONDITIONS:-"quiet busy nice"}
+CONDITIONS=${CONDITIONS:-"quiet busy1 busy nice"}
 BENCH_ARGS=(bench --threads 2 --frames 40 --repeats 3 --quiet)
 PYTHON=${PYTHON:-python}
 export PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
@@ -59,20 +61,24 @@ backend_of() {
   case "$1" in fused) echo fused ;; auto) echo auto ;; *) echo openvino ;; esac
 }
 
-# runs `hift ARGS` with compile_settings replaced by $BUSY_OV_SETTINGS (JSON) when it is set
+# runs `hift ARGS` with compile_settings replaced by $BUSY_OV_SETTINGS (JSON) when it is set, and
+# says the inference threads OpenVINO was compiled with
 RUNNER='
 import json, os, sys
 from hift.cli import main as cli
 cli.share_cpu_fairly()  # as `hift` does, before torch loads
-settings = os.environ.get("BUSY_OV_SETTINGS")
-if settings:
-    import hift.deploy.openvino as ov
-    fixed = json.loads(settings)
-    def replaced(threads=None, free_cores=None):  # free_cores ignored: the settings are fixed
+import hift.deploy.openvino as ov
+settings, library = os.environ.get("BUSY_OV_SETTINGS"), ov.compile_settings
+def replaced(threads=None, free_cores=None):
+    if settings:  # fixed settings: free_cores ignored
         import torch
         count = int(threads or torch.get_num_threads())
-        return {key: (count if value == "T" else value) for key, value in fixed.items()}
-    ov.compile_settings = replaced
+        chosen = {key: (count if value == "T" else value) for key, value in json.loads(settings).items()}
+    else:
+        chosen = library(threads, free_cores)
+    print("busy_cpu_bench: openvino threads", chosen.get("INFERENCE_NUM_THREADS"), file=sys.stderr)
+    return chosen
+ov.compile_settings = replaced
 sys.exit(cli.main(sys.argv[1:]))
 '
 
@@ -83,16 +89,16 @@ stop_load() {
   LOAD_PIDS=()
 }
 trap stop_load EXIT
-start_load() {  # $1: nice level of the two busy processes
+start_load() {  # $1: nice level of the busy processes, $2: how many
   local i
-  for i in 1 2; do nice -n "$1" "$PYTHON" -c "while 1: pass" & LOAD_PIDS+=($!); done
+  for i in $(seq 1 "$2"); do nice -n "$1" "$PYTHON" -c "while 1: pass" & LOAD_PIDS+=($!); done
   sleep 1
 }
 
 for round in $(seq 1 "$ROUNDS"); do
   for variant in $VARIANTS; do
     for condition in $CONDITIONS; do
-      case "$condition" in busy) start_load 0 ;; nice) start_load 19 ;; esac
+      case "$condition" in busy1) start_load 0 1 ;; busy) start_load 0 2 ;; nice) start_load 19 2 ;; esac
       json="$OUT_DIR/r${round}_${variant}_${condition}.json"
       read -r load1 _ < /proc/loadavg
       if HIFT_CACHE_DIR="$(cache_of "$variant")" BUSY_OV_SETTINGS="$(settings_of "$variant")" \
@@ -103,7 +109,8 @@ for round in $(seq 1 "$ROUNDS"); do
         fps=nan
       fi
       stop_load
-      echo "$round $variant $condition $fps $load1" | tee -a "$OUT_DIR/runs.txt"
+      ov_threads=$(grep -o "openvino threads [0-9]*" "$OUT_DIR/r${round}_${variant}_${condition}.log" | tail -1 | awk '{print $3}')
+      echo "$round $variant $condition $fps $load1 ${ov_threads:--}" | tee -a "$OUT_DIR/runs.txt"
     done
   done
 done
@@ -114,7 +121,7 @@ import collections, math, statistics, sys
 runs = collections.defaultdict(dict)  # (round, variant) -> {condition: fps}
 order = []
 for line in open(sys.argv[1]):
-    round_, variant, condition, fps, _load = line.split()
+    round_, variant, condition, fps = line.split()[:4]
     runs[(round_, variant)][condition] = float(fps)
     if variant not in order:
         order.append(variant)
@@ -128,10 +135,10 @@ lines = [f"rounds: {len(rounds)}; medians over rounds; ratios are each round's p
 for variant in order:
     per = [runs.get((r, variant), {}) for r in rounds]
     fields = []
-    for condition in ("quiet", "busy", "nice"):
+    for condition in ("quiet", "busy1", "busy", "nice"):
         if any(condition in p for p in per):
             fields.append(f"{condition} {median([p.get(condition, float('nan')) for p in per]):.2f} FPS")
-    for condition in ("busy", "nice"):
+    for condition in ("busy1", "busy", "nice"):
         ratios = [p[condition] / p["quiet"] for p in per if condition in p and p.get("quiet")]
         if ratios:
             fields.append(f"{condition}/quiet {median(ratios):.2f} ({', '.join(f'{x:.2f}' for x in ratios)})")
