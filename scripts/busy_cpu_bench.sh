@@ -10,6 +10,9 @@
 #   busy1  beside one busy process (`python -c "while 1: pass"`, nice 0);
 #   busy   beside two busy processes (nice 0);
 #   nice   beside two busy processes at nice 19 (like a background training run).
+# With STEPS=1 it times instead the OpenVINO search step alone for STEP_SECONDS (default 10) and
+# writes steps.txt: round, variant, condition, wall ms, CPU ms (all threads) and context switches
+# per step (the CPU time shows whether threads spin, the switches how often they wait).
 # One run is `hift bench --threads 2 --frames 40 --repeats 3` (its median FPS); this script's own
 # busy processes are ended by their ids on exit. The summary ($OUT_DIR/summary.txt) gives per
 # variant the median over rounds of: FPS per condition, its ratio to quiet (each round's pair),
@@ -61,9 +64,9 @@ backend_of() {
   case "$1" in fused) echo fused ;; auto) echo auto ;; *) echo openvino ;; esac
 }
 
-# runs `hift ARGS` with compile_settings replaced by $BUSY_OV_SETTINGS (JSON) when it is set, and
-# says the inference threads OpenVINO was compiled with
-RUNNER='
+# PRELUDE: compile_settings replaced by $BUSY_OV_SETTINGS (JSON) when it is set, and
+# says the inference threads OpenVINO was compiled with; BENCH_RUNNER runs `hift ARGS` after it
+PRELUDE='
 import json, os, sys
 from hift.cli import main as cli
 cli.share_cpu_fairly()  # as `hift` does, before torch loads
@@ -79,7 +82,36 @@ def replaced(threads=None, free_cores=None):
     print("busy_cpu_bench: openvino threads", chosen.get("INFERENCE_NUM_THREADS"), file=sys.stderr)
     return chosen
 ov.compile_settings = replaced
-sys.exit(cli.main(sys.argv[1:]))
+'
+BENCH_RUNNER="$PRELUDE"$'\n''sys.exit(cli.main(sys.argv[1:]))'
+# the search step alone, for STEP_SECONDS: wall and CPU milliseconds and context switches per step
+STEP_RUNNER="$PRELUDE"'
+import glob, time
+import numpy as np
+from hift.deploy.bench import load_bench_model
+
+def switches():
+    total = 0
+    for path in glob.glob("/proc/self/task/*/status"):
+        try:
+            total += sum(int(line.split()[1]) for line in open(path) if "ctxt_switches" in line)
+        except OSError:
+            pass
+    return total
+
+backend = ov.make_openvino_backend(load_bench_model(None)[0], threads=int(sys.argv[1]))
+rng = np.random.default_rng(0)
+backend.set_template(backend.template(rng.integers(0, 256, (127, 127, 3), dtype=np.uint8)))
+search = rng.integers(0, 256, (287, 287, 3), dtype=np.uint8)
+backend.predict(search)
+steps, end = 0, time.time() + float(sys.argv[2])
+wall, cpu, switched = time.perf_counter(), time.process_time(), switches()
+while time.time() < end:
+    backend.predict(search)
+    steps += 1
+wall, cpu, switched = time.perf_counter() - wall, time.process_time() - cpu, switches() - switched
+used = backend.search_model.get_property("INFERENCE_NUM_THREADS")
+print(f"{1e3 * wall / steps:.1f} {1e3 * cpu / steps:.1f} {switched / steps:.0f} threads {used}")
 '
 
 LOAD_PIDS=()
@@ -95,6 +127,21 @@ start_load() {  # $1: nice level of the busy processes, $2: how many
   sleep 1
 }
 
+if [ "${STEPS:-0}" = 1 ]; then  # the search step alone (OpenVINO variants), not hift bench
+  for round in $(seq 1 "$ROUNDS"); do
+    for variant in $VARIANTS; do
+      [ "$(backend_of "$variant")" = openvino ] || continue
+      for condition in $CONDITIONS; do
+        case "$condition" in busy1) start_load 0 1 ;; busy) start_load 0 2 ;; nice) start_load 19 2 ;; esac
+        step=$(BUSY_OV_SETTINGS="$(settings_of "$variant")" "$PYTHON" -c "$STEP_RUNNER" 2 "${STEP_SECONDS:-10}" 2>/dev/null | tail -1)
+        stop_load
+        echo "$round $variant $condition $step" | tee -a "$OUT_DIR/steps.txt"
+      done
+    done
+  done
+  exit 0
+fi
+
 for round in $(seq 1 "$ROUNDS"); do
   for variant in $VARIANTS; do
     for condition in $CONDITIONS; do
@@ -102,7 +149,7 @@ for round in $(seq 1 "$ROUNDS"); do
       json="$OUT_DIR/r${round}_${variant}_${condition}.json"
       read -r load1 _ < /proc/loadavg
       if HIFT_CACHE_DIR="$(cache_of "$variant")" BUSY_OV_SETTINGS="$(settings_of "$variant")" \
-         "$PYTHON" -c "$RUNNER" "${BENCH_ARGS[@]}" --backend "$(backend_of "$variant")" --json "$json" \
+         "$PYTHON" -c "$BENCH_RUNNER" "${BENCH_ARGS[@]}" --backend "$(backend_of "$variant")" --json "$json" \
          > "$OUT_DIR/r${round}_${variant}_${condition}.log" 2>&1; then
         fps=$("$PYTHON" -c "import json,sys; print(json.load(open(sys.argv[1]))['fps'])" "$json")
       else
