@@ -12,15 +12,15 @@ speed) and the candidate set. One line on stderr says which
 backend was chosen. An explicit ``--backend`` never comes here. On a GPU, ``auto`` is ``fused``.
 
 Threads beside other programs: OpenVINO splits each layer of the graph over its inference threads
-and starts the next layer when the last thread is done. Beside busy programs the partner thread
-often waits in the run queue behind one of them, and every layer waits for it: on the 2-core EPYC
-beside two busy processes the 2-thread backend took the CPU time per search step that one thread
-takes (it does not spin: 1% of its samples in oneTBB), but 2 to 3.6 times the context switches and
-1.3 to 1.4 times the wall time (BENCHMARKS.md S19). :func:`free_cores` counts the cores this
-process may use that are idle or running only niced (background) work, over
+and starts the next layer when the last thread is done; a thread that is done waits for the
+others, spinning a while, then sleeping. Beside busy programs the partner thread often waits in
+the run queue behind one of them, and every layer waits for it: on the 2-core EPYC beside two busy
+processes the 2-thread search step took 1.3-1.4 times the wall time of one thread, 1.4-1.5 times
+its CPU time and 5 times its context switches (BENCHMARKS.md S20). :func:`free_cores` counts the
+cores this process may use that are idle or running only niced (background) work, over
 :data:`FREE_CORES_WINDOW_S` at start, and :func:`threads_beside_load` gives OpenVINO no more
 inference threads than that (at least one): on a quiet machine the requested count, beside busy
-programs one thread, which runs whenever it is scheduled.
+programs one thread, which waits for no partner.
 """
 
 from __future__ import annotations
