@@ -11,16 +11,17 @@ torch, threads) plus the model's architecture (class and config: weights do not 
 speed) and the candidate set. One line on stderr says which
 backend was chosen. An explicit ``--backend`` never comes here. On a GPU, ``auto`` is ``fused``.
 
-Threads beside other programs: OpenVINO splits each layer of the graph over its inference threads
-and starts the next layer when the last thread is done; a thread that is done waits for the
-others, spinning a while, then sleeping. Beside busy programs the partner thread often waits in
-the run queue behind one of them, and every layer waits for it: on the 2-core EPYC beside two busy
-processes the 2-thread search step took 1.3-1.4 times the wall time of one thread, 1.4-1.5 times
-its CPU time and 5 times its context switches (BENCHMARKS.md S20). :func:`free_cores` counts the
-cores this process may use that are idle or running only niced (background) work, over
-:data:`FREE_CORES_WINDOW_S` at start, and :func:`threads_beside_load` gives OpenVINO no more
-inference threads than that (at least one): on a quiet machine the requested count, beside busy
-programs one thread, which waits for no partner.
+Threads beside other programs: OpenVINO's CPU plugin pins each inference thread to one core while
+it infers (``ENABLE_CPU_PINNING``, on by default: on the 2-core EPYC the calling thread ran on core
+0 only and its worker on core 1 only, as ``/proc`` showed during inference) and splits every layer
+over the threads, starting the next when the last is done. Beside busy programs a pinned thread
+waits for its own core even when the other one is free, and every layer waits for that thread
+(BENCHMARKS.md S20 times the search step each way). So
+:func:`hift.deploy.openvino.compile_settings` turns pinning off, and :func:`threads_beside_load`
+gives OpenVINO no more inference threads than :func:`free_cores` finds (the cores this process may
+use that are idle or running only niced work, over :data:`FREE_CORES_WINDOW_S` at start), at least
+one: on a quiet machine the requested count; beside busy programs one thread, which waits for no
+partner.
 """
 
 from __future__ import annotations

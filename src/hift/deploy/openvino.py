@@ -58,11 +58,11 @@ def blob_cache_dir() -> Path:
 
 
 def compile_settings(threads: Optional[int] = None, free_cores: Optional[float] = None) -> Dict[str, object]:
-    """OpenVINO CPU compile settings: latency hint, float32 precision, ``threads`` inference threads
-    (default: torch's thread count) or fewer when only ``free_cores`` cores are free
-    (:func:`hift.deploy.auto.threads_beside_load`: every layer waits for its last thread, which beside
-    busy programs waits for a core, so there one thread keeps more of its speed), and
-    threads not pinned to cores (a pinned thread waits for its own core while another is idle)."""
+    """OpenVINO CPU compile settings: latency hint, float32 precision, threads not pinned to cores
+    (a pinned thread waits for its own core beside busy programs while another core is free), and
+    ``threads`` inference threads (default: torch's thread count), fewer when only ``free_cores``
+    cores are free (:func:`hift.deploy.auto.threads_beside_load`: every layer waits for its last
+    thread, so beside busy programs one thread keeps more of its speed)."""
     if threads is None:
         import torch
 
