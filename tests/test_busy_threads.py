@@ -105,3 +105,58 @@ def test_the_openvino_backend_compiles_with_the_free_cores_it_finds(monkeypatch,
         openvino_backend.OpenVinoBackend(tmp_path / "missing_template.onnx", tmp_path / "missing_search.onnx",
                                          threads=2, cache=False)
     assert seen == [(2, 0.3)]
+
+
+def _allowed_cores_of_threads():
+    """{Cpus_allowed_list of each of this process's threads} now (Linux /proc)."""
+    import glob
+
+    seen = set()
+    for path in glob.glob("/proc/self/task/*/status"):
+        try:
+            seen.update(line.split(":", 1)[1].strip() for line in open(path) if line.startswith("Cpus_allowed_list"))
+        except OSError:  # a thread that ended meanwhile
+            pass
+    return seen
+
+
+def test_openvino_threads_may_run_on_every_allowed_core_while_inferring(tmp_path, monkeypatch):
+    """OpenVINO's default pins each inference thread to one core while it infers; compiled with
+    compile_settings no thread is narrowed (sampled from /proc while the search graph runs)."""
+    import os
+    import threading
+
+    import numpy as np
+    import torch
+
+    pytest.importorskip("openvino")
+    if not os.path.exists("/proc/self/task") or len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("needs Linux /proc and two usable cores")
+    from hift.deploy.openvino import make_openvino_backend
+    from hift.models.hift import build_model
+
+    import hift.deploy.openvino as openvino_backend
+
+    monkeypatch.setenv("HIFT_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(openvino_backend, "free_cores", lambda: None)  # two threads, however busy the machine
+    torch.manual_seed(0)
+    backend = make_openvino_backend(build_model().eval(), threads=2)
+    rng = np.random.default_rng(0)
+    backend.set_template(backend.template(rng.integers(0, 256, (127, 127, 3), dtype=np.uint8)))
+    search = rng.integers(0, 256, (287, 287, 3), dtype=np.uint8)
+    before = _allowed_cores_of_threads()
+    seen, done = set(), threading.Event()
+
+    def watch():
+        while not done.is_set():
+            seen.update(_allowed_cores_of_threads())
+
+    watcher = threading.Thread(target=watch)
+    watcher.start()
+    try:
+        for _ in range(10):
+            backend.predict(search)
+    finally:
+        done.set()
+        watcher.join()
+    assert len(before) == 1 and seen == before, (before, seen)
