@@ -28,6 +28,7 @@ from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
+from hift.deploy.auto import free_cores, threads_beside_load
 from hift.deploy.onnx_export import FEATURE_NAMES, MANIFEST, OUTPUT_NAMES, SEARCH_FEATURE_NAMES
 from hift.errors import HiftError, InputError
 from hift.tracking.backend import Prediction, TrackerBackend
@@ -60,15 +61,18 @@ def blob_cache_dir() -> Path:
     return cache_dir() / "openvino" / (re.sub(r"[^A-Za-z0-9._-]+", "_", cpu_model()).strip("_") or "cpu")
 
 
-def compile_settings(threads: Optional[int] = None) -> Dict[str, object]:
-    """OpenVINO CPU compile settings: latency hint, ``threads`` inference threads (default:
-    torch's thread count), float32 precision."""
+def compile_settings(threads: Optional[int] = None, free_cores: Optional[float] = None) -> Dict[str, object]:
+    """OpenVINO CPU compile settings: latency hint, float32 precision, threads not pinned to cores
+    (a pinned thread waits for its own core beside busy programs while another core is free), and
+    ``threads`` inference threads (default: torch's thread count), fewer when only ``free_cores``
+    cores are free (:func:`hift.deploy.auto.threads_beside_load`: every layer waits for its last
+    thread, so beside busy programs one thread keeps more of its speed)."""
     if threads is None:
         import torch
 
         threads = torch.get_num_threads()
-    return {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": int(threads),
-            "INFERENCE_PRECISION_HINT": "f32"}
+    return {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": threads_beside_load(int(threads), free_cores),
+            "INFERENCE_PRECISION_HINT": "f32", "ENABLE_CPU_PINNING": False}
 
 
 class OpenVinoBackend(TrackerBackend):
@@ -85,7 +89,7 @@ class OpenVinoBackend(TrackerBackend):
         core = ov.Core()
         if cache:
             core.set_property({"CACHE_DIR": str(blob_cache_dir())})
-        settings = compile_settings(threads)
+        settings = compile_settings(threads, free_cores())
         self.template_model, self.search_model = (_compile(core, path, settings) for path in (template_path, search_path))
         self.template_path, self.search_path = Path(template_path), Path(search_path)
         self.feature_origin, self.feature_stride = feature_origin, feature_stride
