@@ -1,11 +1,11 @@
 """OpenVINO's threads beside busy programs: free cores read from /proc/stat (idle, iowait and niced
 time free; this process's own time free), the inference threads no more than the free cores, at
-least one, and never pinned (hift.deploy.auto, hift.deploy.openvino.compile_settings). Fake
+least one, and never pinned (hift.deploy.cpu_load, hift.deploy.openvino.compile_settings). Fake
 /proc/stat texts here; no timing."""
 
 import pytest
 
-from hift.deploy import auto
+from hift.deploy import cpu_load
 from hift.errors import HiftError
 from hift.deploy.openvino import compile_settings
 
@@ -25,14 +25,14 @@ def _reader(*texts):
 
 def _free(before, after, own=(0.0, 0.0), cpus=None):
     own = list(own)
-    return auto.free_cores(window_s=0.0, read_stat=_reader(_stat(before), _stat(after)), sleep=lambda s: None,
+    return cpu_load.free_cores(window_s=0.0, read_stat=_reader(_stat(before), _stat(after)), sleep=lambda s: None,
                            own_seconds=lambda: own.pop(0), cpus=cpus)
 
 
 def test_cpu_ticks_count_idle_iowait_and_niced_time_as_free():
-    free, total = auto.cpu_ticks(_stat({0: (10, 20, 5, 30, 2, 3), 1: (1, 0, 0, 0, 0, 0)}))
+    free, total = cpu_load.cpu_ticks(_stat({0: (10, 20, 5, 30, 2, 3), 1: (1, 0, 0, 0, 0, 0)}))
     assert free == {0: 52, 1: 0} and total == {0: 70, 1: 1}
-    free, total = auto.cpu_ticks(_stat({0: (10, 20, 5, 30, 2, 3), 1: (1, 0, 0, 0, 0, 0)}), cpus={1})
+    free, total = cpu_load.cpu_ticks(_stat({0: (10, 20, 5, 30, 2, 3), 1: (1, 0, 0, 0, 0, 0)}), cpus={1})
     assert free == {1: 0} and total == {1: 1}
 
 
@@ -51,14 +51,14 @@ def test_free_cores_of_a_quiet_a_busy_and_a_background_loaded_machine():
 
 
 def test_this_process_own_work_counts_as_free(monkeypatch):
-    monkeypatch.setattr(auto, "_ticks_per_second", lambda: 100.0)
-    monkeypatch.setattr(auto, "_nice_level", lambda: 0)
+    monkeypatch.setattr(cpu_load, "_ticks_per_second", lambda: 100.0)
+    monkeypatch.setattr(cpu_load, "_nice_level", lambda: 0)
     start = {0: (100, 0, 0, 100, 0, 0), 1: (100, 0, 0, 100, 0, 0)}
     # our own frame reader thread took 0.12 s = 12 ticks of core 0: that core is ours to use
     after = {0: (112, 0, 0, 100, 0, 0), 1: (100, 0, 0, 112, 0, 0)}
     assert _free(start, after, own=(1.0, 1.12)) == pytest.approx(2.0)
     # a niced process's own time is already in the nice column: not counted twice
-    monkeypatch.setattr(auto, "_nice_level", lambda: 10)
+    monkeypatch.setattr(cpu_load, "_nice_level", lambda: 10)
     after = {0: (100, 12, 0, 100, 0, 0), 1: (100, 0, 0, 112, 0, 0)}
     assert _free(start, after, own=(1.0, 1.12)) == pytest.approx(2.0)
 
@@ -67,7 +67,7 @@ def test_free_cores_is_unknown_where_proc_stat_cannot_be_read():
     def unreadable():
         raise OSError("no /proc")
 
-    assert auto.free_cores(window_s=0.0, read_stat=unreadable, sleep=lambda s: None) is None
+    assert cpu_load.free_cores(window_s=0.0, read_stat=unreadable, sleep=lambda s: None) is None
     assert _free({}, {}) is None
 
 
@@ -76,7 +76,7 @@ def test_free_cores_is_unknown_where_proc_stat_cannot_be_read():
     (4, 4.0, 4), (4, 2.7, 3), (4, 0.2, 1), (1, 0.0, 1), (8, 16.0, 8),
 ])
 def test_inference_threads_are_the_free_cores_at_most_the_ones_asked(threads, free, expected):
-    assert auto.threads_beside_load(threads, free) == expected
+    assert cpu_load.threads_beside_load(threads, free) == expected
     settings = compile_settings(threads, free)
     assert settings["INFERENCE_NUM_THREADS"] == expected
 

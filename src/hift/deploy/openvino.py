@@ -28,7 +28,7 @@ from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from hift.deploy.auto import free_cores, threads_beside_load
+from hift.deploy.cpu_load import free_cores, threads_beside_load
 from hift.deploy.onnx_export import FEATURE_NAMES, MANIFEST, OUTPUT_NAMES, SEARCH_FEATURE_NAMES
 from hift.errors import HiftError, InputError
 from hift.tracking.backend import Prediction, TrackerBackend
@@ -65,7 +65,7 @@ def compile_settings(threads: Optional[int] = None, free_cores: Optional[float] 
     """OpenVINO CPU compile settings: latency hint, float32 precision, threads not pinned to cores
     (a pinned thread waits for its own core beside busy programs while another core is free), and
     ``threads`` inference threads (default: torch's thread count), fewer when only ``free_cores``
-    cores are free (:func:`hift.deploy.auto.threads_beside_load`: every layer waits for its last
+    cores are free (:func:`hift.deploy.cpu_load.threads_beside_load`: every layer waits for its last
     thread, so beside busy programs one thread keeps more of its speed)."""
     if threads is None:
         import torch
