@@ -156,7 +156,8 @@ for round in $(seq 1 "$ROUNDS"); do
         fps=nan
       fi
       stop_load
-      ov_threads=$(grep -o "openvino threads [0-9]*" "$OUT_DIR/r${round}_${variant}_${condition}.log" | tail -1 | awk '{print $3}')
+      # (no such line for the fused backend: grep finds nothing, which is not an error here)
+      ov_threads=$({ grep -o "openvino threads [0-9]*" "$OUT_DIR/r${round}_${variant}_${condition}.log" || true; } | tail -1 | awk '{print $3}')
       echo "$round $variant $condition $fps $load1 ${ov_threads:--}" | tee -a "$OUT_DIR/runs.txt"
     done
   done
