@@ -289,7 +289,7 @@ def test_every_variant_runs_fused_like_eager(variant):
 
 def test_unknown_backend_is_an_input_error():
     with pytest.raises(InputError, match="unknown backend"):
-        make_backend("tensorrt", build_model(), "cpu")
+        make_backend("tvm", build_model(), "cpu")
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (none here)")

@@ -47,8 +47,8 @@ def test_params_go_over_the_checkpoint_and_name_where_they_came_from(checkpoint)
         build_tracker(checkpoint, backend="eager", device="cpu", params=["nope=1"])
     with pytest.raises(InputError, match=r"^tracker parameters: unknown tracker parameter 'nope'"):
         HiFTTracker.from_checkpoint(checkpoint, device="cpu", nope=1)
-    with pytest.raises(InputError, match="unknown backend 'tensorrt'"):
-        build_tracker(checkpoint, backend="tensorrt", device="cpu")
+    with pytest.raises(InputError, match="unknown backend 'tvm'"):
+        build_tracker(checkpoint, backend="tvm", device="cpu")
 
 
 def test_a_model_in_memory_runs_with_the_published_parameters_unless_told():
