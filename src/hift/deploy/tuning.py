@@ -6,7 +6,7 @@ step (:func:`measure_algorithms`, kept only when it stays within a few times the
 kernel's rounding error, :func:`choose_algorithm`); the layers that take most of the time are
 then chosen again in place (:func:`choose_in_place`). Because rounding errors compound through
 the network, the whole search step is then checked against float64 and choices are undone until
-it is as accurate as the direct kernels' step, within a small factor (:func:`keep_network_accuracy`).
+it is as accurate as the direct kernels' step (:func:`keep_network_accuracy`).
 Both the choices and the check's outcome are cached (:mod:`hift.deploy.tuning_cache`), as cuDNN's
 benchmark mode does, so a later run on the same machine measures nothing.
 """
@@ -212,8 +212,10 @@ def checked_network_accuracy(model: nn.Module, layers: List[Layer], search_image
                                  "network_error": layers[0][2].get("network_error")})
 
 
-# the same step with every convolution by the NCHW direct kernel (eager PyTorch's) ...
-NETWORK_ERROR_RATIO = 3.0
+# the same step with every convolution by the NCHW direct kernel (eager PyTorch's) ... (no more:
+# the published float32 vectors lie up to 6e-5 from float64 on the noise crop, and the reference
+# tests allow 1e-4 from them, so a tuned step 3x the direct kernels' 3.6e-5 failed them on an EPYC)
+NETWORK_ERROR_RATIO = 1.0
 # ... or this much, whichever is more (a step whose direct error is tiny need not be tinier).
 NETWORK_ERROR_FLOOR = 1e-5
 # Each convolution algorithm's fallback when the step is not accurate enough.

@@ -30,7 +30,7 @@ from torch import nn
 from hift.deploy.conv_algorithms import CONV_ALGORITHMS
 
 # Bump when the meaning of a cached network check or trace changes (older entries are then unused).
-STARTUP_CACHE_VERSION = 2
+STARTUP_CACHE_VERSION = 3
 
 
 def cache_dir() -> Path:
