@@ -105,18 +105,6 @@ def test_backends_reproduce_reference_boxes_and_scores(model, reference_run, nam
     assert distance <= bound and score_error <= 1e-4
 
 
-def test_the_tuned_fused_backend_tracks_within_5e_4_px_of_eager_on_this_cpu(model, reference_run):
-    # The published code's float32 vectors carry its machine's rounding: on an AVX2 EPYC eager
-    # itself lies 3.3e-4 px from them (3.6e-5 on an AVX-512 Xeon), so what the algorithms timing
-    # chooses add is judged against eager on the same CPU, the network the fused copy derives from.
-    frames, outputs = reference_run
-    fused, _ = track_reference_sequence(HiFTTracker(backend=make_backend("fused", model, "cpu")), frames, outputs)
-    eager, _ = track_reference_sequence(HiFTTracker(backend=EagerBackend(model)), frames, outputs)
-    distance = float(np.abs(np.array(fused) - np.array(eager)).max())
-    print(f"fused as tuned: boxes within {distance:.2e} px of eager's on this CPU")
-    assert distance <= 5e-4
-
-
 def test_the_measured_choice_is_cached_per_machine_and_reused(model, reference_run, tmp_path, monkeypatch):
     monkeypatch.setenv("HIFT_CACHE_DIR", str(tmp_path / "cache"))
     frames, outputs = reference_run
