@@ -277,15 +277,10 @@ def is_exported_folder(path) -> bool:
 def load_exported(directory: Union[str, Path], int8: bool = False, threads: Optional[int] = None):
     """(backend, the manifest's tracker parameters or None) of an exported folder: its graphs run by
     onnxruntime (``search_int8.onnx`` when ``int8``), placed on the crop as the manifest says."""
-    import json
-
-    from hift.deploy.onnx_export import MANIFEST
+    from hift.deploy.onnx_export import read_manifest
 
     directory = Path(directory)
-    try:
-        manifest = json.loads((directory / MANIFEST).read_text())
-    except (OSError, ValueError) as error:
-        raise InputError(f"{directory / MANIFEST}: cannot read the export manifest ({error})") from None
+    manifest = read_manifest(directory)
     search = directory / ("search_int8.onnx" if int8 else manifest.get("search", {}).get("file", "search.onnx"))
     template = directory / manifest.get("template", {}).get("file", "template.onnx")
     for path in (template, search):

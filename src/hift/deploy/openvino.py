@@ -21,7 +21,6 @@ Patches are uint8 (H, W, 3) BGR; outputs float32 numpy arrays (2, h, w), (1, h, 
 
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple, Union
@@ -29,7 +28,7 @@ from typing import Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from hift.deploy.cpu_load import free_cores, threads_beside_load
-from hift.deploy.onnx_export import FEATURE_NAMES, MANIFEST, OUTPUT_NAMES, SEARCH_FEATURE_NAMES
+from hift.deploy.onnx_export import FEATURE_NAMES, MANIFEST, OUTPUT_NAMES, SEARCH_FEATURE_NAMES, read_manifest
 from hift.errors import HiftError, InputError
 from hift.tracking.backend import Prediction, TrackerBackend
 
@@ -247,12 +246,7 @@ def load_exported_openvino(directory: Union[str, Path], threads: Optional[int] =
     onnx|openvino`` wrote: its IR (where the manifest names IR) or ONNX graphs compiled by OpenVINO
     and placed on the crop as the manifest says."""
     directory = Path(directory)
-    try:
-        manifest = json.loads((directory / MANIFEST).read_text())
-    except (OSError, ValueError) as error:
-        raise InputError(f"{directory / MANIFEST}: cannot read the export manifest ({error})") from None
-    if not isinstance(manifest, dict):
-        raise InputError(f"{directory / MANIFEST}: not an export manifest (expected a JSON object)")
+    manifest = read_manifest(directory)
     template, search = exported_graphs(directory, manifest)
     backend = OpenVinoBackend(template, search, threads, feature_origin=manifest.get("search_feature_origin"),
                               feature_stride=manifest.get("feature_stride", 8))

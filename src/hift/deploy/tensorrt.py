@@ -22,7 +22,6 @@ the first use says in one line what is missing.
 from __future__ import annotations
 
 import hashlib
-import json
 import re
 from functools import lru_cache
 from pathlib import Path
@@ -31,7 +30,7 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 import torch
 
-from hift.deploy.onnx_export import FEATURE_NAMES, MANIFEST, OUTPUT_NAMES, SEARCH_FEATURE_NAMES
+from hift.deploy.onnx_export import FEATURE_NAMES, MANIFEST, OUTPUT_NAMES, SEARCH_FEATURE_NAMES, read_manifest
 from hift.errors import HiftError, InputError
 from hift.tracking.backend import Prediction, TrackerBackend
 
@@ -298,12 +297,7 @@ def exported_onnx_graphs(directory: Union[str, Path]) -> Tuple[Path, Path, dict]
     ONNX graphs its manifest names (TensorRT builds from ONNX, not from OpenVINO's IR). InputError
     naming the manifest or the first missing graph."""
     directory = Path(directory)
-    try:
-        manifest = json.loads((directory / MANIFEST).read_text())
-    except (OSError, ValueError) as error:
-        raise InputError(f"{directory / MANIFEST}: cannot read the export manifest ({error})") from None
-    if not isinstance(manifest, dict):
-        raise InputError(f"{directory / MANIFEST}: not an export manifest (expected a JSON object)")
+    manifest = read_manifest(directory)
     paths = [directory / (manifest.get(branch) or {}).get("file", f"{branch}.onnx") for branch in ("template", "search")]
     for path in paths:
         if not path.is_file():
