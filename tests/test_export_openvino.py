@@ -8,6 +8,7 @@ import json
 import os
 import shutil
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,12 +22,18 @@ pytestmark = pytest.mark.usefixtures("module_cache")  # OpenVINO's blobs in the 
 
 @pytest.fixture(scope="module")
 def ir_folder(tmp_path_factory):
-    pytest.importorskip("openvino", reason="the 'openvino' extra is not installed")
-    from hift.cli.main import main
+    import subprocess
 
+    pytest.importorskip("openvino", reason="the 'openvino' extra is not installed")
     out = tmp_path_factory.mktemp("ir") / "exported"
     weights = shared_path("reference", "official_layout_weights.pth")
-    assert main(["export", "--format", "openvino", str(out), "--weights", str(weights), "--quiet"]) == 0
+    # its own process, as a user runs it: OpenVINO's ONNX frontend, which the conversion loads, then
+    # lives beside the onnx package's protobuf only there, not in the test process
+    src = str(Path(__file__).resolve().parents[1] / "src")
+    env = {**os.environ, "PYTHONPATH": src + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.run([sys.executable, "-m", "hift", "export", "--format", "openvino", str(out), "--weights",
+                           str(weights), "--quiet"], capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr
     return out
 
 
