@@ -71,6 +71,24 @@ def test_free_cores_is_unknown_where_proc_stat_cannot_be_read():
     assert _free({}, {}) is None
 
 
+def test_one_reading_serves_the_backends_of_a_start_up_and_a_later_one_reads_again(monkeypatch):
+    monkeypatch.setattr(cpu_load, "_last_reading", None)
+    readings, now = iter([1.0, 2.0]), [100.0]
+    measured = []
+
+    def measure():
+        measured.append(now[0])
+        return next(readings)
+
+    clock = lambda: now[0]  # noqa: E731
+    assert cpu_load.recent_free_cores(measure=measure, clock=clock) == 1.0
+    now[0] += cpu_load.FREE_CORES_REUSE_S - 1  # auto's candidate, then the chosen backend
+    assert cpu_load.recent_free_cores(measure=measure, clock=clock) == 1.0
+    now[0] += 2  # a backend built later
+    assert cpu_load.recent_free_cores(measure=measure, clock=clock) == 2.0
+    assert measured == [100.0, 100.0 + cpu_load.FREE_CORES_REUSE_S + 1]
+
+
 @pytest.mark.parametrize("threads, free, expected", [
     (2, None, 2), (2, 2.0, 2), (2, 1.6, 2), (2, 1.4, 1), (2, 1.0, 1), (2, 0.0, 1),
     (4, 4.0, 4), (4, 2.7, 3), (4, 0.2, 1), (1, 0.0, 1), (8, 16.0, 8),
@@ -93,7 +111,7 @@ def test_the_openvino_backend_compiles_with_the_free_cores_it_finds(monkeypatch,
     import hift.deploy.openvino as openvino_backend
 
     seen = []
-    monkeypatch.setattr(openvino_backend, "free_cores", lambda: 0.3)
+    monkeypatch.setattr(openvino_backend, "recent_free_cores", lambda: 0.3)
     original = openvino_backend.compile_settings
 
     def recording(threads=None, free=None):
@@ -138,7 +156,7 @@ def test_openvino_threads_may_run_on_every_allowed_core_while_inferring(tmp_path
     import hift.deploy.openvino as openvino_backend
 
     monkeypatch.setenv("HIFT_CACHE_DIR", str(tmp_path / "cache"))
-    monkeypatch.setattr(openvino_backend, "free_cores", lambda: None)  # two threads, however busy the machine
+    monkeypatch.setattr(openvino_backend, "recent_free_cores", lambda: None)  # two threads, however busy the machine
     torch.manual_seed(0)
     backend = make_openvino_backend(build_model().eval(), threads=2)
     rng = np.random.default_rng(0)

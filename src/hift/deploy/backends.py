@@ -226,39 +226,43 @@ def model_fingerprint(model: torch.nn.Module) -> str:
     return state_digest(model, repr(getattr(model, "config", None)))[:16]
 
 
-def make_onnx_backend(model: torch.nn.Module, int8: bool = False, directory: Optional[Union[str, Path]] = None,
-                      threads: Optional[int] = None, calibration_frames: Optional[int] = None):
-    """Export ``model`` to ONNX (and quantize it when ``int8``) in ``directory`` and load it into an
-    :class:`OnnxRuntimeBackend`. Without ``directory`` the graphs are cached under
-    ``$HIFT_CACHE_DIR/onnx/<model fingerprint>`` (default ``~/.cache/hift``), so that quantization
-    (about half a minute) runs once per model."""
+def exported_model_graphs(model: torch.nn.Module, directory: Optional[Union[str, Path]] = None) -> Tuple[Path, Path, Path]:
+    """(folder, template graph, search graph) of ``model`` exported to ONNX by
+    :func:`hift.deploy.onnx_export.export_onnx`: written into ``directory`` when given, otherwise
+    into the cache folder ``$HIFT_CACHE_DIR/onnx/<model fingerprint>-v<layout>`` (default
+    ``~/.cache/hift``) once per model and reused after, by every backend that runs the graphs (a
+    temporary folder when the cache cannot be written)."""
     from hift.deploy.onnx_export import export_onnx
 
+    if directory is not None:
+        paths = export_onnx(model, directory)
+        return Path(directory), paths["template"], paths["search"]
+    folder = _onnx_cache_dir() / f"{model_fingerprint(model)}-v{LAYOUT_VERSION}"
+    template_path, search_path = folder / "template.onnx", folder / "search.onnx"
+    if template_path.is_file() and search_path.is_file():
+        return folder, template_path, search_path
+    try:
+        paths = export_onnx(model, folder)
+    except InputError:
+        folder = Path(tempfile.mkdtemp(prefix="hift_onnx_"))  # cache folder not writable
+        paths = export_onnx(model, folder)
+    return folder, paths["template"], paths["search"]
+
+
+def make_onnx_backend(model: torch.nn.Module, int8: bool = False, directory: Optional[Union[str, Path]] = None,
+                      threads: Optional[int] = None, calibration_frames: Optional[int] = None):
+    """``model``'s ONNX graphs (:func:`exported_model_graphs`; quantized too when ``int8``) in an
+    :class:`OnnxRuntimeBackend`. In the cache the int8 graph is kept beside them under a name that
+    says how it was quantized, so that quantization (about half a minute) runs once per model."""
     _require_onnxruntime()
     cached = directory is None
-    if cached:
-        directory = _onnx_cache_dir() / f"{model_fingerprint(model)}-v{LAYOUT_VERSION}"
-    directory = Path(directory)
-    template_path, search_path = directory / "template.onnx", directory / "search.onnx"
-    from hift.deploy.quantize import quantization_tag
-
-    # in the cache the name says how it was quantized, so that a graph of other settings is not reused
-    int8_path = directory / (f"search_int8_{quantization_tag(model)}.onnx" if cached else "search_int8.onnx")
-    if not (cached and template_path.is_file() and search_path.is_file()):
-        try:
-            paths = export_onnx(model, directory)
-        except InputError:
-            if not cached:
-                raise
-            directory = Path(tempfile.mkdtemp(prefix="hift_onnx_"))  # cache folder not writable
-            template_path, search_path, int8_path = (directory / "template.onnx", directory / "search.onnx",
-                                                     directory / int8_path.name)
-            paths = export_onnx(model, directory)
-        template_path, search_path = paths["template"], paths["search"]
+    directory, template_path, search_path = exported_model_graphs(model, directory)
     if int8:
-        if not (cached and int8_path.is_file()):
-            from hift.deploy.quantize import quantize_search_graph
+        from hift.deploy.quantize import quantization_tag, quantize_search_graph
 
+        # in the cache the name says how it was quantized, so that a graph of other settings is not reused
+        int8_path = directory / (f"search_int8_{quantization_tag(model)}.onnx" if cached else "search_int8.onnx")
+        if not (cached and int8_path.is_file()):
             quantize_search_graph(model, search_path, int8_path, template_path=template_path,
                                   frames=calibration_frames)
         search_path = int8_path

@@ -8,7 +8,8 @@ waits for its own core even when the other one is free, and every layer waits fo
 (BENCHMARKS.md S22 times the search step each way). So
 :func:`hift.deploy.openvino.compile_settings` turns pinning off, and :func:`threads_beside_load`
 gives OpenVINO no more inference threads than :func:`free_cores` finds (the cores this process may
-use that are idle or running only niced work, over :data:`FREE_CORES_WINDOW_S` at start), at least
+use that are idle or running only niced work, over :data:`FREE_CORES_WINDOW_S` at start; one
+reading serves every backend built within :data:`FREE_CORES_REUSE_S`, :func:`recent_free_cores`), at least
 one: on a quiet machine the requested count; beside busy programs one thread, which waits for no
 partner.
 """
@@ -22,6 +23,10 @@ from typing import Callable, Dict, Optional, Tuple
 # How long free_cores watches /proc/stat: long enough for a few scheduler ticks per core (USER_HZ is
 # 100), short against the start-up.
 FREE_CORES_WINDOW_S = 0.12
+# One reading serves the backends a start-up builds (auto's candidates, then the chosen one; a list
+# of trackers), each of which would otherwise wait the window again; a backend built later reads anew.
+FREE_CORES_REUSE_S = 30.0
+_last_reading: Optional[Tuple[float, Optional[float]]] = None  # (monotonic time, free cores)
 
 
 def cpu_ticks(stat_text: str, cpus: Optional[set] = None) -> Tuple[Dict[int, int], Dict[int, int]]:
@@ -69,6 +74,17 @@ def free_cores(window_s: float = FREE_CORES_WINDOW_S, read_stat: Optional[Callab
     free = sum(after[0][cpu] - before[0][cpu] for cpu in cores)
     own_ticks = (own_after - own_before) * _ticks_per_second() if _nice_level() <= 0 else 0.0
     return min(float(len(cores)), len(cores) * (free + own_ticks) / total)
+
+
+def recent_free_cores(max_age_s: float = FREE_CORES_REUSE_S, measure: Optional[Callable[[], Optional[float]]] = None,
+                      clock: Callable[[], float] = time.monotonic) -> Optional[float]:
+    """:func:`free_cores` (or ``measure()``), measured at most once per ``max_age_s`` seconds in
+    this process: a reading younger than that is returned again."""
+    global _last_reading
+    now = clock()
+    if _last_reading is None or now - _last_reading[0] > max_age_s:
+        _last_reading = (now, (measure or free_cores)())
+    return _last_reading[1]
 
 
 def _ticks_per_second() -> float:

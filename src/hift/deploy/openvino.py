@@ -27,7 +27,7 @@ from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from hift.deploy.cpu_load import free_cores, threads_beside_load
+from hift.deploy.cpu_load import recent_free_cores, threads_beside_load
 from hift.deploy.onnx_export import FEATURE_NAMES, MANIFEST, OUTPUT_NAMES, SEARCH_FEATURE_NAMES, read_manifest
 from hift.errors import HiftError, InputError
 from hift.tracking.backend import Prediction, TrackerBackend
@@ -88,7 +88,7 @@ class OpenVinoBackend(TrackerBackend):
         core = ov.Core()
         if cache:
             core.set_property({"CACHE_DIR": str(blob_cache_dir())})
-        settings = compile_settings(threads, free_cores())
+        settings = compile_settings(threads, recent_free_cores())
         self.template_model, self.search_model = (_compile(core, path, settings) for path in (template_path, search_path))
         self.template_path, self.search_path = Path(template_path), Path(search_path)
         self.feature_origin, self.feature_stride = feature_origin, feature_stride
@@ -149,18 +149,12 @@ def _tensor(array: np.ndarray):
 
 
 def make_openvino_backend(model, threads: Optional[int] = None, directory: Optional[Union[str, Path]] = None):
-    """Export ``model`` to ONNX (cached under ``$HIFT_CACHE_DIR/onnx/<model fingerprint>``, shared
-    with the onnxruntime backend, or in ``directory``) and compile it with OpenVINO."""
+    """``model``'s ONNX graphs (:func:`hift.deploy.backends.exported_model_graphs`: cached, shared
+    with the onnxruntime backend, or in ``directory``) compiled with OpenVINO."""
     require_openvino()
-    from hift.deploy.backends import _onnx_cache_dir, model_fingerprint
-    from hift.deploy.onnx_export import LAYOUT_VERSION, export_onnx
+    from hift.deploy.backends import exported_model_graphs
 
-    cached = _onnx_cache_dir() / f"{model_fingerprint(model)}-v{LAYOUT_VERSION}"
-    folder = Path(directory) if directory is not None else cached
-    template_path, search_path = folder / "template.onnx", folder / "search.onnx"
-    if directory is not None or not (template_path.is_file() and search_path.is_file()):
-        paths = export_onnx(model, folder)
-        template_path, search_path = paths["template"], paths["search"]
+    folder, template_path, search_path = exported_model_graphs(model, directory)
     backend = OpenVinoBackend(template_path, search_path, threads, feature_origin=model.search_feature_origin,
                               feature_stride=model.feature_stride)
     backend.directory = folder

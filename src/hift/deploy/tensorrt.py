@@ -274,19 +274,14 @@ def tensorrt_backend(template_path: Path, search_path: Path, device: Union[str, 
 
 
 def make_tensorrt_backend(model, device: Union[str, torch.device] = "cuda", threads: Optional[int] = None):
-    """Export ``model`` to ONNX (cached under ``$HIFT_CACHE_DIR/onnx/<model fingerprint>``, shared
-    with the onnxruntime and openvino backends) and run it with TensorRT on ``device``; ``threads``
-    is unused (the registry's builder signature)."""
+    """``model``'s ONNX graphs (:func:`hift.deploy.backends.exported_model_graphs`: cached, shared
+    with the onnxruntime and openvino backends) run with TensorRT on ``device``; ``threads`` is
+    unused (the registry's builder signature)."""
     require_tensorrt()
     require_cuda(device)  # both before the export, which takes seconds
-    from hift.deploy.backends import _onnx_cache_dir, model_fingerprint
-    from hift.deploy.onnx_export import LAYOUT_VERSION, export_onnx
+    from hift.deploy.backends import exported_model_graphs
 
-    folder = _onnx_cache_dir() / f"{model_fingerprint(model)}-v{LAYOUT_VERSION}"
-    template_path, search_path = folder / "template.onnx", folder / "search.onnx"
-    if not (template_path.is_file() and search_path.is_file()):
-        paths = export_onnx(model, folder)
-        template_path, search_path = paths["template"], paths["search"]
+    folder, template_path, search_path = exported_model_graphs(model)
     backend = tensorrt_backend(template_path, search_path, device, model.search_feature_origin, model.feature_stride)
     backend.directory = folder
     return backend
