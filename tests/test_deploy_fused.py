@@ -3,6 +3,7 @@ published HiFT (network outputs 1e-4, tracker boxes within 5e-4 px, scores 1e-4 
 ../shared/reference) and runs any network models/ builds, every backbone and variant, with the
 same outputs as eager PyTorch."""
 
+import copy
 import json
 import typing
 
@@ -103,6 +104,40 @@ def test_backends_reproduce_reference_boxes_and_scores(model, reference_run, nam
     distance, score_error = _reference_distance(backend, frames, outputs)
     print(f"{name}: boxes within {distance:.2e} px of the reference, scores within {score_error:.1e}")
     assert distance <= bound and score_error <= 1e-4
+
+
+class _Float64Backend(EagerBackend):
+    """The network in float64: the arithmetic every float32 backend rounds (its outputs and
+    template features are handed over as float32, a rounding of 6e-8 relative)."""
+
+    def __init__(self, model):
+        super().__init__(copy.deepcopy(model).double())
+
+    def _tensor(self, patch):
+        return super()._tensor(patch).double()
+
+    def set_template(self, features):
+        self.template_features = [torch.as_tensor(np.asarray(level, dtype=np.float64)) for level in features]
+
+
+@pytest.fixture(scope="module")
+def float64_boxes(model, reference_run):
+    frames, outputs = reference_run
+    boxes, _ = track_reference_sequence(HiFTTracker(backend=_Float64Backend(model)), frames, outputs)
+    return np.array(boxes)
+
+
+@pytest.mark.parametrize("name", ["eager", "fused", "fused_direct"])
+def test_backends_track_within_5e_4_px_of_the_network_in_float64(model, reference_run, float64_boxes, name):
+    # Against the exact arithmetic rather than the published float32 boxes, which carry their own
+    # CPU's rounding (2.3e-4 px from float64 here): a float32 path that rounds otherwise (the tuned
+    # algorithms, another CPU's kernels) adds its own walk to that one, but not to this.
+    frames, outputs = reference_run
+    backend = FusedBackend(model, tune=False) if name == "fused_direct" else make_backend(name, model, "cpu")
+    boxes, _ = track_reference_sequence(HiFTTracker(backend=backend), frames, outputs)
+    distance = float(np.abs(np.array(boxes) - float64_boxes).max())
+    print(f"{name}: boxes within {distance:.2e} px of the network in float64")
+    assert distance <= 5e-4
 
 
 def test_the_measured_choice_is_cached_per_machine_and_reused(model, reference_run, tmp_path, monkeypatch):
