@@ -68,10 +68,10 @@ def test_bench_backbone_option_finds_the_shipped_model():
 
     if default_weights_path() is None:
         pytest.skip("this build ships no default model")
-    model, data, description = load_bench_model(None, "efficientnet_lite0")
+    model, data, description = load_bench_model(None, "nanotrack_v3_mobilenet")
     assert data is not None and "shipped default model" in description
     model, data, description = load_bench_model(None, "alexnet")
-    assert data is None and "random weights" in description and "the shipped model is efficientnet_lite0" in description
+    assert data is None and "random weights" in description and "the shipped model is nanotrack_v3_mobilenet" in description
 
 
 def test_bench_rejects_bad_arguments():

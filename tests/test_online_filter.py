@@ -135,11 +135,12 @@ def _moving_patch_clip(frames=12, step=(5, 3)):
 
 @pytest.fixture(scope="module")
 def shipped_model():
-    from hift.io.checkpoint import default_weights_path, load_model
+    # the shipped model whose tracker uses the filter (stride-8 levels, MODEL.md)
+    from hift.io.checkpoint import load_model, shipped_weights_path
 
-    if default_weights_path() is None:
-        pytest.skip("this build ships no default model")
-    return load_model(default_weights_path(), device="cpu")
+    if shipped_weights_path("lite0") is None:
+        pytest.skip("this build ships no EfficientNet-Lite0 model")
+    return load_model(shipped_weights_path("lite0"), device="cpu")
 
 
 def test_tracker_with_the_online_filter_follows_a_moving_target(shipped_model):

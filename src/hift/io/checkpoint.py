@@ -35,12 +35,22 @@ from hift.models.layout import is_released_layout, released_name, released_to_ou
 
 FORMAT = "hift-checkpoint"
 ARCHITECTURES = ("hift",)
-DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "hift_default.pt"
+WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
+# The models shipped inside the package, by name (MODEL.md): the default (HiFT on NanoTrack v3's
+# trunk, distilled from NanoTrack v3) and the EfficientNet-Lite0 model with the online filter.
+SHIPPED_WEIGHTS = {"default": "hift_default.pt", "lite0": "hift_lite0.pt"}
+DEFAULT_WEIGHTS = WEIGHTS_DIR / SHIPPED_WEIGHTS["default"]
+
+
+def shipped_weights_path(name: str = "default") -> Optional[Path]:
+    """The shipped model ``name`` (:data:`SHIPPED_WEIGHTS`), or None when this build lacks it."""
+    path = WEIGHTS_DIR / SHIPPED_WEIGHTS[name]
+    return path if path.is_file() else None
 
 
 def default_weights_path() -> Optional[Path]:
-    """The model shipped inside the package, or None when this build ships none."""
-    return DEFAULT_WEIGHTS if DEFAULT_WEIGHTS.is_file() else None
+    """The default model shipped inside the package, or None when this build ships none."""
+    return shipped_weights_path("default")
 
 
 def read_checkpoint(path: Union[str, Path]) -> Dict[str, Any]:
