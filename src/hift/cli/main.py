@@ -68,7 +68,7 @@ def share_cpu_fairly(environ=os.environ) -> None:
 
     libgomp's default keeps idle threads spinning for about a millisecond between parallel
     regions; beside other processes those threads take the time the working one needs. Measured
-    with ``hift bench`` of the shipped model (fused, 2 threads) on a 2-core EPYC shared with other
+    with ``hift bench`` of the EfficientNet-Lite0 model (fused, 2 threads) on a 2-core EPYC shared with other
     jobs, one interleaved run: spinning 0.34 FPS, and 0.19 beside two more busy processes; a
     10000-spin count 1.51 and 1.21; passive 2.76 and 2.53. ``hift train``'s data workers need it too."""
     if "torch" in sys.modules or "OMP_WAIT_POLICY" in environ or "GOMP_SPINCOUNT" in environ:

@@ -1,6 +1,6 @@
 """``hift bench``: speed of the tracker end to end on a fixed generated sequence.
 
-What is timed is what ``hift track`` runs: the model's own tracker parameters (the shipped model:
+What is timed is what ``hift track`` runs: the model's own tracker parameters (the Lite0 model:
 online filter and template update), or the published tracker with ``published=True``. Stages,
 in milliseconds per update, as the tracker and the backends name them (``hift.tracking.timing``;
 nothing is patched):

@@ -4,7 +4,7 @@ CPU plugin (needs the ``openvino`` extra).
 The graphs are the ones :mod:`hift.deploy.onnx_export` writes (template branch; search branch +
 head, which also returns the search crop's backbone levels for the online filter), so this
 backend computes what the ``onnxruntime`` one does, with another engine: OpenVINO's CPU plugin
-fuses the depth-wise blocks of the shipped EfficientNet-Lite0 model better. Compiled with the
+fuses the depth-wise blocks of the EfficientNet-Lite0 model (``hift_lite0.pt``) better. Compiled with the
 ``LATENCY`` hint (one request at a time, as a tracker runs), ``threads`` inference threads
 (default: torch's thread count, so ``--threads`` governs every engine) and float32 inference
 precision (on CPUs with AMX the plugin would otherwise choose bfloat16, a different arithmetic).

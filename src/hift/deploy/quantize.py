@@ -9,7 +9,7 @@ vectors; its accuracy is measured on DTB70 instead (see the issue notes).
   which stays float32 (:func:`keeps_backbone_float`). The depth-wise correlations (whose "weights"
   are the template features, an input) and everything else (LayerNorm, softmax, GroupNorm) stay
   float32. The template graph stays float32: it runs once per target.
-  Measured on the shipped EfficientNet-Lite0 model, int8 against fp32 on 48 crops of the held-out
+  Measured on the EfficientNet-Lite0 model (``hift_lite0.pt``), int8 against fp32 on 48 crops of the held-out
   selection sequences (training data; ``scripts/int8_fidelity.py``; the score peak is the cell
   with the highest foreground probability): everything quantized, the peak stays in 40% of the
   crops (mean largest change of a cell's probability 0.42); the backbone float32 and the rest
