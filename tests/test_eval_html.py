@@ -144,7 +144,8 @@ def _browse(browser, page: Path, *what):
     command = [browser, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars", "--mute-audio",
                "--force-device-scale-factor=1", "--window-size=1280,6000", "--virtual-time-budget=5000",
                *what, page.as_uri()]
-    done = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    # its own session: Chromium's helper processes stay out of the test process's group
+    done = subprocess.run(command, capture_output=True, text=True, timeout=120, start_new_session=True)
     if done.returncode != 0:
         pytest.skip(f"headless Chromium could not run here: {done.stderr.strip().splitlines()[-1:]}")
     return done.stdout
