@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from hift.cli.main import share_cpu_fairly
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 
@@ -20,12 +22,10 @@ SHARED_ENVIRONMENT = {
     "HIFT_VITTRACK_DIR": SHARED / "peers" / "vittrack",
     "HIFT_CALIBRATION_DATA": SHARED / "data",
 }
-# Idle OpenMP threads sleep instead of spinning, as in every hift command
-# (hift.cli.main.share_cpu_fairly), before torch is imported: two test workers share the cores, and
-# a spinning pool of one test takes the time the other worker's test needs. A policy set by the
-# caller is kept.
-if "GOMP_SPINCOUNT" not in os.environ:
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# Idle OpenMP threads sleep instead of spinning, as in every hift command, before torch is
+# imported: two test workers share the cores, and a spinning pool of one test takes the time the
+# other worker's test needs. A policy set by the caller is kept.
+share_cpu_fairly()
 
 for _name, _folder in SHARED_ENVIRONMENT.items():
     if _folder.is_dir():

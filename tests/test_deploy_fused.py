@@ -90,18 +90,32 @@ def test_fused_network_outputs_match_reference(model, tag):
         assert _close(got, reference), (key, np.abs(got - reference).max())
 
 
-def _reference_distance(backend, frames, outputs):
-    boxes, scores = track_reference_sequence(HiFTTracker(backend=backend), frames, outputs)
+def _reference_distance(boxes, scores, outputs):
+    """(largest box distance in px, largest score error) of a tracked run from the published one."""
     distance = float(np.abs(np.array(boxes) - np.array(outputs["boxes_xywh"][:len(boxes)])).max())
     score_error = max(abs(got - expected) for got, expected in zip(scores[1:], outputs["best_scores"][1:]))
     return distance, score_error
 
 
+@pytest.fixture(scope="module")
+def tracked(model, reference_run):
+    """``tracked(name)``: (boxes, scores) of backend ``name`` (``fused_direct``: fused on direct
+    kernels) over the reference sequence, tracked once for the module's tests."""
+    runs = {}
+
+    def run(name):
+        if name not in runs:
+            backend = FusedBackend(model, tune=False) if name == "fused_direct" else make_backend(name, model, "cpu")
+            runs[name] = track_reference_sequence(HiFTTracker(backend=backend), *reference_run)
+        return runs[name]
+
+    return run
+
+
 @pytest.mark.parametrize("name, bound", [("eager", 1e-3), ("fused", 1e-3), ("fused_direct", 5e-4)])
-def test_backends_reproduce_reference_boxes_and_scores(model, reference_run, name, bound):
-    frames, outputs = reference_run
-    backend = FusedBackend(model, tune=False) if name == "fused_direct" else make_backend(name, model, "cpu")
-    distance, score_error = _reference_distance(backend, frames, outputs)
+def test_backends_reproduce_reference_boxes_and_scores(reference_run, tracked, name, bound):
+    _, outputs = reference_run
+    distance, score_error = _reference_distance(*tracked(name), outputs)
     print(f"{name}: boxes within {distance:.2e} px of the reference, scores within {score_error:.1e}")
     assert distance <= bound and score_error <= 1e-4
 
@@ -128,13 +142,11 @@ def float64_boxes(model, reference_run):
 
 
 @pytest.mark.parametrize("name", ["eager", "fused", "fused_direct"])
-def test_backends_track_within_5e_4_px_of_the_network_in_float64(model, reference_run, float64_boxes, name):
+def test_backends_track_within_5e_4_px_of_the_network_in_float64(tracked, float64_boxes, name):
     # Against the exact arithmetic rather than the published float32 boxes, which carry their own
     # CPU's rounding (2.3e-4 px from float64 here): a float32 path that rounds otherwise (the tuned
     # algorithms, another CPU's kernels) adds its own walk to that one, but not to this.
-    frames, outputs = reference_run
-    backend = FusedBackend(model, tune=False) if name == "fused_direct" else make_backend(name, model, "cpu")
-    boxes, _ = track_reference_sequence(HiFTTracker(backend=backend), frames, outputs)
+    boxes, _ = tracked(name)
     distance = float(np.abs(np.array(boxes) - float64_boxes).max())
     print(f"{name}: boxes within {distance:.2e} px of the network in float64")
     assert distance <= 5e-4
@@ -318,7 +330,8 @@ def test_unknown_backend_is_an_input_error():
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (none here)")
 def test_fused_on_cuda_matches_eager_on_cpu(model, reference_run):
     frames, outputs = reference_run
-    distance, score_error = _reference_distance(make_backend("fused", model, "cuda"), frames, outputs)
+    tracked_run = track_reference_sequence(HiFTTracker(backend=make_backend("fused", model, "cuda")), frames, outputs)
+    distance, score_error = _reference_distance(*tracked_run, outputs)
     print(f"fused on cuda: boxes within {distance:.2e} px of the reference")
     assert distance <= 1e-3 and score_error <= 1e-4
 

@@ -71,7 +71,6 @@ MANIFEST = "hift_onnx.json"
 ONNX_FORMAT, IR_FORMAT = "hift-onnx", "hift-openvino-ir"
 
 
-
 def read_manifest(directory: Union[str, Path]) -> dict:
     """The manifest of a folder ``hift export --format onnx|openvino`` wrote; InputError (one
     line naming the file) when it cannot be read or is not a JSON object."""
@@ -83,6 +82,7 @@ def read_manifest(directory: Union[str, Path]) -> dict:
     if not isinstance(manifest, dict):
         raise InputError(f"{path}: not an export manifest (expected a JSON object)")
     return manifest
+
 
 def export_onnx(model: nn.Module, out_dir: Union[str, Path], exemplar_size: int = 127,
                 instance_size: int = 287, tracker_params: Optional[dict] = None) -> Dict[str, Path]:
