@@ -74,6 +74,52 @@ def test_openvino_blends_templates_and_gives_features_like_eager(model):
     assert np.array_equal(kept, got[0])
 
 
+_SIGNAL_AFTER_BACKENDS = r"""
+import gc, signal, sys
+from pathlib import Path
+from hift.deploy.openvino import OpenVinoBackend
+folder = Path(sys.argv[1])
+handled = []
+signal.signal(signal.SIGUSR1, lambda *_: handled.append(True))
+first, second = (OpenVinoBackend(folder / "template.onnx", folder / "search.onnx", threads=1, cache=False)
+                 for _ in range(2))
+del first, second  # four compiled models, destroyed in no stack order
+gc.collect()
+signal.raise_signal(signal.SIGUSR1)  # a Python handler runs on the thread's alternate signal stack
+print("handled" if handled else "not handled")
+"""
+
+
+def test_a_signal_with_a_python_handler_still_arrives_after_openvino_backends_are_destroyed(exported):
+    import subprocess
+    import sys
+
+    # the child has faulthandler's alternate stack, as pytest and PYTHONFAULTHANDLER=1 give a process
+    done = subprocess.run([sys.executable, "-X", "faulthandler", "-c", _SIGNAL_AFTER_BACKENDS, str(exported)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and done.stdout.strip() == "handled", (done.returncode, done.stderr[-2000:])
+
+
+def test_openvino_leaves_the_thread_its_own_alternate_signal_stack(exported):
+    import ctypes
+    import gc
+
+    from hift.deploy import signal_stack
+
+    before = signal_stack.current_signal_stack()
+    if before is None:
+        pytest.skip("sigaltstack is read on Linux only")
+    backend = OpenVinoBackend(exported / "template.onnx", exported / "search.onnx", threads=1, cache=False)
+    during = signal_stack.current_signal_stack()
+    owned = {ctypes.addressof(stack) for stack in signal_stack._owned.values()}
+    assert during.ss_sp == before.ss_sp or during.ss_sp in owned  # not the plugin's stack
+    assert during.ss_size >= before.ss_size
+    del backend
+    gc.collect()
+    after = signal_stack.current_signal_stack()
+    assert (after.ss_sp, after.ss_size, after.ss_flags) == (during.ss_sp, during.ss_size, during.ss_flags)
+
+
 def test_compile_settings_follow_the_threads():
     settings = compile_settings(3)
     assert settings["INFERENCE_NUM_THREADS"] == 3 and settings["PERFORMANCE_HINT"] == "LATENCY"

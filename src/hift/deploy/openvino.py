@@ -136,9 +136,15 @@ class OpenVinoBackend(TrackerBackend):
 
 
 def _compile(core, path: Union[str, Path], settings: Dict[str, object]):
-    """``path``'s graph (ONNX or IR ``.xml``) compiled for the CPU; HiftError naming it where OpenVINO cannot."""
+    """``path``'s graph (ONNX or IR ``.xml``) compiled for the CPU; HiftError naming it where OpenVINO cannot.
+
+    The calling thread keeps its own alternate signal stack (:mod:`hift.deploy.signal_stack`: the
+    plugin's would be unmapped under it when the compiled models are destroyed out of order)."""
+    from hift.deploy.signal_stack import signal_stack_kept
+
     try:
-        return core.compile_model(str(path), "CPU", settings)
+        with signal_stack_kept():
+            return core.compile_model(str(path), "CPU", settings)
     except Exception as error:  # OpenVINO raises its own exception types
         raise HiftError(f"{path}: OpenVINO cannot compile the graph ({_first_line(error)})") from None
 
