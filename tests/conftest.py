@@ -207,29 +207,3 @@ def published_model():
     from hift.io.checkpoint import load_model
 
     return load_model(shared_path("reference", "official_layout_weights.pth"))
-
-
-_exit_status = None  # pytest's exit status, kept by pytest_sessionfinish for pytest_unconfigure
-
-
-@pytest.hookimpl(trylast=True)
-def pytest_sessionfinish(session, exitstatus):
-    global _exit_status
-    _exit_status = int(exitstatus)
-
-
-@pytest.hookimpl(trylast=True)
-def pytest_unconfigure(config):
-    # One test process holds OpenVINO's oneTBB, onnxruntime's, OpenCV's and torch's thread pools at
-    # once; in full runs on the 2-core EPYC the interpreter's teardown of that mix crashed (SIGSEGV
-    # after the summary, no Python frame), turning a finished run's status into 139. The results are
-    # final here: end the process with pytest's own status. HIFT_TEST_NATIVE_TEARDOWN=1 keeps the
-    # normal teardown (to look for the crash). Not in a pytest-xdist worker: its last reports may
-    # still be on their way to the controller, which would count the worker as crashed in its last
-    # test; a worker's own exit status is not the run's.
-    if hasattr(config, "workerinput"):
-        return
-    if _exit_status is not None and os.environ.get("HIFT_TEST_NATIVE_TEARDOWN") != "1":
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(_exit_status)
