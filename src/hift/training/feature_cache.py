@@ -25,6 +25,7 @@ a resumed run takes the same steps as an uninterrupted one.
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import sys
@@ -158,17 +159,25 @@ class _ShardWriter:
 
     def __init__(self, trunk: nn.Module, distiller, teacher_shares_trunk: bool, device: torch.device,
                  dtype: torch.dtype):
-        self.trunk, self.distiller, self.shares = trunk, distiller, teacher_shares_trunk
+        self.distiller, self.shares = distiller, teacher_shares_trunk
         self.device, self.dtype = device, dtype
+        # On the CPU the frozen trunk runs channels-last, on a copy (the model's own weights keep
+        # their layout): its depth-wise convolutions take about half the time there (64 pairs:
+        # 548 ms -> 253 ms on 2 threads, outputs within 2e-6 relative of the NCHW run).
+        on_cpu = torch.device(device).type == "cpu"
+        self.layout = torch.channels_last if on_cpu else torch.contiguous_format
+        self.trunk = copy.deepcopy(trunk).to(memory_format=self.layout) if on_cpu else trunk
 
     def features(self, batch: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
         template = batch["template"].to(self.device)
         search = batch["search"].to(self.device)
         with torch.no_grad():
-            template_levels, search_levels = self.trunk(template), self.trunk(search)
+            template_levels, search_levels = (self.trunk(crops.contiguous(memory_format=self.layout))
+                                              for crops in (template, search))
         out = {k: v for k, v in batch.items() if k not in IMAGE_KEYS}
-        out.update({k: v.to("cpu", self.dtype) for k, v in zip(TEMPLATE_KEYS, template_levels)})
-        out.update({k: v.to("cpu", self.dtype) for k, v in zip(SEARCH_KEYS, search_levels)})
+        # stored in the usual (NCHW-contiguous) layout, whatever layout the trunk ran in
+        out.update({k: v.to("cpu", self.dtype).contiguous() for k, v in zip(TEMPLATE_KEYS, template_levels)})
+        out.update({k: v.to("cpu", self.dtype).contiguous() for k, v in zip(SEARCH_KEYS, search_levels)})
         if self.distiller is not None:
             if self.shares:
                 targets = teacher_targets_from_features(self.distiller.teacher, template_levels[-1], search_levels[-1])
