@@ -29,6 +29,7 @@ import numpy as np
 
 from hift.deploy.cpu_load import recent_free_cores, threads_beside_load
 from hift.deploy.onnx_export import FEATURE_NAMES, MANIFEST, OUTPUT_NAMES, SEARCH_FEATURE_NAMES, read_manifest
+from hift.deploy.signal_stack import signal_stack_kept
 from hift.errors import HiftError, InputError
 from hift.tracking.backend import Prediction, TrackerBackend
 
@@ -140,8 +141,6 @@ def _compile(core, path: Union[str, Path], settings: Dict[str, object]):
 
     The calling thread keeps its own alternate signal stack (:mod:`hift.deploy.signal_stack`: the
     plugin's would be unmapped under it when the compiled models are destroyed out of order)."""
-    from hift.deploy.signal_stack import signal_stack_kept
-
     try:
         with signal_stack_kept():
             return core.compile_model(str(path), "CPU", settings)
