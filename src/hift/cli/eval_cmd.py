@@ -41,6 +41,10 @@ def add_parser(subparsers):
     parser.add_argument("--eao-interval", metavar="LOW,HIGH", help="vot only: the sequence lengths over which EAO "
                         "is averaged (default 100,356, the VOT2016-2018 stacks; VOT2019: 46,291)")
     parser.add_argument("--attributes", action="store_true", help="also per-attribute tables (and plots)")
+    parser.add_argument("--oracle", action="store_true",
+                        help="also score each tracker's boxes with the ground truth's size (NAME+gt_size) and "
+                             "with its centre (NAME+gt_centre): how much of the error is size and how much "
+                             "position (one-pass conventions)")
     parser.add_argument("--plots", metavar="DIR", help="write success and precision plots (PNG and PDF) here")
     parser.add_argument("--json", metavar="FILE", help="write the scores as JSON")
     parser.add_argument("--markdown", metavar="FILE", help="write Markdown tables")
@@ -74,6 +78,7 @@ def run(args) -> int:
     from hift.evaluation import report as rep
     from hift.cli.common import load_benchmark_for
     from hift.evaluation.benchmarks import canonical_name
+    from hift.evaluation.oracle import ORACLES
     from hift.evaluation.results import warnings_to_stderr
     from hift.io.atomic import write_text_atomic
 
@@ -96,7 +101,8 @@ def run(args) -> int:
                 print(f"hift eval: scoring {', '.join(named)} of {args.results} on {benchmark.name}", file=sys.stderr,
                       flush=True)
             reports.append(rep.evaluate(benchmark, args.results, args.trackers, args.convention,
-                                        progress=not args.quiet, eao_interval=_interval(args.eao_interval)))
+                                        progress=not args.quiet, eao_interval=_interval(args.eao_interval),
+                                        oracles=tuple(ORACLES) if args.oracle else ()))
             benchmarks.append(_with_frames(benchmark, dataset, root, args) if args.html else benchmark)
     mean = rep.mean_report(reports) if len(reports) > 1 else None
     shown = reports + ([mean] if mean is not None else [])

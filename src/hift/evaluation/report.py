@@ -55,13 +55,24 @@ def list_trackers(results_dir: Union[str, Path], dataset: str) -> List[str]:
 
 
 def evaluate(benchmark: Benchmark, results_dir: Union[str, Path], trackers: Optional[Seq[str]] = None,
-             convention: str = "hift", progress: bool = False, eao_interval: Optional[Seq[int]] = None) -> Report:
+             convention: str = "hift", progress: bool = False, eao_interval: Optional[Seq[int]] = None,
+             oracles: Seq[str] = ()) -> Report:
     """Score ``trackers`` (default: all folders) of ``RESULTS/<dataset>`` on ``benchmark``; with
     ``progress``, a bar over the result files (on standard error). ``eao_interval`` (low, high) is
-    the sequence-length interval of EAO under ``vot`` (default VOT2018's)."""
+    the sequence-length interval of EAO under ``vot`` (default VOT2018's). Each of ``oracles``
+    (:data:`hift.evaluation.oracle.ORACLES`, one-pass conventions only) adds a row
+    ``NAME+oracle`` per tracker: its boxes with the ground truth's size or centre, no speed."""
     from tqdm import tqdm
 
+    from hift.evaluation.oracle import ORACLES, oracle_name
+
     conv.check_convention(convention, conv.ALL_CONVENTIONS)
+    unknown = [o for o in oracles if o not in ORACLES]
+    if unknown:
+        raise InputError(f"unknown oracle {unknown[0]!r} (known: {', '.join(ORACLES)})")
+    if oracles and convention not in conv.OPE_CONVENTIONS:
+        raise InputError(f"oracle rows ({', '.join(oracles)}) are defined for one-pass conventions "
+                         f"({', '.join(conv.OPE_CONVENTIONS)}), not {convention}")
     folder = dataset_results_dir(results_dir, benchmark.name)
     names = list(trackers) if trackers else list_trackers(results_dir, benchmark.name)
     if convention == "got10k_ao":
@@ -77,18 +88,23 @@ def evaluate(benchmark: Benchmark, results_dir: Union[str, Path], trackers: Opti
         part = (f"{len(benchmark)} TRE runs of a partial {benchmark.dataset}" if benchmark.base
                 else f"only {len(benchmark)} sequences of {benchmark.name}")
         report.notes.append(f"{part}: not comparable with the full benchmark")
-    bar = tqdm(total=len(names) * len(benchmark), desc=f"scoring {benchmark.name}", unit="result",
-               disable=not progress, leave=False, dynamic_ncols=True)
+    bar = tqdm(total=len(names) * len(benchmark) * (1 + len(oracles)), desc=f"scoring {benchmark.name}",
+               unit="result", disable=not progress, leave=False, dynamic_ncols=True)
     try:
         for name in names:
             report.trackers[name] = _score_tracker(benchmark, folder / name, name, convention, bar.update)
+            for oracle in oracles:
+                row = oracle_name(name, oracle)
+                report.trackers[row] = _score_tracker(benchmark, folder / name, row, convention, bar.update, oracle)
     finally:
         bar.close()  # before any error line, which would otherwise share the bar's line
     return report
 
 
-def _score_tracker(benchmark: Benchmark, tracker_dir: Path, name: str, convention: str, on_result) -> TrackerScores:
-    """One tracker's scores per sequence, overall and per attribute, from its result folder."""
+def _score_tracker(benchmark: Benchmark, tracker_dir: Path, name: str, convention: str, on_result,
+                  oracle: Optional[str] = None) -> TrackerScores:
+    """One tracker's scores per sequence, overall and per attribute, from its result folder (its
+    boxes under ``oracle`` where given, with no speed: the oracle is not what the tracker ran)."""
     if not tracker_dir.is_dir():
         raise InputError(f"{name}: no results folder {tracker_dir}")
     per_sequence: Dict[str, conv.SequenceScores] = {}
@@ -97,8 +113,8 @@ def _score_tracker(benchmark: Benchmark, tracker_dir: Path, name: str, conventio
         path = tracker_dir / f"{sequence.name}.txt"
         if not path.is_file():
             raise InputError(f"{name}: no result for sequence {sequence.name} ({path})")
-        per_sequence[sequence.name] = _score_file(path, sequence, convention, benchmark.dataset)
-        time_file = find_time_file(path)
+        per_sequence[sequence.name] = _score_file(path, sequence, convention, benchmark.dataset, oracle)
+        time_file = None if oracle else find_time_file(path)
         if time_file is not None:
             times.append(read_times(time_file))
         on_result(1)
@@ -114,11 +130,17 @@ def _score_tracker(benchmark: Benchmark, tracker_dir: Path, name: str, conventio
                          per_sequence, attributes, counts, len(per_sequence))
 
 
-def _score_file(path: Path, sequence, convention: str, dataset: str) -> conv.SequenceScores:
-    """One result file scored under an OPE convention. pytracking sees the file as written (its own
-    length and validity rules) and the annotation file as written (absent frames not blanked)."""
+def _score_file(path: Path, sequence, convention: str, dataset: str,
+                oracle: Optional[str] = None) -> conv.SequenceScores:
+    """One result file scored under an OPE convention (its boxes under ``oracle`` where given).
+    pytracking sees the file as written (its own length and validity rules) and the annotation
+    file as written (absent frames not blanked)."""
+    from hift.evaluation.oracle import apply_oracle
+
     if convention != "pytracking":
         boxes = fit_to_frames(read_boxes(path), len(sequence), str(path))
+        if oracle:
+            boxes = apply_oracle(oracle, boxes, sequence.ground_truth)
         return conv.score_sequence(boxes, sequence.ground_truth, convention, dataset, sequence.absent)
     from hift.evaluation import pytracking
 
@@ -126,8 +148,10 @@ def _score_file(path: Path, sequence, convention: str, dataset: str) -> conv.Seq
     if sequence.absent is not None and sequence.annotation_path is not None:
         gt = read_boxes(sequence.annotation_path, warn_nan=False)
     visible = None if sequence.absent is None else ~sequence.absent
-    return pytracking.score_sequence(read_boxes(path, warn_nan=False), gt, pytracking.rule_for(dataset),
-                                     visible, source=str(path))
+    boxes = read_boxes(path, warn_nan=False)
+    if oracle:
+        boxes = apply_oracle(oracle, boxes, gt)
+    return pytracking.score_sequence(boxes, gt, pytracking.rule_for(dataset), visible, source=str(path))
 
 
 def _attribute_order(benchmark: Benchmark) -> List[str]:
