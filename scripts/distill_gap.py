@@ -3,7 +3,7 @@
 
 usage, from the repository root (../shared beside it):
     PYTHONPATH=src python scripts/distill_gap.py CKPT [CKPT ...] [--pairs 256] [--param lr=0.15]
-        [--json gap.json] [--teacher-boxes selection/teacher_boxes.npz] [--threads 1]
+        [--json gap.json] [--teacher-boxes selection/teacher_boxes.npz] [--threads 1] [--split FILE]
 
 Per checkpoint, one line: pairs seen in training; on held-out pairs (positive pairs of the
 selection sequences Biker, S0310, BMX3, Gull1, splits/nanotrack_v3_selection_sequences.txt, cut as
@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 SELECTION = ("Biker", "S0310", "BMX3", "Gull1")
+SPLIT = Path("src/hift/configs/splits/nanotrack_v3_selection_sequences.txt")
 
 
 def parse_args(argv):
@@ -33,6 +34,10 @@ def parse_args(argv):
     parser.add_argument("--shared", type=Path, default=Path("../shared"), help="the shared data folder")
     parser.add_argument("--pairs", type=int, default=256, help="held-out pairs (default 256)")
     parser.add_argument("--seed", type=int, default=12345, help="the held-out pairs' seed")
+    parser.add_argument("--split", type=Path, default=SPLIT,
+                        help="the sequences the pairs are cut from (default: the selection sequences; "
+                             "src/hift/configs/splits/nanotrack_v3_train_sequences.txt measures agreement "
+                             "on the training sequences, for comparison)")
     parser.add_argument("--frames", type=int, default=0, help="frames per real clip (0: all)")
     parser.add_argument("--no-tracking", action="store_true", help="pairs only")
     parser.add_argument("--param", action="append", default=[], metavar="K=V", help="student tracker parameter")
@@ -95,9 +100,8 @@ def gap_of(checkpoint, args, teacher_maps, params, all_clips, reference):
     from hift.tracking.tracker import HiFTTracker
 
     model = load_model(checkpoint).eval()
-    split = Path("src/hift/configs/splits/nanotrack_v3_selection_sequences.txt")
-    batches = held_out_pair_batches(args.shared / "data/train/sequences", split, args.pairs, args.seed)
-    row = {"checkpoint": str(checkpoint), "pairs_seen": pairs_seen(checkpoint),
+    batches = held_out_pair_batches(args.shared / "data/train/sequences", args.split, args.pairs, args.seed)
+    row = {"checkpoint": str(checkpoint), "pairs_seen": pairs_seen(checkpoint), "split": args.split.stem,
            **pair_agreement(hift_maps(model), teacher_maps, batches).summary()}
     if reference is not None:
         def make():
@@ -111,7 +115,7 @@ def gap_of(checkpoint, args, teacher_maps, params, all_clips, reference):
 
 
 def format_row(row):
-    line = (f"{row['checkpoint']}: {row['pairs_seen']} pairs seen; {row['pairs']} held-out pairs: box IoU mean "
+    line = (f"{row['checkpoint']}: {row['pairs_seen']} pairs seen; {row['pairs']} pairs of {row['split']}: box IoU mean "
             f"{row['iou_mean']:.3f} median {row['iou_median']:.3f} (>0.5: {row['iou_above_0.5']:.2f}), "
             f"score correlation mean {row['correlation_mean']:.3f}")
     if "track_real" in row:

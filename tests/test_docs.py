@@ -154,10 +154,11 @@ def test_every_command_and_option_named_exists(path, parser_options):
 
 
 # options of other tools that the pages name beside hift's: torchrun, Slurm, pip, pytest-xdist, and the
-# scripts/gpu_train_check.py and python -m hift.training.bench measurements
+# scripts/gpu_train_check.py and python -m hift.training.bench measurements; then scripts/distill_gap.py's own
 OTHER_TOOLS_OPTIONS = {"--nproc_per_node", "--array", "--cpus-per-task", "--force-reinstall", "--no-deps", "--dist",
-                       "--steps", "--batch-size", "--warmup", "--train-layers",
-                       "--teacher-boxes"}  # scripts/distill_gap.py
+                       "--steps", "--batch-size", "--warmup", "--train-layers"}
+OTHER_TOOLS_OPTIONS |= set(re.findall(r'add_argument\("(--[a-z][a-z0-9-]*)"',
+                                      (ROOT / "scripts" / "distill_gap.py").read_text()))
 
 
 @pytest.mark.parametrize("path", OWN_PAGES, ids=lambda p: p.name)
