@@ -46,6 +46,7 @@ MEANINGS: Dict[str, str] = {
     "--nano-head": "NanoTrack v2 neck/head ONNX file",
     "--nano3-backend": "how NanoTrack v3 runs: torch or onnxruntime",
     "--nano3-dir": "folder of the NanoTrack v3 weights",
+    "--oracle": "also score each tracker with the ground truth's size and with its centre",
     "--out": "output folder",
     "--overlay": "what videos and the window draw: none, box or score",
     "--overwrite": "start anew in a folder that holds a run",
