@@ -37,25 +37,26 @@ def _pair(boxes, ground_truth):
     return boxes, ground_truth
 
 
-def with_ground_truth_size(boxes, ground_truth) -> np.ndarray:
-    """(N, 4) x, y, w, h boxes with the ground truth's w, h about their own centres."""
+def _recombined(boxes, ground_truth, centre_from_ground_truth: bool) -> np.ndarray:
+    """Boxes with the centre of one of the two and the width and height of the other, on usable frames."""
     boxes, ground_truth = _pair(boxes, ground_truth)
+    centre_source, size_source = (ground_truth, boxes) if centre_from_ground_truth else (boxes, ground_truth)
     out = boxes.copy()
     keep = _usable(boxes, ground_truth)
-    centres = boxes[keep, :2] + boxes[keep, 2:4] / 2
-    out[keep, 2:4] = ground_truth[keep, 2:4]
-    out[keep, :2] = centres - ground_truth[keep, 2:4] / 2
+    centres = centre_source[keep, :2] + centre_source[keep, 2:4] / 2
+    out[keep, 2:4] = size_source[keep, 2:4]
+    out[keep, :2] = centres - size_source[keep, 2:4] / 2
     return out
+
+
+def with_ground_truth_size(boxes, ground_truth) -> np.ndarray:
+    """(N, 4) x, y, w, h boxes with the ground truth's w, h about their own centres."""
+    return _recombined(boxes, ground_truth, centre_from_ground_truth=False)
 
 
 def with_ground_truth_centre(boxes, ground_truth) -> np.ndarray:
     """(N, 4) x, y, w, h boxes moved, size kept, so that their centres are the ground truth's."""
-    boxes, ground_truth = _pair(boxes, ground_truth)
-    out = boxes.copy()
-    keep = _usable(boxes, ground_truth)
-    centres = ground_truth[keep, :2] + ground_truth[keep, 2:4] / 2
-    out[keep, :2] = centres - boxes[keep, 2:4] / 2
-    return out
+    return _recombined(boxes, ground_truth, centre_from_ground_truth=True)
 
 
 ORACLES: Dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
@@ -69,11 +70,17 @@ def oracle_name(tracker: str, oracle: str) -> str:
     return f"{tracker}+{oracle}"
 
 
+def check_oracle(oracle: str) -> str:
+    """``oracle`` when it names one of :data:`ORACLES`, else InputError."""
+    if oracle not in ORACLES:
+        raise InputError(f"unknown oracle {oracle!r} (known: {', '.join(ORACLES)})")
+    return oracle
+
+
 def apply_oracle(oracle: str, boxes, ground_truth) -> np.ndarray:
     """``boxes`` under the oracle named ``oracle``. Where the result file and the annotation differ
     in length (pytracking scores files as written), the frames both have are replaced."""
-    if oracle not in ORACLES:
-        raise InputError(f"unknown oracle {oracle!r} (known: {', '.join(ORACLES)})")
+    check_oracle(oracle)
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
     ground_truth = np.asarray(ground_truth, dtype=np.float64).reshape(-1, 4)
     n = min(len(boxes), len(ground_truth))

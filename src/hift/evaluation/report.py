@@ -18,6 +18,7 @@ import numpy as np
 from hift.errors import InputError
 from hift.evaluation import conventions as conv
 from hift.evaluation.benchmarks import Benchmark
+from hift.evaluation.oracle import apply_oracle, check_oracle, oracle_name
 from hift.evaluation.report_data import Report, TrackerScores  # noqa: F401 (re-exported)
 from hift.evaluation.results import find_time_file, fit_to_frames, read_boxes, read_times
 
@@ -64,12 +65,9 @@ def evaluate(benchmark: Benchmark, results_dir: Union[str, Path], trackers: Opti
     ``NAME+oracle`` per tracker: its boxes with the ground truth's size or centre, no speed."""
     from tqdm import tqdm
 
-    from hift.evaluation.oracle import ORACLES, oracle_name
-
     conv.check_convention(convention, conv.ALL_CONVENTIONS)
-    unknown = [o for o in oracles if o not in ORACLES]
-    if unknown:
-        raise InputError(f"unknown oracle {unknown[0]!r} (known: {', '.join(ORACLES)})")
+    for oracle in oracles:
+        check_oracle(oracle)
     if oracles and convention not in conv.OPE_CONVENTIONS:
         raise InputError(f"oracle rows ({', '.join(oracles)}) are defined for one-pass conventions "
                          f"({', '.join(conv.OPE_CONVENTIONS)}), not {convention}")
@@ -135,8 +133,6 @@ def _score_file(path: Path, sequence, convention: str, dataset: str,
     """One result file scored under an OPE convention (its boxes under ``oracle`` where given).
     pytracking sees the file as written (its own length and validity rules) and the annotation
     file as written (absent frames not blanked)."""
-    from hift.evaluation.oracle import apply_oracle
-
     if convention != "pytracking":
         boxes = fit_to_frames(read_boxes(path), len(sequence), str(path))
         if oracle:
