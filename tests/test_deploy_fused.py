@@ -248,10 +248,12 @@ def test_the_head_runs_as_a_trace_with_the_module_outputs(model, reference_run):
     with torch.inference_mode():
         features = [torch.from_numpy(level) for level in backend.features(search)]
     # which algorithms timing chose for the head decides whether its trace matches to 1e-6 (a
-    # Winograd head once differed by 1.2e-6 and was refused): on the direct kernels it must trace
-    for module in backend.model.head.modules():
-        if getattr(module, "algorithms", None):
-            module.algorithms = {size: "direct" for size in module.algorithms}
+    # Winograd head once differed by 1.2e-6 and was refused; on a busy machine a one-thread kernel
+    # can win for a down-sampling layer): on the direct kernels every convolution outside the
+    # backbone must trace
+    from hift.deploy.head_trace import _head_convolutions
+    for _, conv in _head_convolutions(backend.model):
+        conv.algorithms = {size: "direct" for size in conv.algorithms}
     traced = fuse.trace_head(backend.model, features, backend.template_features)
     assert traced is not None  # the published head traces
     with torch.inference_mode():
