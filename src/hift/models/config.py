@@ -36,6 +36,11 @@ class ModelConfig:
     modulation_layout: Literal["published", "fixed"] = "published"
     # Ablation variants of the paper's Table (see hift.models.hift for what each changes).
     variant: Literal["hift", "baseline", "ot", "ft", "hft_pe", "hft_rl"] = "hift"
+    # Not in the published network (False): add to the low-resolution level's depth-wise
+    # correlation a point-wise one (hift.models.correlation.PointwiseCorrelation), as the
+    # NanoTrack teacher's head has; it starts at zero, so a checkpoint without it fine-tunes from
+    # its own outputs.
+    pointwise_correlation: bool = False
 
     def __post_init__(self):
         if self.d_model % self.num_heads:

@@ -43,3 +43,34 @@ def correlate(search: torch.Tensor, template: torch.Tensor, training: bool) -> t
     if training and torch.is_grad_enabled() and (search.requires_grad or template.requires_grad):
         return depthwise_xcorr_fft(search, template)
     return depthwise_xcorr(search, template)
+
+
+class PointwiseCorrelation(torch.nn.Module):
+    """Point-wise correlation (LightTrack's and NanoTrack's, beside HiFT's depth-wise one): every
+    template cell's dot product with every search cell, one map per template cell, so that the
+    maps keep where on the template a search cell matches, which the depth-wise correlation sums
+    away. A 2 x 2 depth-wise convolution + BN + ReLU centres the maps on the depth-wise
+    correlation's windows, a crop brings them to its size and a 1 x 1 convolution to its channels.
+    That convolution starts at zero, so a network with this branch added first computes what it
+    computed without it (a trained checkpoint fine-tunes from where it was)."""
+
+    def __init__(self, template_cells: int, out_channels: int):
+        super().__init__()
+        self.centre = torch.nn.Sequential(
+            torch.nn.Conv2d(template_cells, template_cells, 2, groups=template_cells, bias=False),
+            torch.nn.BatchNorm2d(template_cells), torch.nn.ReLU(inplace=True))
+        self.project = torch.nn.Conv2d(template_cells, out_channels, 1)
+        torch.nn.init.zeros_(self.project.weight)
+        torch.nn.init.zeros_(self.project.bias)
+
+    def forward(self, search: torch.Tensor, template: torch.Tensor) -> torch.Tensor:
+        """(B, C, Hx, Wx) search and (B, C, Hz, Wz) template maps (Hz, Wz even) -> (B, out, Hx - Hz + 1,
+        Wx - Wz + 1), cell (i, j) about the centre of the depth-wise correlation's window (i, j)."""
+        batch, channels, template_height, template_width = template.shape
+        kernel = template.reshape(template.shape[0], channels, -1).transpose(1, 2)  # (B, cells, C)
+        maps = torch.matmul(kernel, search.reshape(search.shape[0], channels, -1))  # (B, cells, Hx Wx)
+        maps = self.centre(maps.reshape(search.shape[0], -1, *search.shape[-2:]) / channels ** 0.5)
+        # the 2 x 2 output k covers search cells k, k + 1: the window i + (Hz - 1) / 2 is output i + Hz / 2 - 1
+        top, left = template_height // 2 - 1, template_width // 2 - 1
+        height, width = search.shape[-2] - template_height + 1, search.shape[-1] - template_width + 1
+        return self.project(maps[..., top:top + height, left:left + width])

@@ -22,7 +22,7 @@ from torch import nn
 
 from hift.models.backbones import build_backbone
 from hift.models.config import ModelConfig
-from hift.models.correlation import correlate
+from hift.models.correlation import PointwiseCorrelation, correlate
 from hift.models.heads import HiFTHead
 from hift.models.transformer import HierarchicalFeatureTransformer, ObjectQueryTransformer, map_to_sequence
 
@@ -142,6 +142,8 @@ class HiFT(nn.Module):
         self.variant = variant_of(config.variant)
         self.transformer = self.variant.transformer(config)
         self.head = HiFTHead(d_model, config.head_groups)
+        self.pointwise_low = (PointwiseCorrelation(self._template_cells(), low_channels)
+                              if config.pointwise_correlation else None)
         # The FFT form of the correlation when gradients flow (faster backward on a CPU, equal to
         # rounding); False keeps the exact grouped convolution in training too (the training
         # config's ``correlation`` sets it; not part of the architecture).
@@ -159,17 +161,30 @@ class HiFT(nn.Module):
         declares it; None when it declares none (its maps are centred on the crop)."""
         return getattr(self.backbone, "search_feature_origin", None)
 
+    def _template_cells(self) -> int:
+        """Cells of the low-resolution template map of a 127 crop (one backbone pass in eval mode,
+        so that no BatchNorm statistics move)."""
+        was_training = self.backbone.training
+        self.backbone.eval()
+        with torch.no_grad():
+            low = self.backbone(torch.zeros(1, 3, 127, 127))[-1]
+        self.backbone.train(was_training)
+        if low.shape[-1] % 2 or low.shape[-2] % 2:
+            raise ValueError(f"pointwise_correlation needs a template map of even sides, got {tuple(low.shape[-2:])}")
+        return int(low.shape[-2] * low.shape[-1])
+
     def extract(self, image: torch.Tensor) -> List[torch.Tensor]:
         """Backbone features (high, middle, low resolution) of a template or search crop."""
         return self.backbone(image)
 
     def head_forward(self, search_features: List[torch.Tensor], template_features: List[torch.Tensor]) -> Dict[str, torch.Tensor]:
         """Correlation, transformer and heads: dict of ``cls1`` (B,2,11,11), ``cls2`` (B,1,11,11), ``loc`` (B,4,11,11)."""
-        high, middle, low = (
-            downsample(correlate(search, template, self.training and self.fft_correlation_in_training))
-            for downsample, search, template in zip(
-                (self.downsample_high, self.downsample_middle, self.downsample_low), search_features, template_features)
-        )
+        fft = self.training and self.fft_correlation_in_training
+        maps = [correlate(search, template, fft) for search, template in zip(search_features, template_features)]
+        if self.pointwise_low is not None:
+            maps[-1] = maps[-1] + self.pointwise_low(search_features[-1], template_features[-1])
+        high, middle, low = (downsample(level) for downsample, level in
+                             zip((self.downsample_high, self.downsample_middle, self.downsample_low), maps))
         fused = self.variant.fuse(self, high, middle, low)
         return self.head(fused)
 

@@ -21,11 +21,14 @@ def resolve_path(path: str, base_dir: Path) -> Path:
 
 def load_initial_weights(model: torch.nn.Module, init_weights: str = "", init_backbone: str = "",
                          base_dir: Path = Path(".")) -> None:
-    """Initialise ``model`` from a whole-model checkpoint and/or backbone-only weights (strict)."""
+    """Initialise ``model`` from a whole-model checkpoint and/or backbone-only weights (strict).
+    One exception to strictness: a checkpoint without the point-wise correlation branch
+    (``ModelConfig.pointwise_correlation``) initialises a model with it, the branch keeping its
+    zero start, so that the model first computes what the checkpoint's network computes."""
     if init_weights:
         path = resolve_path(init_weights, base_dir)
         state, config, released = split_checkpoint(read_checkpoint(path), path)
-        load_state_strict(model, state, path, released)
+        load_state_strict(model, _with_new_pointwise_branch(model, state), path, released)
     if init_backbone:
         from hift.models.layout import strip_module_prefix
 
@@ -38,6 +41,14 @@ def load_initial_weights(model: torch.nn.Module, init_weights: str = "", init_ba
         state = {k: (v.float() if v.is_floating_point() else v) for k, v in state.items()
                  if isinstance(v, torch.Tensor)}
         load_state_strict(model.backbone, state, path)
+
+
+def _with_new_pointwise_branch(model: torch.nn.Module, state):
+    """``state`` with the model's own (zero-start) point-wise branch added where ``state`` has none of it."""
+    branch = {key: value for key, value in model.state_dict().items() if key.startswith("pointwise_low.")}
+    if not branch or any(key in state for key in branch):
+        return state
+    return {**state, **branch}
 
 
 def initialise_box_output(model: torch.nn.Module, distance: float, weight_std: float = 1e-3) -> None:
