@@ -64,6 +64,7 @@ def test_demo_runs_offline_with_the_default_model(tmp_path):
     assert auc > AUC_FLOOR, auc
 
 
-# measured 0.429 with the shipped model and its stored tracker parameters, fused and eager, on the
-# AVX-512 Xeon development machine; the margin allows for another CPU's rounding, not for a worse tracker
-AUC_FLOOR = 0.40
+# measured 0.603 with the shipped model and its stored tracker parameters, auto, fused, eager and
+# onnxruntime alike, on the AVX-512 EPYC; the margin allows for another CPU's rounding, not for a
+# worse tracker
+AUC_FLOOR = 0.55
