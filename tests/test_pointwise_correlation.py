@@ -116,14 +116,11 @@ def _trained_branch(model):
 
 @pytest.mark.parametrize("name", ["fused", "onnxruntime", "openvino"])
 def test_the_deploy_backends_run_the_branch_like_eager(name, tmp_path, monkeypatch):
-    import importlib.util
-
     from hift.deploy.registry import make_backend
     from hift.tracking.eager import EagerBackend
 
-    needs = {"onnxruntime": "onnxruntime", "openvino": "openvino"}.get(name)
-    if needs and importlib.util.find_spec(needs) is None:
-        pytest.skip(f"the {needs!r} package is not installed")
+    if name != "fused":  # the backend and its package share the name
+        pytest.importorskip(name, reason=f"the {name!r} package is not installed")
     monkeypatch.setenv("HIFT_CACHE_DIR", str(tmp_path))
     torch.manual_seed(5)
     model = _trained_branch(build_model(ModelConfig(**SMALL, pointwise_correlation=True)))

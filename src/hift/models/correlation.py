@@ -66,8 +66,8 @@ class PointwiseCorrelation(torch.nn.Module):
     def forward(self, search: torch.Tensor, template: torch.Tensor) -> torch.Tensor:
         """(B, C, Hx, Wx) search and (B, C, Hz, Wz) template maps (Hz, Wz even) -> (B, out, Hx - Hz + 1,
         Wx - Wz + 1), cell (i, j) about the centre of the depth-wise correlation's window (i, j)."""
-        batch, channels, template_height, template_width = template.shape
-        kernel = template.reshape(template.shape[0], channels, -1).transpose(1, 2)  # (B, cells, C)
+        template_batch, channels, template_height, template_width = template.shape
+        kernel = template.reshape(template_batch, channels, -1).transpose(1, 2)  # (B, cells, C)
         maps = torch.matmul(kernel, search.reshape(search.shape[0], channels, -1))  # (B, cells, Hx Wx)
         maps = self.centre(maps.reshape(search.shape[0], -1, *search.shape[-2:]) / channels ** 0.5)
         # the 2 x 2 output k covers search cells k, k + 1: the window i + (Hz - 1) / 2 is output i + Hz / 2 - 1
