@@ -68,6 +68,23 @@ def test_random_bytes_and_a_raw_pickle_are_one_uncut_line(tmp_path, capsys):
     assert "pickle protocol 4" in lines[0]  # the warning's words are in the line
 
 
+def test_what_a_failed_read_is_called_follows_the_files_start_not_the_error(random_checkpoint, tmp_path, capsys):
+    # bytes that make the unpickler raise a UnicodeDecodeError (a ValueError) or an unknown-protocol
+    # error: random bytes do either now and then, and they are still not a checkpoint
+    odd = {"string.pt": b"X\x04\x00\x00\x00\xe0\xe0\xe0\xe0." + bytes(64), "protocol.pt": b"\x80\xc8" + bytes(64)}
+    # files torch.save began: the zip format and the legacy one, each cut short
+    legacy = tmp_path / "legacy.pt"
+    torch.save({"w": torch.ones(3)}, legacy, _use_new_zipfile_serialization=False)
+    cut = {"zip_cut.pt": random_checkpoint.read_bytes()[:5000], "legacy_cut.pt": legacy.read_bytes()[:40]}
+    for names, wanted in ((odd, "not a PyTorch checkpoint ("), (cut, "not a readable PyTorch checkpoint (truncated")):
+        for name, data in names.items():
+            path = tmp_path / name
+            path.write_bytes(data)
+            code, _, lines = _export(capsys, path, tmp_path / "out.pt")
+            assert code == 2 and len(lines) == 1, lines
+            assert lines[0].startswith(f"hift: error: {path}: {wanted}"), lines[0]
+
+
 def test_a_checkpoint_write_that_fails_names_the_file_and_leaves_nothing(random_model, tmp_path, monkeypatch):
     def full_disk(obj, target, *args, **kwargs):  # what PyTorch's writer does on a full disk
         with open(target, "wb") as stream:

@@ -91,8 +91,24 @@ def _warned(caught) -> str:
     return ""
 
 
+# How a file torch.save wrote begins: a zip's local header, or (the legacy format) the pickled magic number
+_TORCH_FILE_STARTS = (b"PK\x03\x04", pickle.dumps(0x1950A86A20F9469CFC6C, protocol=2))
+
+
+def _starts_as_torch_file(path: Path) -> bool:
+    """``path`` begins as a file torch.save wrote (so a failure to read it is damage, not another format)."""
+    try:
+        with open(path, "rb") as stream:
+            start = stream.read(max(len(prefix) for prefix in _TORCH_FILE_STARTS))
+    except OSError:
+        return False
+    return start.startswith(_TORCH_FILE_STARTS)
+
+
 def _load(path: Path, caught) -> Any:
-    """``torch.load`` with tensors and plain data only; each failure one CheckpointError line."""
+    """``torch.load`` with tensors and plain data only; each failure one CheckpointError line:
+    a file that begins as torch.save's and fails to read is damaged (truncated or corrupt); any
+    other file that fails is not a PyTorch checkpoint, whichever error its bytes happened to raise."""
     try:
         return torch.load(str(path), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as error:
@@ -103,7 +119,9 @@ def _load(path: Path, caught) -> Any:
                               f"{_unpickler_reason(error)}{_warned(caught)})") from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError) as error:
         reason = one_line(error) or type(error).__name__
-        raise CheckpointError(f"{path}: not a readable PyTorch checkpoint (truncated or corrupt? {reason})") from None
+        if isinstance(error, OSError) or _starts_as_torch_file(path):
+            raise CheckpointError(f"{path}: not a readable PyTorch checkpoint (truncated or corrupt? {reason})") from None
+        raise CheckpointError(f"{path}: not a PyTorch checkpoint ({type(error).__name__}: {reason})") from None
     except Exception as error:  # unpickling errors come in many types
         reason = one_line(error)
         raise CheckpointError(f"{path}: not a PyTorch checkpoint ({type(error).__name__}"
