@@ -4,12 +4,16 @@
 usage, from the repository root (../shared beside it):
     PYTHONPATH=src python scripts/distill_gap.py CKPT [CKPT ...] [--pairs 256] [--param lr=0.15]
         [--json gap.json] [--teacher-boxes selection/teacher_boxes.npz] [--threads 1] [--split FILE]
+        [--size-response 256]
 
 Per checkpoint, one line: pairs seen in training; on held-out pairs (positive pairs of the
 selection sequences Biker, S0310, BMX3, Gull1, splits/nanotrack_v3_selection_sequences.txt, cut as
 training pairs are, a fixed seed) the mean and median IoU of the student's best-cell box with the
-teacher's and the mean score-map correlation; tracking with the teacher's boxes as the reference
+teacher's, the mean score-map correlation and the mean log ratios of the student's box width and
+height to the teacher's; tracking with the teacher's boxes as the reference
 (success AUC, hift convention) on those four sequences and on the 8 synthetic validation clips.
+With --size-response N, the size response on the first N held-out pairs (how the best-cell
+box follows a search crop stretched along x or y; 1 follows it, 0 ignores it), the teacher's first.
 The teacher's boxes are computed once and kept in --teacher-boxes. Nothing of DTB70 or any
 benchmark is read. (hift.evaluation.agreement has the definitions.)
 """
@@ -40,6 +44,8 @@ def parse_args(argv):
                              "on the training sequences, for comparison)")
     parser.add_argument("--frames", type=int, default=0, help="frames per real clip (0: all)")
     parser.add_argument("--no-tracking", action="store_true", help="pairs only")
+    parser.add_argument("--size-response", type=int, default=0, metavar="N",
+                        help="also the size response on the first N held-out pairs (0: not measured)")
     parser.add_argument("--param", action="append", default=[], metavar="K=V", help="student tracker parameter")
     parser.add_argument("--teacher-boxes", type=Path, default=Path("selection/teacher_boxes.npz"))
     parser.add_argument("--json", type=Path, help="append one JSON line per checkpoint to this file")
@@ -103,6 +109,8 @@ def gap_of(checkpoint, args, teacher_maps, params, all_clips, reference):
     batches = held_out_pair_batches(args.shared / "data/train/sequences", args.split, args.pairs, args.seed)
     row = {"checkpoint": str(checkpoint), "pairs_seen": pairs_seen(checkpoint), "split": args.split.stem,
            **pair_agreement(hift_maps(model), teacher_maps, batches).summary()}
+    if args.size_response:
+        row["size_response"] = response_of(hift_maps(model), args)
     if reference is not None:
         def make():
             return HiFTTracker.from_checkpoint(checkpoint, device="cpu", **params)
@@ -114,10 +122,26 @@ def gap_of(checkpoint, args, teacher_maps, params, all_clips, reference):
     return row
 
 
+def response_of(maps, args):
+    from hift.evaluation.agreement import held_out_pair_batches, size_response
+
+    return size_response(maps, held_out_pair_batches(args.shared / "data/train/sequences", args.split,
+                                                     args.size_response, args.seed))
+
+
+def format_response(response):
+    return (f"size response: width follows x {response['width_follows_x']:.2f}, height follows y "
+            f"{response['height_follows_y']:.2f} (cross {response['height_follows_x']:+.2f} / "
+            f"{response['width_follows_y']:+.2f})")
+
+
 def format_row(row):
     line = (f"{row['checkpoint']}: {row['pairs_seen']} pairs seen; {row['pairs']} pairs of {row['split']}: box IoU mean "
             f"{row['iou_mean']:.3f} median {row['iou_median']:.3f} (>0.5: {row['iou_above_0.5']:.2f}), "
-            f"score correlation mean {row['correlation_mean']:.3f}")
+            f"score correlation mean {row['correlation_mean']:.3f}, log width / height ratio to the teacher's "
+            f"{row['log_width_ratio_mean']:+.3f} / {row['log_height_ratio_mean']:+.3f}")
+    if "size_response" in row:
+        line += "; " + format_response(row["size_response"])
     if "track_real" in row:
         line += f"; tracking AUC vs teacher: real {row['track_real']:.3f}, synthetic {row['track_synthetic']:.3f}"
     return line
@@ -135,6 +159,8 @@ def main(argv=None):
     params = parse_params(args.param)
     all_clips = None if args.no_tracking else clips(args)
     reference = None if all_clips is None else teacher_boxes(args, teacher_file, all_clips)
+    if args.size_response:
+        print(f"teacher {teacher_file}: {format_response(response_of(nanotrack_v3_maps(teacher), args))}", flush=True)
     for checkpoint in args.checkpoints:
         row = gap_of(checkpoint, args, nanotrack_v3_maps(teacher), params, all_clips, reference)
         print(format_row(row), flush=True)

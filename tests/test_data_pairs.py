@@ -111,6 +111,30 @@ def test_augmented_box_lands_on_the_target(target_images, index):
     assert box[0] - 16 <= 16 * peak[1] + 63 <= box[2] + 16
 
 
+def test_a_pair_stretch_gives_both_crops_the_same_new_aspect(target_images):
+    on = image_config(target_images, template=TemplateAugmentConfig(**NO_AUG), search=SearchAugmentConfig(**NO_AUG),
+                      pair_stretch=0.8, samples_per_epoch=40)
+    stretched = build_pair_dataset(on)
+    own = np.log(TARGET[2] / TARGET[3])
+    moves = []
+    for index in range(40):
+        pair = stretched[index]
+        box = pair["bbox"]
+        np.testing.assert_allclose(green_extent(pair["search"]), box, atol=1.0)
+        search_aspect = np.log((box[2] - box[0]) / (box[3] - box[1]))
+        x1, y1, x2, y2 = green_extent(pair["template"])
+        template_aspect = np.log((x2 - x1) / (y2 - y1))
+        assert template_aspect == pytest.approx(search_aspect, abs=0.08)
+        moves.append(search_aspect - own)
+    moves = np.array(moves)
+    assert np.all(np.abs(moves) <= 0.8 + 0.05)  # a ~ U(-0.8, 0.8) moves the log aspect by -a
+    assert moves.min() < -0.4 and moves.max() > 0.4
+    with pytest.raises(ConfigError, match="pair_stretch"):
+        from hift.training.config import check_train_config, train_config_from_dict
+
+        check_train_config(train_config_from_dict({"data": {"pair_stretch": -0.1}}))
+
+
 def test_pairs_are_a_function_of_seed_epoch_index():
     a = build_pair_dataset(synthetic_config())
     b = build_pair_dataset(synthetic_config())

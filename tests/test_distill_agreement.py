@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from hift.evaluation.agreement import (
-    Clip, best_cell_boxes, corner_iou, hift_maps, map_correlation, nanotrack_v3_maps, pair_agreement,
-    reference_agreement, synthetic_clips, track_clip, tracking_agreement,
+    Clip, best_cell_boxes, corner_iou, hift_maps, log_size_ratio, map_correlation, nanotrack_v3_maps, pair_agreement,
+    reference_agreement, size_response, stretch_crops, synthetic_clips, track_clip, tracking_agreement,
 )
 
 
@@ -36,6 +36,7 @@ def test_a_student_equal_to_its_teacher_agrees_fully_and_a_perturbed_one_less():
     same = pair_agreement(nanotrack_v3_maps(teacher), nanotrack_v3_maps(teacher), batches).summary()
     assert same["pairs"] == 5
     assert same["iou_mean"] == pytest.approx(1.0) and same["correlation_mean"] == pytest.approx(1.0)
+    assert same["log_width_ratio_mean"] == 0.0 and same["log_height_ratio_mean"] == 0.0
 
     perturbed = random_teacher()
     with torch.no_grad():
@@ -68,6 +69,10 @@ def test_the_pieces_on_hand_made_cases():
     a = torch.tensor([[0.0, 0.0, 10.0, 10.0], [0.0, 0.0, 10.0, 10.0], [0.0, 0.0, 1.0, 1.0]])
     b = torch.tensor([[0.0, 0.0, 10.0, 10.0], [5.0, 0.0, 15.0, 10.0], [5.0, 5.0, 6.0, 6.0]])
     torch.testing.assert_close(corner_iou(a, b), torch.tensor([1.0, 1 / 3, 0.0]))
+    narrow_tall = torch.tensor([[0.0, 0.0, 5.0, 20.0], [0.0, 0.0, 0.0, 10.0]])
+    ratio = log_size_ratio(narrow_tall, a[:2])
+    torch.testing.assert_close(ratio[0], torch.tensor([np.log(0.5), np.log(2.0)], dtype=torch.float64))
+    assert torch.isnan(ratio[1, 0]) and ratio[1, 1] == 0.0
     ramp = torch.arange(121.0).reshape(1, 11, 11)
     torch.testing.assert_close(map_correlation(torch.cat([ramp, ramp, torch.ones(1, 11, 11)]),
                                                torch.cat([2 * ramp + 1, -ramp, ramp])),
@@ -76,6 +81,52 @@ def test_the_pieces_on_hand_made_cases():
     score[0, 4, 7] = 1.0
     boxes = torch.arange(4 * 121.0).reshape(1, 4, 11, 11)
     torch.testing.assert_close(best_cell_boxes({"score": score, "boxes": boxes}), boxes[:, :, 4, 7])
+
+
+def bright_rectangle(width=41, height=31, count=2):
+    """(count, 3, 287, 287) grey crops with a white rectangle centred on the crop's centre pixel."""
+    crops = torch.full((count, 3, 287, 287), 100.0)
+    crops[:, :, 143 - height // 2:143 + height // 2 + 1, 143 - width // 2:143 + width // 2 + 1] = 255.0
+    return crops
+
+
+def rectangle_maps(power=1.0):
+    """A map function whose every cell holds the bright pixels' extent, each side raised to
+    ``power`` relative to 40 pixels (1: the box follows the target, 0: a fixed 40 x 40 box)."""
+    def maps(template, search):
+        bright = search[:, 0] > 177.5
+        columns, rows = bright.any(dim=1).sum(dim=1).float(), bright.any(dim=2).sum(dim=1).float()
+        width, height = 40 * (columns / 40) ** power, 40 * (rows / 40) ** power
+        box = torch.stack([143 - width / 2, 143 - height / 2, 143 + width / 2, 143 + height / 2], dim=1)
+        return {"score": torch.ones(len(search), 11, 11), "boxes": box[:, :, None, None].expand(-1, 4, 11, 11)}
+
+    return maps
+
+
+def test_stretching_a_crop_scales_what_it_shows_about_its_centre_and_pads_with_its_mean():
+    crops = bright_rectangle()
+    torch.testing.assert_close(stretch_crops(crops, 1.0, 1.0), crops)
+    wider = stretch_crops(crops, 1.25, 1.0)[0, 0] > 177.5
+    assert int(wider.any(dim=0).sum()) in (51, 52)  # 41 x 1.25
+    assert int(wider.any(dim=1).sum()) == 31
+    assert bool(wider[143, 143]) and not bool(wider[143, 143 + 27])
+    flat = torch.full((1, 3, 287, 287), 42.0)
+    torch.testing.assert_close(stretch_crops(flat, 0.8, 1.25), flat)
+
+
+def test_the_size_response_is_one_for_a_box_that_follows_the_target_and_zero_for_a_fixed_one():
+    batches = [(torch.zeros(2, 3, 127, 127), bright_rectangle())]
+    follows = size_response(rectangle_maps(1.0), batches)
+    assert follows["width_follows_x"] == pytest.approx(1.0, abs=0.05)
+    assert follows["height_follows_y"] == pytest.approx(1.0, abs=0.05)
+    assert follows["height_follows_x"] == pytest.approx(0.0, abs=1e-9)
+    assert follows["width_follows_y"] == pytest.approx(0.0, abs=1e-9)
+    half = size_response(rectangle_maps(0.5), batches)
+    assert half["width_follows_x"] == pytest.approx(0.5, abs=0.03)
+    fixed = size_response(rectangle_maps(0.0), batches)
+    assert all(value == pytest.approx(0.0, abs=1e-9) for value in fixed.values())
+    with pytest.raises(Exception, match="no pairs"):
+        size_response(rectangle_maps(), [])
 
 
 class ReplayTracker:

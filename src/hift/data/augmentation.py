@@ -156,10 +156,13 @@ class Augmentation:
 
     def __call__(self, image: np.ndarray, box_xywh: Sequence[float], crop_size: int, output_size: int,
                  pad_values: np.ndarray, rng: np.random.Generator, gray: bool = False,
-                 center: Optional[Sequence[float]] = None) -> Tuple[np.ndarray, np.ndarray]:
+                 center: Optional[Sequence[float]] = None,
+                 stretch: Tuple[float, float] = (1.0, 1.0)) -> Tuple[np.ndarray, np.ndarray]:
         """Crop around the box centre (or ``center``) and augment.
 
         Returns the crop (output, output, 3) float32 BGR 0..255 and the box corners on it.
+        ``stretch`` (x, y) multiplies the window's scale jitter: a pair's two crops stretched alike
+        show its object with another aspect (:attr:`hift.data.pairs.DataConfig.pair_stretch`).
         Draw order (fixed, so a seed fixes the result): scale x, scale y, shift x, shift y,
         colour, blur, flip.
         """
@@ -172,6 +175,7 @@ class Augmentation:
             scale = (1.0 + (rng.random() * 2 - 1) * self.scale, 1.0 + (rng.random() * 2 - 1) * self.scale)
         if self.shift:
             shift = ((rng.random() * 2 - 1) * self.shift, (rng.random() * 2 - 1) * self.shift)
+        scale = (scale[0] * stretch[0], scale[1] * stretch[1])
         patch, transform = crop_affine(image, center, crop_size, output_size, pad_values, scale, shift)
         box = map_box(box_xywh, transform)
         if gray:

@@ -38,6 +38,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -89,7 +90,11 @@ class DataConfig:
     "+HFT+RL" ablation). ``negative_labels``: ``background`` (a negative pair has no positive cell,
     zero cls2 and zero regression weight) or ``published`` (the released code labels a negative
     pair as if the search object were the target). ``max_tries``: attempts per pair when images
-    are unreadable.
+    are unreadable. ``pair_stretch`` (0 = off, not in the published training): the template and
+    search windows of a pair are both stretched by (e^(a/2), e^(-a/2)) with a ~ U(-pair_stretch,
+    pair_stretch), so its object appears with its log aspect (log w / h) moved by -a; the teacher
+    of a distillation sees the stretched crops too. It makes the targets' aspects varied where
+    the sources' are not (people are tall, cars wide).
     """
 
     sources: List[SourceConfig] = field(default_factory=list)
@@ -105,6 +110,7 @@ class DataConfig:
     negative_labels: Literal["background", "published"] = "background"
     seed: int = 0
     max_tries: int = 20
+    pair_stretch: float = 0.0
 
 
 # Published per-source settings (HiFT's pysot config): frame range and tracks per epoch.
@@ -264,18 +270,24 @@ class PairSampler:
         raise HiftError(f"data: no readable pair after {cfg.max_tries} tries ({where}; "
                         f"{self.skipped - skipped_before} unreadable images)")
 
-    def _crop(self, aug: Augmentation, image, box, output_size: int, side_factor: float, rng, gray):
+    def _crop(self, aug: Augmentation, image, box, output_size: int, side_factor: float, rng, gray,
+              stretch=(1.0, 1.0)):
         _, _, w, h = box
         s_z = context_size(w, h, self.cfg.context_amount)
         side = max(1, int(round(s_z * side_factor)))
         pad = np.array(cv2.mean(image)[:3], dtype=np.float64)
-        return aug(image, box, side, output_size, pad, rng, gray=gray)
+        return aug(image, box, side, output_size, pad, rng, gray=gray, stretch=stretch)
 
     def _make_pair(self, template_image, template_box, search_image, search_box, rng, gray, negative, skipped):
         cfg = self.cfg
-        template, _ = self._crop(self.template_aug, template_image, template_box, cfg.exemplar_size, 1.0, rng, gray)
+        stretch = (1.0, 1.0)
+        if cfg.pair_stretch:
+            half = 0.5 * (rng.random() * 2 - 1) * cfg.pair_stretch
+            stretch = (math.exp(half), math.exp(-half))
+        template, _ = self._crop(self.template_aug, template_image, template_box, cfg.exemplar_size, 1.0, rng, gray,
+                                 stretch)
         search, bbox = self._crop(self.search_aug, search_image, search_box, cfg.instance_size,
-                                  cfg.instance_size / cfg.exemplar_size, rng, gray)
+                                  cfg.instance_size / cfg.exemplar_size, rng, gray, stretch)
         label_negative = negative and cfg.negative_labels == "background"
         targets = make_targets(bbox, rng, negative=label_negative, cls2_label=cfg.cls2_label)
         pair = {

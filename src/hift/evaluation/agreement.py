@@ -9,11 +9,20 @@ number of held-out pairs and clips:
   11 x 11 grid (no window, no size penalty: the networks' own answers), and the Pearson
   correlation of the two score maps over the 121 cells. The student's score is the tracker's
   (:func:`hift.tracking.scoring.combined_score`: (softmax(cls1) + cls2) / 2), the teacher's its
-  foreground probability. A map with no spread (constant) correlates 0.
+  foreground probability. A map with no spread (constant) correlates 0. Beside them, the mean log
+  ratio of the student's best-cell width (height) to the teacher's: a student that draws boxes
+  too narrow or too tall shows it there, where the IoU mixes it with every other error.
 - **tracking** (:func:`tracking_agreement`): both trackers run on the same clips from the same
   first box; the teacher's boxes are the reference and the student's success AUC against them
   (``hift`` convention, :func:`hift.evaluation.conventions.score_sequence`) is the agreement. A
   student whose boxes equal the teacher's scores what the reference scored against itself.
+
+- **size response** (:func:`size_response`): how a network's best-cell box follows the target when
+  the search crop is stretched about its centre along x or along y: the slope of the mean log
+  width (height) against the log stretch. 1 follows the target exactly; 0 is a box that keeps its
+  size whatever the crop shows. A tracker feeds its box back as the next crop's scale, so a slope
+  k < 1 multiplies a constant size error of the network by 1 / k at the tracker's steady state.
+  It needs no labels, and the teacher is measured the same way.
 
 Maps are dicts ``score`` (B, 11, 11) and ``boxes`` (B, 4, 11, 11), corner boxes (x1, y1, x2, y2)
 in search-crop pixels. Crops are BGR 0..255, 127 (template) and 287 (search).
@@ -88,6 +97,16 @@ def corner_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.where(union > 0, inter / union.clamp(min=1e-12), torch.zeros_like(union))
 
 
+def log_size_ratio(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(B, 2) log(width_a / width_b), log(height_a / height_b) of corner boxes (B, 4); NaN where
+    either box has no extent on that side."""
+    sides_a = torch.stack([a[:, 2] - a[:, 0], a[:, 3] - a[:, 1]], dim=1).double()
+    sides_b = torch.stack([b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]], dim=1).double()
+    usable = (sides_a > 0) & (sides_b > 0)
+    ratio = sides_a.clamp(min=1e-12).log() - sides_b.clamp(min=1e-12).log()
+    return torch.where(usable, ratio, torch.full_like(ratio, float("nan")))
+
+
 def map_correlation(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Pearson correlation per sample of two (B, H, W) maps; 0 where either map is constant."""
     a = a.reshape(a.shape[0], -1).double()
@@ -104,13 +123,18 @@ class PairAgreement:
 
     iou: np.ndarray
     correlation: np.ndarray
+    log_size_ratio: np.ndarray  # (pairs, 2): log(student / teacher) of the best-cell width, height
 
     def summary(self) -> Dict[str, float]:
-        """Means and medians over the pairs, and the share of pairs whose boxes overlap by more than 0.5."""
+        """Means and medians over the pairs, the share of pairs whose boxes overlap by more than
+        0.5, and the mean log width and height ratios (over pairs where both boxes have extent)."""
+        ratios = self.log_size_ratio[np.all(np.isfinite(self.log_size_ratio), axis=1)]
         return {"pairs": int(len(self.iou)), "iou_mean": float(np.mean(self.iou)),
                 "iou_median": float(np.median(self.iou)), "iou_above_0.5": float(np.mean(self.iou > 0.5)),
                 "correlation_mean": float(np.mean(self.correlation)),
-                "correlation_median": float(np.median(self.correlation))}
+                "correlation_median": float(np.median(self.correlation)),
+                "log_width_ratio_mean": float(np.mean(ratios[:, 0])) if len(ratios) else float("nan"),
+                "log_height_ratio_mean": float(np.mean(ratios[:, 1])) if len(ratios) else float("nan")}
 
 
 def pair_agreement(student: MapFunction, teacher: MapFunction,
@@ -118,15 +142,19 @@ def pair_agreement(student: MapFunction, teacher: MapFunction,
     """:class:`PairAgreement` of ``student`` with ``teacher`` over ``batches`` of (template, search) crops."""
     ious: List[np.ndarray] = []
     correlations: List[np.ndarray] = []
+    ratios: List[np.ndarray] = []
     for template, search in batches:
         mine, theirs = student(template, search), teacher(template, search)
-        ious.append(corner_iou(best_cell_boxes(mine), best_cell_boxes(theirs)).cpu().numpy())
+        my_boxes, their_boxes = best_cell_boxes(mine), best_cell_boxes(theirs)
+        ious.append(corner_iou(my_boxes, their_boxes).cpu().numpy())
         correlations.append(map_correlation(mine["score"], theirs["score"]).cpu().numpy())
+        ratios.append(log_size_ratio(my_boxes, their_boxes).cpu().numpy())
     if not ious:
         from hift.errors import InputError
 
         raise InputError("pair agreement: no pairs")
-    return PairAgreement(np.concatenate(ious).astype(np.float64), np.concatenate(correlations).astype(np.float64))
+    return PairAgreement(np.concatenate(ious).astype(np.float64), np.concatenate(correlations).astype(np.float64),
+                         np.concatenate(ratios).astype(np.float64))
 
 
 def held_out_pair_batches(root: Path, split: Path, count: int = 256, seed: int = 12345, batch_size: int = 32,
@@ -143,6 +171,52 @@ def held_out_pair_batches(root: Path, split: Path, count: int = 256, seed: int =
         pairs = [dataset[(0, index)] for index in range(first, min(first + batch_size, count))]
         yield (torch.from_numpy(np.stack([p["template"] for p in pairs])),
                torch.from_numpy(np.stack([p["search"] for p in pairs])))
+
+
+# ----------------------------------------------------------------------------------------------
+# size response
+
+STRETCHES = (0.8, 0.9, 1.0, 1.12, 1.25)
+
+
+def stretch_crops(search: torch.Tensor, factor_x: float, factor_y: float) -> torch.Tensor:
+    """(B, 3, H, W) crops stretched by ``factor_x`` / ``factor_y`` about their centre pixel
+    ((W - 1) / 2, (H - 1) / 2), bilinear; what comes into view from outside is each crop's mean
+    colour (the tracker's padding)."""
+    crops = search.float()
+    mean = crops.mean(dim=(2, 3), keepdim=True)
+    theta = torch.tensor([[1.0 / factor_x, 0.0, 0.0], [0.0, 1.0 / factor_y, 0.0]], dtype=crops.dtype)
+    grid = torch.nn.functional.affine_grid(theta.expand(len(crops), 2, 3), list(crops.shape), align_corners=True)
+    warped = torch.nn.functional.grid_sample(crops - mean, grid, mode="bilinear", padding_mode="zeros",
+                                             align_corners=True)
+    return warped + mean
+
+
+def size_response(maps: MapFunction, batches: Iterable[Tuple[torch.Tensor, torch.Tensor]],
+                  stretches: Sequence[float] = STRETCHES) -> Dict[str, float]:
+    """Slopes of the mean log best-cell width and height against the log stretch of the search
+    crop (:func:`stretch_crops`): ``width_follows_x`` and ``height_follows_y`` (1: the box follows
+    the target), ``height_follows_x`` and ``width_follows_y`` (0: each side keeps to its own axis)."""
+    sides = {(axis, f): [] for axis in "xy" for f in stretches}  # (B, 2) log (w, h) per batch
+    for template, search in batches:
+        for axis in "xy":
+            for f in stretches:
+                stretched = stretch_crops(search, f, 1.0) if axis == "x" else stretch_crops(search, 1.0, f)
+                box = best_cell_boxes(maps(template, stretched)).double()
+                size = torch.stack([box[:, 2] - box[:, 0], box[:, 3] - box[:, 1]], dim=1).clamp(min=1e-3)
+                sides[(axis, f)].append(size.log().cpu().numpy())
+    if not sides[("x", stretches[0])]:
+        from hift.errors import InputError
+
+        raise InputError("size response: no pairs")
+    log_stretch = np.log(np.asarray(stretches, dtype=np.float64))
+
+    def slope(axis: str, side: int) -> float:
+        means = [np.concatenate(sides[(axis, f)])[:, side].mean() for f in stretches]
+        return float(np.polyfit(log_stretch, means, 1)[0])
+
+    return {"width_follows_x": slope("x", 0), "height_follows_y": slope("y", 1),
+            "height_follows_x": slope("x", 1), "width_follows_y": slope("y", 0)}
 
 
 # ----------------------------------------------------------------------------------------------

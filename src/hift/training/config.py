@@ -484,7 +484,7 @@ def _check_number(config: TrainConfig, where: str, key: str, value) -> None:
     if key in ("validation.frames", "validation.sequences") and config.validation.enabled:
         _check_validation_size(config, where, key, value)
     top = key.split(".")[0]
-    if value < 0 and top not in ("model", "data") and key not in _SIGNED:
+    if value < 0 and (top not in ("model", "data") or key == "data.pair_stretch") and key not in _SIGNED:
         raise ConfigError(f"{where}: {key} must not be negative, got {value:g}")
 
 
