@@ -100,8 +100,10 @@ def pairs_seen(checkpoint):
     return int(data.get("step", 0)) * int(config.get("batch_size", 0))
 
 
-def gap_of(checkpoint, args, teacher_maps, params, all_clips, reference):
-    from hift.evaluation.agreement import held_out_pair_batches, hift_maps, pair_agreement, tracking_agreement
+def gap_of(checkpoint, args, teacher_maps, params, all_clips, reference, response_batches):
+    from hift.evaluation.agreement import (
+        held_out_pair_batches, hift_maps, pair_agreement, size_response, tracking_agreement,
+    )
     from hift.io.checkpoint import load_model
     from hift.tracking.tracker import HiFTTracker
 
@@ -109,8 +111,8 @@ def gap_of(checkpoint, args, teacher_maps, params, all_clips, reference):
     batches = held_out_pair_batches(args.shared / "data/train/sequences", args.split, args.pairs, args.seed)
     row = {"checkpoint": str(checkpoint), "pairs_seen": pairs_seen(checkpoint), "split": args.split.stem,
            **pair_agreement(hift_maps(model), teacher_maps, batches).summary()}
-    if args.size_response:
-        row["size_response"] = response_of(hift_maps(model), args)
+    if response_batches:
+        row["size_response"] = size_response(hift_maps(model), response_batches)
     if reference is not None:
         def make():
             return HiFTTracker.from_checkpoint(checkpoint, device="cpu", **params)
@@ -120,13 +122,6 @@ def gap_of(checkpoint, args, teacher_maps, params, all_clips, reference):
             row[f"track_{group}"] = float(np.mean(list(aucs.values())))
             row[f"track_{group}_clips"] = aucs
     return row
-
-
-def response_of(maps, args):
-    from hift.evaluation.agreement import held_out_pair_batches, size_response
-
-    return size_response(maps, held_out_pair_batches(args.shared / "data/train/sequences", args.split,
-                                                     args.size_response, args.seed))
 
 
 def format_response(response):
@@ -159,10 +154,16 @@ def main(argv=None):
     params = parse_params(args.param)
     all_clips = None if args.no_tracking else clips(args)
     reference = None if all_clips is None else teacher_boxes(args, teacher_file, all_clips)
+    response_batches = []  # cut once: the teacher and every checkpoint are stretched on the same pairs
     if args.size_response:
-        print(f"teacher {teacher_file}: {format_response(response_of(nanotrack_v3_maps(teacher), args))}", flush=True)
+        from hift.evaluation.agreement import held_out_pair_batches, size_response
+
+        response_batches = list(held_out_pair_batches(args.shared / "data/train/sequences", args.split,
+                                                      args.size_response, args.seed))
+        response = size_response(nanotrack_v3_maps(teacher), response_batches)
+        print(f"teacher {teacher_file}: {format_response(response)}", flush=True)
     for checkpoint in args.checkpoints:
-        row = gap_of(checkpoint, args, nanotrack_v3_maps(teacher), params, all_clips, reference)
+        row = gap_of(checkpoint, args, nanotrack_v3_maps(teacher), params, all_clips, reference, response_batches)
         print(format_row(row), flush=True)
         if args.json:
             with open(args.json, "a") as stream:

@@ -97,11 +97,15 @@ def corner_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.where(union > 0, inter / union.clamp(min=1e-12), torch.zeros_like(union))
 
 
+def corner_sides(boxes: torch.Tensor) -> torch.Tensor:
+    """(B, 2) width and height (float64) of corner boxes (B, 4) x1, y1, x2, y2."""
+    return torch.stack([boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]], dim=1).double()
+
+
 def log_size_ratio(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """(B, 2) log(width_a / width_b), log(height_a / height_b) of corner boxes (B, 4); NaN where
     either box has no extent on that side."""
-    sides_a = torch.stack([a[:, 2] - a[:, 0], a[:, 3] - a[:, 1]], dim=1).double()
-    sides_b = torch.stack([b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]], dim=1).double()
+    sides_a, sides_b = corner_sides(a), corner_sides(b)
     usable = (sides_a > 0) & (sides_b > 0)
     ratio = sides_a.clamp(min=1e-12).log() - sides_b.clamp(min=1e-12).log()
     return torch.where(usable, ratio, torch.full_like(ratio, float("nan")))
@@ -202,8 +206,7 @@ def size_response(maps: MapFunction, batches: Iterable[Tuple[torch.Tensor, torch
         for axis in "xy":
             for f in stretches:
                 stretched = stretch_crops(search, f, 1.0) if axis == "x" else stretch_crops(search, 1.0, f)
-                box = best_cell_boxes(maps(template, stretched)).double()
-                size = torch.stack([box[:, 2] - box[:, 0], box[:, 3] - box[:, 1]], dim=1).clamp(min=1e-3)
+                size = corner_sides(best_cell_boxes(maps(template, stretched))).clamp(min=1e-3)
                 sides[(axis, f)].append(size.log().cpu().numpy())
     if not sides[("x", stretches[0])]:
         from hift.errors import InputError

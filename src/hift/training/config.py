@@ -443,6 +443,7 @@ _POSITIVE = ("schedule.warmup_start_lr", "schedule.warmup_end_lr", "schedule.sta
 _AT_LEAST = {"validation.every_epochs": 1, "validation.frame_height": 16, "validation.frame_width": 16}
 _UNIT_INTERVAL = ("optimizer.momentum",)
 _SIGNED = ("seed", "validation.seed")  # ints that may be negative
+_NON_NEGATIVE_DATA = ("data.pair_stretch",)  # data keys held to the non-negative rule below
 
 
 def _config_values(node, prefix: str = ""):
@@ -484,7 +485,7 @@ def _check_number(config: TrainConfig, where: str, key: str, value) -> None:
     if key in ("validation.frames", "validation.sequences") and config.validation.enabled:
         _check_validation_size(config, where, key, value)
     top = key.split(".")[0]
-    if value < 0 and (top not in ("model", "data") or key == "data.pair_stretch") and key not in _SIGNED:
+    if value < 0 and (top not in ("model", "data") or key in _NON_NEGATIVE_DATA) and key not in _SIGNED:
         raise ConfigError(f"{where}: {key} must not be negative, got {value:g}")
 
 
