@@ -8,7 +8,7 @@ import torch
 
 from hift.evaluation.agreement import (
     Clip, best_cell_boxes, corner_iou, hift_maps, log_size_ratio, map_correlation, nanotrack_v3_maps, pair_agreement,
-    reference_agreement, size_response, stretch_crops, synthetic_clips, track_clip, tracking_agreement,
+    STRETCHES, reference_agreement, size_response, stretch_crops, synthetic_clips, track_clip, tracking_agreement,
 )
 
 
@@ -127,6 +127,18 @@ def test_the_size_response_is_one_for_a_box_that_follows_the_target_and_zero_for
     assert all(value == pytest.approx(0.0, abs=1e-9) for value in fixed.values())
     with pytest.raises(Exception, match="no pairs"):
         size_response(rectangle_maps(), [])
+
+
+def test_the_size_response_passes_the_unstretched_crop_through_the_network_once_per_batch():
+    calls = []
+    maps = rectangle_maps(1.0)
+
+    def counted(template, search):
+        calls.append(search.shape[0])
+        return maps(template, search)
+
+    size_response(counted, [(torch.zeros(2, 3, 127, 127), bright_rectangle())] * 3)
+    assert len(calls) == 3 * (2 * len(STRETCHES) - 1)
 
 
 class ReplayTracker:

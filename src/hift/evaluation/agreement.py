@@ -203,11 +203,14 @@ def size_response(maps: MapFunction, batches: Iterable[Tuple[torch.Tensor, torch
     the target), ``height_follows_x`` and ``width_follows_y`` (0: each side keeps to its own axis)."""
     sides = {(axis, f): [] for axis in "xy" for f in stretches}  # (B, 2) log (w, h) per batch
     for template, search in batches:
+        log_sides = {}  # (fx, fy) -> (B, 2); the unstretched crop is shared by both axes
         for axis in "xy":
             for f in stretches:
-                stretched = stretch_crops(search, f, 1.0) if axis == "x" else stretch_crops(search, 1.0, f)
-                size = corner_sides(best_cell_boxes(maps(template, stretched))).clamp(min=1e-3)
-                sides[(axis, f)].append(size.log().cpu().numpy())
+                key = (f, 1.0) if axis == "x" else (1.0, f)
+                if key not in log_sides:
+                    size = corner_sides(best_cell_boxes(maps(template, stretch_crops(search, *key))))
+                    log_sides[key] = size.clamp(min=1e-3).log().cpu().numpy()
+                sides[(axis, f)].append(log_sides[key])
     if not sides[("x", stretches[0])]:
         from hift.errors import InputError
 
