@@ -65,6 +65,11 @@ def test_resume_uses_the_runs_own_config_extends_epochs_and_refuses_other_change
     # started with epochs=3 on the command line (the preset says 2), stopped after 2 steps
     first = train("--config", "cpu_smoke", "--out", out, *SMOKE, "--set", "epochs=3", "--max-steps", "2")
     assert first.returncode == 0, first.stderr
+    # stopped by its step limit: the note says to lift the limit, since more epochs would not train
+    limited = train("--out", out, "--resume")
+    assert limited.returncode == 0, limited.stderr
+    assert "is finished: step 2 of 2, epoch 1 of 3" in limited.stderr
+    assert "--max-steps N with N > 2" in limited.stderr and "epochs=N" not in limited.stderr
     # resumed without repeating epochs=3: the run's config.yaml says it
     second = train("--out", out, "--resume", "--max-steps", "6", "--set", "log.every_steps=1")
     assert second.returncode == 0, second.stderr

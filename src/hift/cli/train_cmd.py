@@ -187,14 +187,16 @@ def _resume(trainer, args, out_dir: Path, changes: str, is_main: bool) -> bool:
     if not checkpoint.is_file():
         raise InputError(f"{checkpoint}: no checkpoint to resume from")
     trainer.resume(checkpoint)
-    goal = config.epochs * trainer.steps_per_epoch
-    if config.max_steps:
-        goal = min(goal, config.max_steps)
+    planned = config.epochs * trainer.steps_per_epoch
+    goal = min(planned, config.max_steps) if config.max_steps else planned
     if trainer.step >= goal:
         if is_main:
+            # a run cut short by its step limit goes on by lifting the limit, not by more epochs
+            how = (f"--resume --max-steps N with N > {trainer.step} (or --set max_steps=0 for all "
+                   f"{config.epochs} epochs)" if goal < planned
+                   else f"--resume --set epochs=N with N > {config.epochs}")
             print(f"hift train: {out_dir} is finished: step {trainer.step} of {goal}, epoch {trainer.epoch} "
-                  f"of {config.epochs}; to train on, --resume --set epochs=N with N > {config.epochs}",
-                  file=sys.stderr)
+                  f"of {config.epochs}; to train on, {how}", file=sys.stderr)
         return False
     if is_main:
         print(f"hift train: resuming {checkpoint} at step {trainer.step} (epoch {trainer.epoch}, "
