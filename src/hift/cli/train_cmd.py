@@ -187,13 +187,12 @@ def _resume(trainer, args, out_dir: Path, changes: str, is_main: bool) -> bool:
     if not checkpoint.is_file():
         raise InputError(f"{checkpoint}: no checkpoint to resume from")
     trainer.resume(checkpoint)
-    planned = config.epochs * trainer.steps_per_epoch
-    goal = min(planned, config.max_steps) if config.max_steps else planned
+    goal = trainer.step_goal(config.max_steps)
     if trainer.step >= goal:
         if is_main:
             # a run cut short by its step limit goes on by lifting the limit, not by more epochs
             how = (f"--resume --max-steps N with N > {trainer.step} (or --set max_steps=0 for all "
-                   f"{config.epochs} epochs)" if goal < planned
+                   f"{config.epochs} epochs)" if goal < trainer.planned_steps
                    else f"--resume --set epochs=N with N > {config.epochs}")
             print(f"hift train: {out_dir} is finished: step {trainer.step} of {goal}, epoch {trainer.epoch} "
                   f"of {config.epochs}; to train on, {how}", file=sys.stderr)

@@ -408,11 +408,19 @@ class Trainer:
             self._close_logs()
         return self._run_summary(meter)
 
+    @property
+    def planned_steps(self) -> int:
+        """Steps to the last epoch (``epochs`` x ``steps_per_epoch``)."""
+        return self.config.epochs * self.steps_per_epoch
+
+    def step_goal(self, max_steps: int) -> int:
+        """The step a run ends at: the last epoch's, or ``max_steps`` when that comes first (0: no limit)."""
+        return min(self.planned_steps, max_steps) if max_steps else self.planned_steps
+
     def _start_run(self, max_steps: int):
         """Open the logs, finish an epoch end a resumed run was cut off in; returns the progress bar."""
         cfg = self.config
-        total_steps = cfg.epochs * self.steps_per_epoch
-        goal = min(total_steps, max_steps) if max_steps else total_steps
+        goal = self.step_goal(max_steps)
         self._open_logs()
         if self._resumed_step is not None:
             self._complete_interrupted_epoch_end()
@@ -492,7 +500,7 @@ class Trainer:
             "last_auc": self.last_auc, "skipped_images": self.skipped_images, "skipped_steps": self.skipped_steps,
             "checkpoint": str(self.checkpoint_dir / "latest.pt"), "stopped_by": self.stopped_by,
             "pairs_seen": self.step * self.config.batch_size,
-            "eta_s": (self.config.epochs * self.steps_per_epoch - self.step) * elapsed / steps_run if steps_run else None,
+            "eta_s": (self.planned_steps - self.step) * elapsed / steps_run if steps_run else None,
         }
 
     def _stop_requested(self) -> bool:
