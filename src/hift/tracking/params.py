@@ -31,6 +31,11 @@ class TrackerParams:
     ``online_lambda`` its relative regularisation. With the filter, ``update`` returns the filter's
     peak relative to the first frame's as its score (0 when it found nothing: below 0.1, where
     the network's choice is kept and the filter learns nothing from the frame).
+
+    ``scale_filter`` is not in the published tracker either (0 = off): W > 0 multiplies the
+    network's smoothed size by ``factor ** W``, where ``factor`` is how much larger a scale filter
+    learnt online on the video (DSST's, :mod:`hift.tracking.scale`) finds the target;
+    ``scale_filter_lr`` is that filter's learning rate.
     """
 
     exemplar_size: int = FIXED_EXEMPLAR_SIZE
@@ -49,6 +54,8 @@ class TrackerParams:
     online_sigma: float = 0.25
     online_lambda: float = 0.01
     online_mask: float = 1.5
+    scale_filter: float = 0.0
+    scale_filter_lr: float = 0.025
 
     def with_overrides(self, overrides: Mapping[str, Any], where: str = "tracker parameters") -> "TrackerParams":
         """A copy with ``overrides`` applied; unknown names and out-of-range values are one-line
@@ -92,7 +99,7 @@ class TrackerParams:
     def _check_ranges(self, where: str) -> None:
         from hift.errors import InputError
 
-        for name in ("window_influence", "lr", "template_update", "online_lr"):
+        for name in ("window_influence", "lr", "template_update", "online_lr", "scale_filter", "scale_filter_lr"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise InputError(f"{where}: {name} must lie in [0, 1], got {getattr(self, name)}")
         for name in ("penalty_k", "cls1_weight", "cls2_weight"):

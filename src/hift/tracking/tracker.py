@@ -19,6 +19,7 @@ from hift.tracking.crop import context_size, crop_patch
 from hift.tracking.device import resolve_device
 from hift.tracking.locator import Choice, NetworkLocator, locator_for
 from hift.tracking.params import TrackerParams
+from hift.tracking.scale import NetworkSize, size_policy_for
 from hift.tracking.scoring import best_cell, combined_score, cosine_window, smoothed_step
 from hift.tracking.template import FixedTemplate, template_policy_for
 from hift.tracking.timing import NO_TIMING
@@ -66,6 +67,7 @@ class HiFTTracker:
         self.timer = NO_TIMING  # hift bench sets a StageTimer
         self.locator = NetworkLocator()
         self.template_policy = FixedTemplate()
+        self.size_policy = NetworkSize()
         self._score_map: Optional[ScoreMap] = None
         self.window = None
         self.center = None
@@ -108,6 +110,8 @@ class HiFTTracker:
         self.template_policy.start(features)
         self.locator = locator_for(p, self.backend.feature_origin, self.backend.feature_stride)
         self.locator.start(lambda: self._first_search_levels(frame), self.center, self.size)
+        self.size_policy = size_policy_for(p)
+        self.size_policy.start(frame, self.center, self.size)
 
     def _first_search_levels(self, frame: np.ndarray):
         """(backbone levels of the search crop around the target, crop pixels per frame pixel)."""
@@ -156,6 +160,8 @@ class HiFTTracker:
             rate = penalty[choice.cell] * score[choice.cell] * self.params.lr
             self.center, self.size = smoothed_step(self.center, self.size, choice.box, rate, frame.shape[:2],
                                                    self.params.min_size)
+            size = self.size_policy.refine(frame, self.center, self.size)
+            self.size = np.clip(size, self.params.min_size, [frame.shape[1], frame.shape[0]])
             self._score_map = self._map_of(score, crop_center, scale, choice.confidence)
         with self.timer.stage("locator"):
             self.locator.learn(crop_center, self.center, self.size, scale)
