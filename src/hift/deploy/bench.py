@@ -411,7 +411,7 @@ def format_report(result: dict) -> str:
     params = result["tracker_params"]
     timed = ("the published tracker" if params == "published" else
              "the model's tracker parameters (" + ", ".join(
-                 f"{k}={params[k]}" for k in ("online_filter", "template_update") if params.get(k)) + ")")
+                 f"{k}={params[k]}" for k in ("online_filter", "template_update", "scale_filter") if params.get(k)) + ")")
     if result.get("param"):
         timed += " with --param " + ",".join(f"{k}={v}" for k, v in result["param"].items())
     machine = result["machine"]

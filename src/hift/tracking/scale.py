@@ -52,9 +52,11 @@ def gradient_features(patches: np.ndarray) -> np.ndarray:
     patches = np.asarray(patches, dtype=np.float32) / 255.0
     count, height, width = patches.shape
     grad_y, grad_x = np.gradient(patches, axis=(1, 2))
-    magnitude = np.sqrt(grad_x ** 2 + grad_y ** 2)
-    orientation = np.mod(np.arctan2(grad_y, grad_x), np.pi)
-    bins = np.minimum((orientation * (ORIENTATIONS / np.pi)).astype(np.int64), ORIENTATIONS - 1)
+    # OpenCV's vectorised polar form (its angle is good to about 0.3 degrees, far inside a bin)
+    magnitude, angle = cv2.cartToPolar(grad_x.reshape(count * height, width), grad_y.reshape(count * height, width))
+    magnitude = magnitude.reshape(patches.shape)
+    # angle in [0, 2 pi): its bin of the unsigned orientation (angle mod pi)
+    bins = (angle.reshape(patches.shape) * (ORIENTATIONS / np.pi)).astype(np.int64) % ORIENTATIONS
     rows, cols = height // CELL, width // CELL
     cell_index = (np.arange(height)[:, None] // CELL) * cols + np.arange(width)[None, :] // CELL
     patch_index = np.arange(count)[:, None, None] * (rows * cols)
@@ -62,37 +64,42 @@ def gradient_features(patches: np.ndarray) -> np.ndarray:
                             minlength=count * rows * cols * ORIENTATIONS)
     histogram = histogram.reshape(count, rows, cols, ORIENTATIONS).astype(np.float32)
     histogram /= np.linalg.norm(histogram, axis=-1, keepdims=True) + 1e-4
-    intensity = patches.reshape(count, rows, CELL, cols, CELL).mean(axis=(2, 4))[..., None]
+    intensity = patches.reshape(count, rows, CELL, cols, CELL).sum(axis=4).sum(axis=2)[..., None] / CELL ** 2
     return np.concatenate([histogram, intensity], axis=-1).reshape(count, -1)
 
 
-def _region(gray: np.ndarray, x0: int, y0: int, side_x: int, side_y: int) -> np.ndarray:
-    """``gray[y0:y0 + side_y, x0:x0 + side_x]``, the frame's border replicated past its edge."""
-    height, width = gray.shape
+def _region(image: np.ndarray, x0: int, y0: int, side_x: int, side_y: int) -> np.ndarray:
+    """``image[y0:y0 + side_y, x0:x0 + side_x]``, the image's border replicated past its edge."""
+    height, width = image.shape[:2]
     if x0 >= 0 and y0 >= 0 and x0 + side_x <= width and y0 + side_y <= height:
-        return gray[y0:y0 + side_y, x0:x0 + side_x]
+        return image[y0:y0 + side_y, x0:x0 + side_x]
     xs = np.clip(np.arange(x0, x0 + side_x), 0, width - 1)
     ys = np.clip(np.arange(y0, y0 + side_y), 0, height - 1)
-    return gray[np.ix_(ys, xs)]
+    return image[np.ix_(ys, xs)]
 
 
-def scale_pyramid(gray: np.ndarray, center, size, factors: np.ndarray, patch_size: Tuple[int, int]) -> np.ndarray:
-    """(n, h, w) uint8 patches of ``gray`` (H, W) of ``size`` (w, h) x each factor about ``center``
-    (x, y), each resized to ``patch_size`` (w, h); the frame's border is replicated past its edge.
-    A target much larger than the patch is first shrunk once, by area averaging, to twice the
-    patch's resolution, so that each patch costs as little as a small target's."""
+def scale_pyramid(frame: np.ndarray, center, size, factors: np.ndarray, patch_size: Tuple[int, int]) -> np.ndarray:
+    """(n, h, w) uint8 grayscale patches of ``frame`` (H, W) gray or (H, W, 3) BGR, of ``size``
+    (w, h) x each factor about ``center`` (x, y), each resized to ``patch_size`` (w, h); the
+    frame's border is replicated past its edge. Only the largest patch's region (with a cell of
+    margin) is converted to gray, and a target much larger than the patch is first shrunk once,
+    by area averaging, to twice the patch's resolution, so that each patch costs as little as a
+    small target's."""
+    side_x = int(math.ceil(size[0] * factors[-1])) + 2 * CELL
+    side_y = int(math.ceil(size[1] * factors[-1])) + 2 * CELL
+    x0 = int(math.floor(center[0] - (side_x - 1) / 2))
+    y0 = int(math.floor(center[1] - (side_y - 1) / 2))
+    region = _region(frame, x0, y0, side_x, side_y)
+    if region.ndim == 3:
+        region = cv2.cvtColor(np.ascontiguousarray(region), cv2.COLOR_BGR2GRAY)
+    center = (center[0] - x0, center[1] - y0)
     shrink = min(1.0, 2 * patch_size[0] / (size[0] * factors[-1]), 2 * patch_size[1] / (size[1] * factors[-1]))
     if shrink < 1.0:
-        # the region of the largest factor, with a cell of margin, at the shrunk resolution
-        side_x = int(math.ceil(size[0] * factors[-1])) + 2 * CELL
-        side_y = int(math.ceil(size[1] * factors[-1])) + 2 * CELL
-        x0 = int(math.floor(center[0] - (side_x - 1) / 2))
-        y0 = int(math.floor(center[1] - (side_y - 1) / 2))
         shrunk_size = (max(2, int(round(side_x * shrink))), max(2, int(round(side_y * shrink))))
-        gray = cv2.resize(_region(gray, x0, y0, side_x, side_y), shrunk_size, interpolation=cv2.INTER_AREA)
+        region = cv2.resize(region, shrunk_size, interpolation=cv2.INTER_AREA)
         scale_x, scale_y = shrunk_size[0] / side_x, shrunk_size[1] / side_y
-        # frame pixel centre -> shrunk pixel centre (pixel centres at integer + 0.5 in both)
-        center = ((center[0] - x0 + 0.5) * scale_x - 0.5, (center[1] - y0 + 0.5) * scale_y - 0.5)
+        # region pixel -> shrunk pixel (pixel centres at integer + 0.5 in both)
+        center = ((center[0] + 0.5) * scale_x - 0.5, (center[1] + 0.5) * scale_y - 0.5)
         size = (size[0] * scale_x, size[1] * scale_y)
     patches = np.empty((len(factors), patch_size[1], patch_size[0]), dtype=np.uint8)
     for i, factor in enumerate(factors):
@@ -101,7 +108,7 @@ def scale_pyramid(gray: np.ndarray, center, size, factors: np.ndarray, patch_siz
         x0 = int(math.floor(center[0] - (side_x - 1) / 2 + 0.5))
         y0 = int(math.floor(center[1] - (side_y - 1) / 2 + 0.5))
         shrinking = side_x > patch_size[0] and side_y > patch_size[1]
-        patches[i] = cv2.resize(_region(gray, x0, y0, side_x, side_y), patch_size,
+        patches[i] = cv2.resize(_region(region, x0, y0, side_x, side_y), patch_size,
                                 interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR)
     return patches
 
@@ -125,16 +132,16 @@ class ScaleFilter:
         self.numerator = None
         self.denominator = None
 
-    def spectrum(self, gray: np.ndarray, center, size) -> np.ndarray:
+    def spectrum(self, frame: np.ndarray, center, size) -> np.ndarray:
         """FFT over the scales of the windowed features of the pyramid about ``center`` at ``size``."""
-        features = gradient_features(scale_pyramid(gray, center, size, self.factors, self.patch_size))
+        features = gradient_features(scale_pyramid(frame, center, size, self.factors, self.patch_size))
         return np.fft.fft(features * self.window, axis=0)
 
-    def fit(self, gray: np.ndarray, center, size) -> None:
+    def fit(self, frame: np.ndarray, center, size) -> None:
         """Start from the first frame: ``size`` (w, h) sets the patches' aspect and model size."""
         self.patch_size = model_size(size[0], size[1])
         self.numerator = None
-        self.learn(self.spectrum(gray, center, size))
+        self.learn(self.spectrum(frame, center, size))
 
     def learn(self, spectrum: np.ndarray, target_offset: float = 0.0) -> None:
         """Blend in a pyramid's ``spectrum`` whose target lies ``target_offset`` scale steps from
@@ -163,9 +170,9 @@ class ScaleFilter:
         _, position = peak_position(self.response(spectrum)[None, :])
         return float(position - (len(self.factors) - 1) / 2)
 
-    def estimate(self, gray: np.ndarray, center, size) -> float:
+    def estimate(self, frame: np.ndarray, center, size) -> float:
         """The factor by which the target's size differs from ``size``."""
-        return float(self.step ** self.target_offset(self.spectrum(gray, center, size)))
+        return float(self.step ** self.target_offset(self.spectrum(frame, center, size)))
 
 
 class NetworkSize:
@@ -187,22 +194,18 @@ class ScaleFilterSize:
         self.filter = ScaleFilter(learning_rate)
 
     def start(self, frame: np.ndarray, center: np.ndarray, size: np.ndarray) -> None:
-        self.filter.fit(_gray(frame), center, size)
+        self.filter.fit(frame, center, size)
 
     def refine(self, frame: np.ndarray, center: np.ndarray, network_size: np.ndarray) -> np.ndarray:
         """The size of this frame: the network's, times the filter's factor about the located
         ``center`` to the power ``weight``; the filter then learns it as the target's size."""
         network_size = np.asarray(network_size, dtype=np.float64)
-        spectrum = self.filter.spectrum(_gray(frame), center, network_size)
+        spectrum = self.filter.spectrum(frame, center, network_size)
         offset = self.weight * self.filter.target_offset(spectrum)
         # DSST learns from a pyramid about the new size; this one, about the network's, holds the
         # target ``offset`` steps from its middle, which the label says instead (one pyramid a frame)
         self.filter.learn(spectrum, offset)
         return network_size * self.filter.step ** offset
-
-
-def _gray(frame: np.ndarray) -> np.ndarray:
-    return cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY) if frame.ndim == 3 else frame
 
 
 def size_policy_for(params) -> "NetworkSize | ScaleFilterSize":
