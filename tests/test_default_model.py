@@ -64,7 +64,7 @@ def test_demo_runs_offline_with_the_default_model(tmp_path):
     assert auc > AUC_FLOOR, auc
 
 
-# measured 0.663 with the shipped model and its stored tracker parameters, auto, fused, eager,
+# measured 0.653 with the shipped model and its stored tracker parameters, auto, fused, eager,
 # onnxruntime and openvino alike, on the AVX-512 EPYC; the margin allows for another CPU's rounding,
 # not for a worse tracker
 AUC_FLOOR = 0.63

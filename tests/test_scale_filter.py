@@ -136,16 +136,27 @@ def shipped_model():
     return load_model(shipped_weights_path(), device="cpu")
 
 
-def test_the_tracker_with_the_scale_filter_follows_a_growing_target_further(shipped_model):
+def test_the_tracker_corrects_its_networks_size_with_the_filter(shipped_model):
+    # The network's choice replaced by one that finds the true centre and keeps the last size (a
+    # network blind to the growth): the tracker's box keeps the first size without the filter and
+    # grows with the target with it, through update()'s smoothing and clipping.
+    from hift.tracking.locator import Choice
+
     images, boxes = _growing_clip()
     areas = {}
     for weight in (0.0, 1.0):
         tracker = HiFTTracker(shipped_model, TrackerParams(scale_filter=weight), device="cpu")
         tracker.init(images[0], boxes[0])
-        for image in images[1:]:
+        network_choice = tracker._network_choice
+        for image, truth in zip(images[1:], boxes[1:]):
+            def blind_to_size(cls1, cls2, cell_boxes, scale, truth=truth):
+                score, penalty, choice = network_choice(cls1, cls2, cell_boxes, scale)
+                offset = truth[:2] + truth[2:] / 2 - tracker.center
+                return score, penalty, Choice(choice.cell, np.array([*offset, *tracker.size]), choice.confidence)
+
+            tracker._network_choice = blind_to_size
             box, _ = tracker.update(image)
             assert all(np.isfinite(box))
         areas[weight] = box[2] * box[3] / (boxes[-1][2] * boxes[-1][3])
-    # the network alone keeps about the first frame's size (0.37 of the true area); with the filter
-    # the box grows with the target (0.70)
-    assert areas[0.0] < 0.5 and areas[1.0] > areas[0.0] + 0.2
+    assert areas[0.0] == pytest.approx(1 / 1.025 ** 58, rel=0.05)  # the first frame's size
+    assert areas[1.0] == pytest.approx(1.0, abs=0.12)
