@@ -76,12 +76,11 @@ def test_on_its_training_sample_the_response_is_the_label():
     assert scale_filter.estimate(gray, center, boxes[0][2:]) == pytest.approx(1.0)
 
 
-def test_learning_with_the_label_moved_equals_learning_the_pyramid_at_the_new_size():
+def test_learning_with_the_label_moved_puts_the_response_peak_at_that_offset():
     # The policy learns from the pyramid about the network's size with the label at the target's
-    # offset; on a sample whose target sits exactly k steps out that is DSST's own training sample.
+    # offset (not from a second pyramid about the new size): the sample then answers at that offset.
     scale_filter = ScaleFilter(0.025, count=9)
     spectrum = np.fft.fft(np.random.default_rng(1).standard_normal((9, 6)), axis=0)
-    scale_filter.numerator = None
     scale_filter.learn(spectrum, target_offset=2.0)
     response = scale_filter.response(spectrum)
     assert int(np.argmax(response)) == 4 + 2
