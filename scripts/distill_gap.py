@@ -100,7 +100,7 @@ def pairs_seen(checkpoint):
     return int(data.get("step", 0)) * int(config.get("batch_size", 0))
 
 
-def gap_of(checkpoint, args, teacher_maps, params, all_clips, reference, response_batches):
+def gap_of(checkpoint, args, teacher_maps, teacher_cache, params, all_clips, reference, response_batches):
     from hift.evaluation.agreement import (
         held_out_pair_batches, hift_maps, pair_agreement, size_response, tracking_agreement,
     )
@@ -110,7 +110,7 @@ def gap_of(checkpoint, args, teacher_maps, params, all_clips, reference, respons
     model = load_model(checkpoint).eval()
     batches = held_out_pair_batches(args.shared / "data/train/sequences", args.split, args.pairs, args.seed)
     row = {"checkpoint": str(checkpoint), "pairs_seen": pairs_seen(checkpoint), "split": args.split.stem,
-           **pair_agreement(hift_maps(model), teacher_maps, batches).summary()}
+           **pair_agreement(hift_maps(model), teacher_maps, batches, teacher_cache).summary()}
     if response_batches:
         row["size_response"] = size_response(hift_maps(model), response_batches)
     if reference is not None:
@@ -162,8 +162,10 @@ def main(argv=None):
                                                       args.size_response, args.seed))
         response = size_response(nanotrack_v3_maps(teacher), response_batches)
         print(f"teacher {teacher_file}: {format_response(response)}", flush=True)
+    teacher_cache = []  # the pairs are re-cut per checkpoint (the same seed, so the same pairs); the teacher runs once
     for checkpoint in args.checkpoints:
-        row = gap_of(checkpoint, args, nanotrack_v3_maps(teacher), params, all_clips, reference, response_batches)
+        row = gap_of(checkpoint, args, nanotrack_v3_maps(teacher), teacher_cache, params, all_clips, reference,
+                     response_batches)
         print(format_row(row), flush=True)
         if args.json:
             with open(args.json, "a") as stream:

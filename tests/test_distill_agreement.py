@@ -168,3 +168,22 @@ def test_tracking_against_the_teachers_boxes():
     drifting[6:, 0] += 25.0  # half the frames 25 px off a 30 px wide box
     lower = tracking_agreement(lambda: ReplayTracker(drifting), reference, [clip])[clip.name]
     assert lower < itself - 0.3
+
+
+def test_a_teacher_cache_runs_the_teacher_once_for_several_students_and_agrees_with_no_cache():
+    teacher = nanotrack_v3_maps(random_teacher())
+    calls = []
+
+    def counted(template, search):
+        calls.append(len(template))
+        return teacher(template, search)
+
+    batches = [crops(3, 1), crops(2, 2)]
+    cache = []
+    first = pair_agreement(nanotrack_v3_maps(random_teacher(5)), counted, batches, cache)
+    second = pair_agreement(nanotrack_v3_maps(random_teacher(6)), counted, batches, cache)
+    assert calls == [3, 2] and len(cache) == 2
+    uncached = pair_agreement(nanotrack_v3_maps(random_teacher(6)), teacher, batches)
+    np.testing.assert_array_equal(second.iou, uncached.iou)
+    np.testing.assert_array_equal(second.correlation, uncached.correlation)
+    assert not np.array_equal(first.correlation, second.correlation)

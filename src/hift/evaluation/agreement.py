@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Callable, Dict, Iterable, List, Mapping, Sequence, Tuple
+from typing import Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -142,13 +142,24 @@ class PairAgreement:
 
 
 def pair_agreement(student: MapFunction, teacher: MapFunction,
-                   batches: Iterable[Tuple[torch.Tensor, torch.Tensor]]) -> PairAgreement:
-    """:class:`PairAgreement` of ``student`` with ``teacher`` over ``batches`` of (template, search) crops."""
+                   batches: Iterable[Tuple[torch.Tensor, torch.Tensor]],
+                   teacher_cache: Optional[List[Maps]] = None) -> PairAgreement:
+    """:class:`PairAgreement` of ``student`` with ``teacher`` over ``batches`` of (template, search) crops.
+
+    ``teacher_cache``, a list, holds the teacher's maps of the batches by their order: batch i's are
+    taken from it when it has them and appended to it otherwise, so several students scored on the
+    same batches (the same cut, e.g. :func:`held_out_pair_batches` with one seed) run the teacher once."""
     ious: List[np.ndarray] = []
     correlations: List[np.ndarray] = []
     ratios: List[np.ndarray] = []
-    for template, search in batches:
-        mine, theirs = student(template, search), teacher(template, search)
+    for index, (template, search) in enumerate(batches):
+        if teacher_cache is not None and index < len(teacher_cache):
+            theirs = teacher_cache[index]
+        else:
+            theirs = teacher(template, search)
+            if teacher_cache is not None:
+                teacher_cache.append(theirs)
+        mine = student(template, search)
         my_boxes, their_boxes = best_cell_boxes(mine), best_cell_boxes(theirs)
         ious.append(corner_iou(my_boxes, their_boxes).cpu().numpy())
         correlations.append(map_correlation(mine["score"], theirs["score"]).cpu().numpy())
