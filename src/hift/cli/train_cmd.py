@@ -46,7 +46,8 @@ def add_parser(subparsers):
                              "(values are YAML; repeatable)")
     parser.add_argument("--resume", nargs="?", const="", default=None, metavar="CKPT",
                         help="continue the run in OUT with its own OUT/config.yaml (--set on top: epochs, max_steps, "
-                             "logging, device and workers may change), from CKPT or OUT/checkpoints/latest.pt")
+                             "log.*, checkpoint.*, validation.enabled, validation.every_epochs, device and workers "
+                             "may change), from CKPT (a checkpoint of this run) or OUT/checkpoints/latest.pt")
     parser.add_argument("--overwrite", action="store_true",
                         help="start a new run in an OUT that holds one (its log, checkpoints and config are removed)")
     parser.add_argument("--out", metavar="DIR", help="output folder (default: out_dir of the config)")
@@ -61,20 +62,7 @@ def add_parser(subparsers):
     return parser
 
 
-# what --set may change when a run is resumed: how long it runs and how it reports, not what it learns
-RESUMABLE_CHANGES = ("epochs", "max_steps", "device", "num_workers", "out_dir", "log.", "checkpoint.",
-                     "validation.every_epochs", "validation.enabled")
 RUN_FILES = ("config.yaml", "train_log.csv", "validation.csv", "checkpoints", "tensorboard")
-
-
-def _differences(old, new, prefix=""):
-    """Dotted keys whose values differ between two config mappings, with both values."""
-    if isinstance(old, dict) and isinstance(new, dict):
-        out = []
-        for key in list(old) + [k for k in new if k not in old]:
-            out += _differences(old.get(key), new.get(key), f"{prefix}{key}.")
-        return out
-    return [] if old == new else [(prefix.rstrip("."), old, new)]
 
 
 def _resumed_config(args, overrides):
@@ -83,7 +71,9 @@ def _resumed_config(args, overrides):
 
     from hift.config import to_dict
     from hift.errors import ConfigError
-    from hift.training.config import apply_overrides, load_train_config, train_config_from_dict
+    from hift.training.config import (
+        apply_overrides, config_differences, is_resumable_change, load_train_config, train_config_from_dict,
+    )
 
     if args.out:
         out_dir = Path(args.out)
@@ -107,10 +97,9 @@ def _resumed_config(args, overrides):
         stored["model"] = stored_model_config(stored["model"], f"{stored_path}: model")
     stored_config = train_config_from_dict(stored, where=str(stored_path))
     config = train_config_from_dict(apply_overrides(stored, overrides), where=f"{stored_path} with --set")
-    changes = [(key, old, new) for key, old, new in _differences(to_dict(stored_config), to_dict(config))
+    changes = [(key, old, new) for key, old, new in config_differences(to_dict(stored_config), to_dict(config))
                if key != "out_dir"]
-    refused = [c for c in changes if not any(c[0] == k or (k.endswith(".") and c[0].startswith(k))
-                                             for k in RESUMABLE_CHANGES)]
+    refused = [c for c in changes if not is_resumable_change(c[0])]
     if refused:
         key, old, new = refused[0]
         raise ConfigError(f"--resume: {key} cannot change in a resumed run ({stored_path} has {old!r}, asked "
@@ -120,18 +109,48 @@ def _resumed_config(args, overrides):
 
 
 def _refuse_existing_run(out_dir: Path, overwrite: bool) -> None:
-    """A new run into a folder that holds one would mix their logs and overwrite its checkpoints."""
+    """A new run into a folder that holds one would mix their logs and overwrite its checkpoints.
+    A folder whose run stopped before its first checkpoint holds nothing to resume: a new run
+    replaces its files (and says so)."""
     import shutil
 
     present = [name for name in RUN_FILES if (out_dir / name).exists()]
     if not present:
         return
-    if not overwrite:
+    checkpoints = out_dir / "checkpoints"
+    unfinished = not (checkpoints.is_dir() and any(checkpoints.glob("*.pt")))
+    if unfinished and not overwrite:
+        print(f"hift train: {out_dir} holds a run that stopped before its first checkpoint "
+              f"({', '.join(present)}); a new run replaces it", file=sys.stderr)
+    if not overwrite and not unfinished:
         raise InputError(f"{out_dir}: holds a training run ({', '.join(present)}); continue it with --resume, "
                          "or train into a fresh --out (--overwrite replaces it)")
     for name in present:
         path = out_dir / name
         shutil.rmtree(path) if path.is_dir() and not path.is_symlink() else path.unlink()
+
+
+def _hold_run_folder(out_dir: Path, create: bool):
+    """An exclusive advisory lock on ``out_dir`` (its descriptor, to be closed when the run ends; None
+    where the system has none, or the folder is missing and not to be created): a second ``hift train``
+    into the same folder would mix logs and remove the files of a run that has not reached its
+    first checkpoint."""
+    import os
+
+    try:
+        import fcntl
+    except ImportError:  # Windows: no advisory locks on folders
+        return None
+    if not create and not out_dir.is_dir():
+        return None
+    out_dir.mkdir(parents=True, exist_ok=True)
+    descriptor = os.open(out_dir, os.O_RDONLY)
+    try:
+        fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(descriptor)
+        raise InputError(f"{out_dir}: another hift train is running in this folder") from None
+    return descriptor  # closing it releases the lock
 
 
 def _cli_overrides(args) -> list:
@@ -152,7 +171,7 @@ def _cli_overrides(args) -> list:
 
 def _run_config(args, overrides):
     """(config, out_dir, where it came from, the changes of a resume) for this command, checked."""
-    from hift.training.config import check_train_config, load_train_config
+    from hift.training.config import check_train_config, load_train_config, with_absolute_paths
 
     if args.resume is not None and args.overwrite:
         raise InputError("--resume continues the run in OUT, --overwrite replaces it: give one")
@@ -166,6 +185,9 @@ def _run_config(args, overrides):
         config = load_train_config(args.config, overrides)
         out_dir, where = Path(config.out_dir), f"{args.config} with --set"
     check_train_config(config, where if args.overrides else where[: -len(" with --set")])
+    if args.resume is None:
+        # the run's config.yaml and checkpoints name its data absolutely: a resume from any folder reads the same files
+        config = with_absolute_paths(config, _base_dir(args))
     return config, out_dir, changes
 
 
@@ -210,14 +232,21 @@ def _train(args, config, out_dir: Path, changes: str, context):
     from hift.io.signals import StopRequest
     from hift.training.loop import Trainer
 
-    if args.resume is None and context.is_main:
-        _refuse_existing_run(out_dir, args.overwrite)
-    trainer = Trainer(config, base_dir=_base_dir(args), context=context)
-    if args.resume is not None and not _resume(trainer, args, out_dir, changes, context.is_main):
-        return trainer, None
-    trainer.stop = StopRequest()
-    with trainer.stop:
-        return trainer, trainer.train()
+    import os
+
+    lock = _hold_run_folder(out_dir, create=args.resume is None) if context.is_main else None
+    try:
+        if args.resume is None and context.is_main:
+            _refuse_existing_run(out_dir, args.overwrite)
+        trainer = Trainer(config, base_dir=_base_dir(args), context=context)
+        if args.resume is not None and not _resume(trainer, args, out_dir, changes, context.is_main):
+            return trainer, None
+        trainer.stop = StopRequest()
+        with trainer.stop:
+            return trainer, trainer.train()
+    finally:
+        if lock is not None:
+            os.close(lock)
 
 
 def run(args) -> int:

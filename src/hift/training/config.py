@@ -337,6 +337,14 @@ def parse_override(text: str) -> tuple:
     return parts, value
 
 
+def _list_index(part: str) -> int:
+    """A list position of a ``--set`` key: digits only (Python's negative indexes would address an
+    item by its distance from the end, which a config key never means)."""
+    if not part.isdigit():
+        raise ValueError(part)
+    return int(part)
+
+
 def apply_overrides(data: Dict[str, Any], overrides: Sequence[str]) -> Dict[str, Any]:
     """A copy of the YAML mapping ``data`` with each ``section.key=value`` applied.
 
@@ -350,7 +358,7 @@ def apply_overrides(data: Dict[str, Any], overrides: Sequence[str]) -> Dict[str,
         for depth, part in enumerate(parts[:-1]):
             if isinstance(node, list):
                 try:
-                    node = node[int(part)]
+                    node = node[_list_index(part)]
                 except (ValueError, IndexError):
                     raise ConfigError(f"--set {text!r}: {'.'.join(parts[:depth + 1])} is not an index of the list") from None
                 continue
@@ -360,7 +368,7 @@ def apply_overrides(data: Dict[str, Any], overrides: Sequence[str]) -> Dict[str,
         last = parts[-1]
         if isinstance(node, list):
             try:
-                node[int(last)] = value
+                node[_list_index(last)] = value
             except (ValueError, IndexError):
                 raise ConfigError(f"--set {text!r}: {last!r} is not an index of the list") from None
         elif isinstance(node, dict):
@@ -375,7 +383,9 @@ def resolve_config_path(name: str) -> Path:
     path = Path(name)
     if path.is_file():
         return path
-    if len(path.parts) > 1:
+    if path.is_dir():
+        raise ConfigError(f"{name}: is a folder, not a YAML config file")
+    if len(path.parts) > 1 or name.startswith(".") or path.suffix.lower() in (".yaml", ".yml"):
         raise ConfigError(f"{name}: no such config file")
     return preset_path(name)
 
@@ -396,11 +406,13 @@ def read_config_mapping(name: str, _seen: tuple = ()) -> Dict[str, Any]:
     this file) starts from OTHER's mapping and changes only what this file sets."""
     path = resolve_config_path(name)
     try:
-        data = read_yaml(path) or {}  # strict: UTF-8 text, no key twice
+        data = read_yaml(path)  # strict: UTF-8 text, no key twice
     except OSError as error:
         raise ConfigError(f"{path}: cannot read config ({error.strerror or error})") from None
     except yaml.YAMLError as error:
         raise ConfigError(f"{path}: not valid YAML ({str(error).splitlines()[0]})") from None
+    if data is None:
+        raise ConfigError(f"{path}: the config is empty (a YAML mapping of sections is expected)")
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level")
     base = data.pop("extends", None)
@@ -418,8 +430,15 @@ def read_config_mapping(name: str, _seen: tuple = ()) -> Dict[str, Any]:
 def load_train_config(name: str, overrides: Sequence[str] = ()) -> TrainConfig:
     """The TrainConfig of a preset or YAML file, with ``--set`` overrides applied, strictly."""
     path = resolve_config_path(name)
-    data = apply_overrides(read_config_mapping(name), overrides)
-    return from_dict(TrainConfig, data, where=str(path))
+    data = read_config_mapping(name)
+    config = from_dict(TrainConfig, data, where=str(path))  # the file's own mistakes name the file
+    if not overrides:
+        return config
+    changed = apply_overrides(data, overrides)
+    try:
+        return from_dict(TrainConfig, changed, where="--set")
+    except ConfigError as error:  # ... and those of --set name the command line
+        raise ConfigError(f"{name} with --set: {str(error)[len('--set.'):]}") from None
 
 
 def train_config_from_dict(data: Dict[str, Any], where: str = "config") -> TrainConfig:
@@ -430,10 +449,62 @@ def config_to_yaml(config: TrainConfig) -> str:
     return yaml.safe_dump(to_dict(config), sort_keys=False)
 
 
+# what may differ when a run is resumed: how long it runs and how it reports, not what it learns
+RESUMABLE_CHANGES = ("epochs", "max_steps", "device", "num_workers", "out_dir", "log.", "checkpoint.",
+                     "validation.every_epochs", "validation.enabled")
+
+
+def config_differences(old: Any, new: Any, prefix: str = "") -> List[tuple]:
+    """(dotted key, old value, new value) of every leaf that differs between two config mappings
+    (``to_dict`` form); a key only one side has counts with None on the other."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        out: List[tuple] = []
+        for key in list(old) + [k for k in new if k not in old]:
+            out += config_differences(old.get(key), new.get(key), f"{prefix}{key}.")
+        return out
+    return [] if old == new else [(prefix.rstrip("."), old, new)]
+
+
+def is_resumable_change(key: str) -> bool:
+    """Whether a resumed run may differ from its start in ``key`` (see ``RESUMABLE_CHANGES``)."""
+    return any(key == k or (k.endswith(".") and key.startswith(k)) for k in RESUMABLE_CHANGES)
+
+
+# the keys that name files or folders (``data.sources.N.<key>`` for a source's)
+_SOURCE_PATH_KEYS = ("root", "annotation", "split")
+_PATH_KEYS = (("validation", "root"), (None, "init_weights"), (None, "init_backbone"),
+              ("model", "backbone_weights"), ("distillation", "teacher_weights"), ("feature_cache", "dir"))
+
+
+def with_absolute_paths(config: TrainConfig, base_dir: Path) -> TrainConfig:
+    """A copy of ``config`` whose relative file and folder paths are absolute, taken from
+    ``base_dir`` as training reads them (``~`` expanded; links kept). A run stores this form in
+    its config.yaml and checkpoints, so ``--resume`` reads the same data from any folder."""
+    import os
+    from dataclasses import replace
+
+    def absolute(value: str) -> str:
+        if not value:
+            return value
+        path = Path(value).expanduser()
+        return value if path.is_absolute() else os.path.abspath(Path(base_dir) / path)
+
+    sources = [replace(source, **{key: absolute(getattr(source, key)) for key in _SOURCE_PATH_KEYS})
+               for source in config.data.sources]
+    config = replace(config, data=replace(config.data, sources=sources))
+    for section, key in _PATH_KEYS:
+        if section is None:
+            config = replace(config, **{key: absolute(getattr(config, key))})
+        else:
+            part = getattr(config, section)
+            config = replace(config, **{section: replace(part, **{key: absolute(getattr(part, key))})})
+    return config
+
+
 __all__ = [
     "OptimizerConfig", "ScheduleConfig", "CheckpointConfig", "ValidationConfig", "LogConfig", "LossConfig",
     "TrainConfig", "apply_overrides", "load_train_config", "train_config_from_dict", "config_to_yaml",
-    "resolve_config_path",
+    "resolve_config_path", "RESUMABLE_CHANGES", "config_differences", "is_resumable_change", "with_absolute_paths",
 ]
 
 
@@ -441,9 +512,14 @@ __all__ = [
 _POSITIVE = ("schedule.warmup_start_lr", "schedule.warmup_end_lr", "schedule.start_lr", "schedule.end_lr",
              "schedule.lr_scale")
 _AT_LEAST = {"validation.every_epochs": 1, "validation.frame_height": 16, "validation.frame_width": 16}
-_UNIT_INTERVAL = ("optimizer.momentum",)
+_UNIT_INTERVAL = ("optimizer.momentum", "data.negative", "data.gray", "data.template.blur", "data.template.flip",
+                  "data.search.blur", "data.search.flip")  # probabilities
 _SIGNED = ("seed", "validation.seed")  # ints that may be negative
-_NON_NEGATIVE_DATA = ("data.pair_stretch",)  # data keys held to the non-negative rule below
+# the data section: keys of one source (``data.sources.N.key``) are checked by their last part
+_DATA_POSITIVE = ("context_amount",)
+_DATA_AT_LEAST = {"max_tries": 1, "exemplar_size": 1, "instance_size": 1, "crop_size": 1, "num_sequences": 1,
+                  "num_frames": 2, "frame_height": 16, "frame_width": 16}
+_DATA_SIGNED = {"num_use": -1, "seed": None}  # the least value (-1: every track once); None: any
 
 
 def _config_values(node, prefix: str = ""):
@@ -484,9 +560,23 @@ def _check_number(config: TrainConfig, where: str, key: str, value) -> None:
         raise ConfigError(f"{where}: {key} must lie in 0..1, got {value:g}")
     if key in ("validation.frames", "validation.sequences") and config.validation.enabled:
         _check_validation_size(config, where, key, value)
-    top = key.split(".")[0]
-    if value < 0 and (top not in ("model", "data") or key in _NON_NEGATIVE_DATA) and key not in _SIGNED:
+    top, name = key.split(".")[0], key.split(".")[-1]
+    if top == "data":
+        _check_data_number(where, key, name, value)
+    elif value < 0 and top != "model" and key not in _SIGNED:
         raise ConfigError(f"{where}: {key} must not be negative, got {value:g}")
+
+
+def _check_data_number(where: str, key: str, name: str, value) -> None:
+    """The bounds of a number of the data section (``name``: its last key part)."""
+    if name in _DATA_POSITIVE and value <= 0:
+        raise ConfigError(f"{where}: {key} must be positive, got {value:g}")
+    if name in _DATA_AT_LEAST and value < _DATA_AT_LEAST[name]:
+        raise ConfigError(f"{where}: {key} must be at least {_DATA_AT_LEAST[name]}, got {value:g}")
+    least = _DATA_SIGNED.get(name, 0)
+    if least is not None and value < least:
+        what = "must not be negative" if least == 0 else f"must be at least {least} ({least}: all)"
+        raise ConfigError(f"{where}: {key} {what}, got {value:g}")
 
 
 def check_train_config(config: TrainConfig, where: str = "config") -> None:

@@ -43,7 +43,7 @@ from hift.errors import CheckpointError, ConfigError, HiftError
 from hift.io.atomic import remove_stale_temporaries, write_text_atomic
 from hift.io.checkpoint import load_state_strict, read_checkpoint, save_checkpoint
 from hift.models.hift import build_model
-from hift.training.config import TrainConfig, config_to_yaml
+from hift.training.config import TrainConfig, config_differences, config_to_yaml, is_resumable_change
 from hift.training.distributed import (
     DistributedContext, all_reduce_mean, all_reduce_sum, barrier, broadcast_object, init_distributed,
     seed_everything, wrap_model,
@@ -105,6 +105,8 @@ class Trainer:
         self.validator = validator
         if self.validator is None and config.validation.enabled:
             self.validator = SequenceValidator(config.validation, self.base_dir)
+            if config.validation.root:
+                self.validator.sequences()  # a missing or empty folder fails now, not after the first epoch
         self.on_step = on_step
         self._reset_run_state()
 
@@ -237,6 +239,7 @@ class Trainer:
         path = Path(path)
         data = read_checkpoint(path)
         state = resumable_state(data, path, self.config.model)
+        self._check_same_run(data, path)
         load_state_strict(self.model, state, path)
         scheduler = data["scheduler"]
         if scheduler.get("epochs") == self.config.epochs:
@@ -265,6 +268,22 @@ class Trainer:
             seed_everything(self.config.seed + 7919 * self.step, self.context.rank)
         self._trainable = None  # re-derive the trainable set and the DDP wrapper for this epoch
         self._resumed_step = self._saved_step = self.step
+
+    def _check_same_run(self, data: Dict, path: Path) -> None:
+        """CheckpointError when ``path`` was written by a run of another config: resuming it would
+        continue that run's weights on this run's data and overwrite this run's history. The model
+        section is checked with the weights; keys a resume may change, and keys the checkpoint's
+        version did not write, are not compared."""
+        stored = data.get("train_config")
+        if not isinstance(stored, dict):
+            return
+        ours = to_dict(self.config)
+        for key, old, new in config_differences({k: v for k, v in stored.items() if k != "model"},
+                                                {k: v for k, v in ours.items() if k != "model"}):
+            if old is None or is_resumable_change(key):
+                continue
+            raise CheckpointError(f"{path}: written by a run with another config ({key} {old!r}, this run's "
+                                  f"{new!r}); resume a run from its own checkpoints")
 
     # -- one step --------------------------------------------------------------------------
 
