@@ -7,12 +7,17 @@ Output, as pysot's ``par_crop.py`` + ``gen_json.py`` make it and :class:`Crop511
   127 pixels (so the crop covers s_z * 511 / 127 source pixels), padded with the image's
   per-channel mean;
 - ``<out>/train.json``: ``{video: {track: {frame: [x1, y1, x2, y2]}}}`` in original-image pixels
-  (x2 = x + w), only for frames where the target is present.
+  (x2 = x + w), only for frames where the target is present;
+- ``<out>/crop_settings.json``: what the crop files depend on (dataset, instance and exemplar
+  size, context amount, JPEG quality), written before the first crop.
 
 The crop is centred on the box centre in the tracker's convention, x + (w - 1) / 2, which lands on
 pixel (511 - 1) / 2 = 255 of the crop (pysot centres on (x1 + x2) / 2 with a slightly different
 pixel map; the difference is half a source pixel at most). Every file is written atomically, so an
-interrupted run can simply be started again: crops already on disk are kept.
+interrupted run can simply be started again: crops already on disk are kept. A re-run into the same
+``<out>`` must use the recorded crop settings (kept crops of other settings would be taken for
+this run's), and it adds to ``train.json``: the videos of earlier runs stay listed, the videos of
+this run get this run's boxes, so a ``limit`` run never shrinks a finished cache.
 
 Raw layouts:
 
@@ -52,6 +57,8 @@ from hift.tracking.crop import context_size
 logger = logging.getLogger(__name__)
 
 DATASETS = ("vid", "coco", "got10k", "ytbb", "lasot")
+DATASETS_WITHOUT_SPLITS = ("got10k", "lasot")
+SETTINGS_FILE = "crop_settings.json"
 
 
 @dataclass
@@ -214,11 +221,18 @@ def jobs_ytbb(root: Path, splits: Sequence[str] = ("yt_bb_detection_train",)) ->
     return jobs
 
 
+def _check_dataset(dataset: str, root: Path, splits: Optional[Sequence[str]]) -> None:
+    if splits and dataset in DATASETS_WITHOUT_SPLITS:
+        with_splits = ", ".join(d for d in DATASETS if d not in DATASETS_WITHOUT_SPLITS)
+        raise InputError(f"--splits {','.join(splits)}: {dataset} has no splits (--splits applies to {with_splits})")
+    if not root.exists():
+        raise InputError(f"{root}: no such dataset folder")
+
+
 def list_jobs(dataset: str, root: Path, splits: Optional[Sequence[str]] = None) -> List[Job]:
     """The crop jobs (one per video) of a raw dataset."""
     root = Path(root)
-    if not root.exists():
-        raise InputError(f"{root}: no such dataset folder")
+    _check_dataset(dataset, root, splits)
     if dataset == "vid":
         return jobs_vid(root, splits or ("train",))
     if dataset == "coco":
@@ -243,6 +257,47 @@ class _Settings:
     exemplar_size: int
     context_amount: float
     quality: int
+
+    def recorded(self, dataset: str) -> Dict:
+        """What the crop files depend on, as :data:`SETTINGS_FILE` holds it."""
+        return {"dataset": dataset, "instance_size": self.instance_size, "exemplar_size": self.exemplar_size,
+                "context_amount": self.context_amount, "quality": self.quality}
+
+
+# how a differing setting is named in the refusal: the command-line flag where there is one
+_SETTING_NAMES = {"dataset": "dataset", "instance_size": "--instance-size", "exemplar_size": "exemplar_size",
+                  "context_amount": "context_amount", "quality": "--quality"}
+
+
+def _check_settings(out: Path, wanted: Dict) -> bool:
+    """Refuse ``out`` when it holds crops of other settings than ``wanted``, or crops whose settings
+    were never recorded: they would be kept as this run's. Returns whether the settings are recorded."""
+    path = out / SETTINGS_FILE
+    if not path.exists():
+        crops = out / "crop511"
+        if (out / "train.json").exists() or (crops.is_dir() and any(crops.iterdir())):
+            raise InputError(f"{out}: holds a crop cache without {SETTINGS_FILE}, so its crop settings are unknown; "
+                             f"prepare into another --out")
+        return False
+    recorded = _load_json(path, "crop settings")
+    if not isinstance(recorded, dict):
+        raise InputError(f"{path}: expected the crop settings of {out} (a JSON object)")
+    different = [f"{_SETTING_NAMES[key]} {recorded.get(key)} (this run: {value})"
+                 for key, value in wanted.items() if recorded.get(key) != value]
+    if different:
+        raise InputError(f"{out}: holds crops made with {', '.join(different)}; prepare into another --out "
+                         f"(or delete {out} to redo its crops)")
+    return True
+
+
+def _existing_annotation(path: Path) -> Dict[str, Dict]:
+    """The boxes an earlier run wrote to ``path`` (none when there is no such file)."""
+    if not path.exists():
+        return {}
+    meta = _load_json(path, "crop511 annotation")
+    if not isinstance(meta, dict):
+        raise InputError(f"{path}: expected {{video: {{track: {{frame: box}}}}}}; prepare into another --out")
+    return meta
 
 
 def _crop_video(args) -> Tuple[str, Dict[str, Dict[str, List[float]]], int, int, int]:
@@ -292,33 +347,51 @@ def _worker_init() -> None:
 
 @dataclass
 class PrepareSummary:
+    """``videos``: videos with boxes in this run; ``listed``: videos in ``annotation`` (this run's
+    and earlier runs')."""
+
     videos: int
     written: int
     kept: int
     unreadable: int
     annotation: Path
+    listed: int = -1
 
     def line(self, dataset: str) -> str:
+        total = f" ({self.listed} videos)" if self.listed not in (-1, self.videos) else ""
         return (f"prepare {dataset}: {self.videos} videos, {self.written} crops written, {self.kept} already present, "
-                f"{self.unreadable} unreadable images skipped -> {self.annotation}")
+                f"{self.unreadable} unreadable images skipped -> {self.annotation}{total}")
 
 
 def prepare(dataset: str, root: Path, out: Path, workers: int = 0, instance_size: int = 511,
             exemplar_size: int = 127, context_amount: float = 0.5, quality: int = 95,
-            splits: Optional[Sequence[str]] = None, limit: int = 0, progress: bool = True) -> PrepareSummary:
+            splits: Optional[Sequence[str]] = None, limit: Optional[int] = None,
+            progress: bool = True) -> PrepareSummary:
     """Build ``<out>/crop511`` and ``<out>/train.json`` for ``dataset`` from its raw layout at ``root``.
 
-    ``workers``: processes (0 = all CPUs, 1 = this process). ``limit``: only the first N videos.
+    ``workers``: processes (0 = all CPUs, 1 = this process). ``limit``: only the first N videos
+    (None: all). An ``out`` prepared before must have the same crop settings (else InputError);
+    its ``train.json`` keeps the videos this run does not crop.
     """
     from tqdm import tqdm
 
+    if workers < 0:
+        raise InputError(f"--workers {workers}: must be at least 1 (or 0 for all CPUs)")
+    if limit is not None and limit < 1:
+        raise InputError(f"--limit {limit}: must be at least 1 (leave it out for every video)")
+    _check_dataset(dataset, Path(root), splits)  # bad input before what the output folder holds
+    out = Path(out)
+    settings = _Settings(str(out), instance_size, exemplar_size, context_amount, quality)
+    recorded = _check_settings(out, settings.recorded(dataset))
+    annotation = out / "train.json"
+    earlier = _existing_annotation(annotation)
     jobs = list_jobs(dataset, Path(root), splits)
-    if limit > 0:
+    if limit is not None:
         jobs = jobs[:limit]
     if not jobs:
         raise InputError(f"{root}: no annotated targets found for {dataset}")
-    out = Path(out)
-    settings = _Settings(str(out), instance_size, exemplar_size, context_amount, quality)
+    if not recorded:  # before the first crop, so that an interrupted run's crops are accounted for
+        write_text_atomic(out / SETTINGS_FILE, json.dumps(settings.recorded(dataset), indent=1, sort_keys=True) + "\n")
     workers = workers if workers > 0 else (multiprocessing.cpu_count() or 1)
     meta: Dict[str, Dict] = {}
     written = kept = unreadable = 0
@@ -343,6 +416,6 @@ def prepare(dataset: str, root: Path, out: Path, workers: int = 0, instance_size
         if pool is not None:
             pool.close()
             pool.join()
-    annotation = out / "train.json"
-    write_text_atomic(annotation, json.dumps({k: meta[k] for k in sorted(meta)}, sort_keys=True))
-    return PrepareSummary(len(meta), written, kept, unreadable, annotation)
+    merged = {**earlier, **meta}
+    write_text_atomic(annotation, json.dumps({k: merged[k] for k in sorted(merged)}, sort_keys=True))
+    return PrepareSummary(len(meta), written, kept, unreadable, annotation, len(merged))

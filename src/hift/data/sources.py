@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,9 +40,9 @@ from typing import Any, Dict, List, Literal, Optional
 
 import numpy as np
 
-from hift.errors import InputError
+from hift.errors import FrameError, InputError
 from hift.data.track import Source, Track  # noqa: F401  (the base classes, here for the sources' users)
-from hift.io.frames import IMAGE_SUFFIXES
+from hift.io.frames import IMAGE_SUFFIXES, read_image
 
 logger = logging.getLogger(__name__)
 
@@ -118,6 +119,15 @@ def _image_files(folder: Path) -> List[Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
 
 
+def _has_image(folder: Path) -> bool:
+    """Whether ``folder`` holds an image file (stops at the first one)."""
+    try:
+        with os.scandir(folder) as entries:
+            return any(Path(e.name).suffix.lower() in IMAGE_SUFFIXES and e.is_file() for e in entries)
+    except OSError:  # missing, or not a folder
+        return False
+
+
 # ----------------------------------------------------------------------------------------------
 # sources
 
@@ -128,6 +138,11 @@ class Crop511Source(Source):
     Only the box's width and height matter (the crop is centred on the target). pysot's own
     YouTube-BB json stores boxes normalised by the frame size; their aspect ratio is then off by the
     frame's, exactly as in pysot's training (``hift prepare ytbb`` writes pixel boxes).
+
+    Every crop must be ``crop_size`` pixels square: the boxes are placed around its centre, so a
+    crop of another size (a cache prepared with another ``--instance-size``) would give pairs at
+    the wrong scale. The first crop is checked when the source is built, every crop when it is read;
+    a crop of another size is an InputError, never resized.
     """
 
     def __init__(self, root: Path, annotation: Path, name: str = "crop511", frame_range: int = 100,
@@ -136,6 +151,7 @@ class Crop511Source(Source):
         from hift.tracking.crop import context_size
 
         self.root = Path(root)
+        self.crop_size = int(crop_size)
         if not self.root.is_dir():
             raise InputError(f"{self.root}: no such crop folder")
         meta = _load_json(Path(annotation), "crop511 annotation")
@@ -165,6 +181,30 @@ class Crop511Source(Source):
                     self._tracks.append((video, str(track_id), keys, np.array(boxes, dtype=np.float64)))
         # A cache whose videos all hold one frame (COCO) is a source of single images.
         self.is_video = any(len(t[2]) > 1 for t in self._tracks)
+        self._check_first_crop()
+
+    def _check_first_crop(self, attempts: int = 5) -> None:
+        """Read the first crop (of the first few tracks, should some be missing) and refuse the
+        cache now, before training, when its size is not ``crop_size``."""
+        for index in range(min(attempts, len(self._tracks))):
+            path = self.track(index).frames[0]
+            try:
+                self.load(path)
+            except FrameError:  # missing or undecodable: skipped when training reads it
+                continue
+            return
+
+    def _wrong_size(self, path, image: np.ndarray) -> str:
+        h, w = image.shape[:2]
+        return (f"{path}: the crop is {w} x {h} pixels but data source {self.name!r} has crop_size "
+                f"{self.crop_size} (set crop_size: {w} for this cache, or prepare one with "
+                f"--instance-size {self.crop_size} into another --out)")
+
+    def load(self, key) -> np.ndarray:
+        image = read_image(key)
+        if image.shape[:2] != (self.crop_size, self.crop_size):
+            raise InputError(self._wrong_size(key, image))
+        return image
 
     def __len__(self) -> int:
         return len(self._tracks)
@@ -197,9 +237,24 @@ class _SequenceListSource(Source):
     def _parse(self, folder: Path) -> Track:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def _require_frames(self, frame_folder, layout: str) -> None:
+        """Refuse a source none of whose sequences holds a frame (``frame_folder(seq)`` is where
+        its frames are): such tracks are no targets, and a folder in another layout would
+        otherwise fail only when training draws its pairs. Stops at the first sequence with a
+        frame, so a good source costs one folder listing."""
+        if not self.sequences:
+            return  # PairSampler says "no usable targets"; prepare says "no annotated targets"
+        for sequence in self.sequences:
+            if _has_image(frame_folder(sequence)):
+                return
+        raise InputError(f"data source {self.name!r} has no usable targets: none of the {len(self.sequences)} "
+                         f"sequences in {self.root} holds a frame (expected {layout})")
+
     @staticmethod
     def _pair(folder: Path, frames: List[Path], boxes: np.ndarray) -> tuple:
-        if len(boxes) != len(frames):
+        if not frames:
+            logger.warning("%s: no frames (%d boxes); the sequence is not used", folder, len(boxes))
+        elif len(boxes) != len(frames):
             logger.warning("%s: %d frames but %d boxes; using the first %d", folder, len(frames), len(boxes),
                            min(len(frames), len(boxes)))
         n = min(len(frames), len(boxes))
@@ -229,6 +284,8 @@ class GOT10kSource(_SequenceListSource):
         else:
             raise InputError(f"{self.root}: no such GOT-10k folder")
         self.sequences = [self.root / n for n in names]
+        self._require_frames(lambda sequence: sequence,
+                             "the GOT-10k layout <root>/<seq>/00000001.jpg... with <root>/<seq>/groundtruth.txt")
 
     def _parse(self, folder):
         boxes = read_box_lines(folder / "groundtruth.txt")
