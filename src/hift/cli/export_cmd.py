@@ -19,11 +19,13 @@ def add_parser(subparsers):
                     "--int8 also writes search_int8.onnx, statically quantized on real frames. "
                     "--format checkpoint writes OUT as a checkpoint with only the weights, the model config and "
                     "the tracker parameters (--param), e.g. a training run's best.pt made shippable.")
-    parser.add_argument("out_dir", metavar="OUT", help="folder for the graphs, or the checkpoint file")
+    parser.add_argument("out_dir", metavar="OUT", help="folder for the graphs (new, empty, or an earlier export, "
+                                                       "which is replaced whole), or the checkpoint file")
     parser.add_argument("--format", default="onnx", choices=("onnx", "openvino", "checkpoint"),
                         help="export format (onnx; openvino: the ONNX graphs and their OpenVINO IR)")
     parser.add_argument("--weights", help="checkpoint; default: the shipped model")
-    parser.add_argument("--half", action="store_true", help="checkpoint: store float16 weights")
+    parser.add_argument("--half", action="store_true", help="checkpoint: store float16 weights (BatchNorm statistics and "
+                        "values beyond float16's range stay float32)")
     add_tracker_param_argument(parser)
     parser.add_argument("--int8", action="store_true", help="also write the int8 search graph (search_int8.onnx)")
     parser.add_argument("--calibration-data", metavar="DIR",
@@ -36,8 +38,8 @@ def add_parser(subparsers):
 def run(args) -> int:
     from pathlib import Path
 
+    from hift.deploy.onnx_export import INT8_FILE, MANIFEST, check_export_folder, export_onnx, staged_export_folder
     from hift.factory import resolve_weights
-    from hift.deploy.onnx_export import export_onnx
     from hift.io.checkpoint import load_model
     from hift.io.guard import guard_command
 
@@ -49,6 +51,13 @@ def run(args) -> int:
     if args.calibration_frames < 1:
         raise InputError(f"--calibration-frames must be at least 1, got {args.calibration_frames}")
     _require_extras(args.format, args.int8)  # before the model loads
+    out = Path(args.out_dir)
+    check_export_folder(out)
+    calibration = None
+    if args.int8:  # bad calibration data is found before the model loads or anything is written
+        from hift.deploy.quantize import calibration_pairs
+
+        calibration = calibration_pairs(args.calibration_data, args.calibration_frames)
     from tqdm import tqdm
 
     from hift.io.checkpoint import read_checkpoint
@@ -56,31 +65,34 @@ def run(args) -> int:
 
     steps = tqdm(total=2 + args.int8, desc="hift export", unit="step", disable=args.quiet, dynamic_ncols=True)
     try:
-        steps.set_postfix_str("loading the model")
-        source = resolve_weights(args.weights)
-        model = load_model(source)
-        params = tracker_params_from_checkpoint(read_checkpoint(source), source)
-        steps.update(1)
-        steps.set_postfix_str("ONNX graphs" + (" and OpenVINO IR" if args.format == "openvino" else ""))
-        paths = export_onnx(model, args.out_dir, tracker_params=params.to_dict())
-        written = [paths["template"], paths["search"]]
-        if args.format == "openvino":
-            from hift.deploy.openvino import export_openvino_ir
-
-            ir = export_openvino_ir(model, args.out_dir, onnx_paths=paths)
-            written += [path for xml in ir.values() for path in (xml, xml.with_suffix(".bin"))]
-        steps.update(1)
-        if args.int8:
-            from hift.deploy.quantize import quantize_search_graph
-
-            steps.set_postfix_str("int8 calibration")
-            written.append(quantize_search_graph(model, paths["search"], Path(args.out_dir) / "search_int8.onnx",
-                                                 template_path=paths["template"], frames=args.calibration_frames,
-                                                 data_root=args.calibration_data, progress=not args.quiet))
+        # built whole beside OUT, then put in its place: a failure or ^C leaves the earlier export as it was
+        with staged_export_folder(out) as staging:
+            steps.set_postfix_str("loading the model")
+            source = resolve_weights(args.weights)
+            model = load_model(source)
+            params = tracker_params_from_checkpoint(read_checkpoint(source), source)
             steps.update(1)
+            steps.set_postfix_str("ONNX graphs" + (" and OpenVINO IR" if args.format == "openvino" else ""))
+            paths = export_onnx(model, staging, tracker_params=params.to_dict())
+            written = [paths["template"], paths["search"]]
+            if args.format == "openvino":
+                from hift.deploy.openvino import export_openvino_ir
+
+                ir = export_openvino_ir(model, staging, onnx_paths=paths)
+                written += [path for xml in ir.values() for path in (xml, xml.with_suffix(".bin"))]
+            steps.update(1)
+            if args.int8:
+                from hift.deploy.quantize import quantize_search_graph
+
+                steps.set_postfix_str("int8 calibration")
+                written.append(quantize_search_graph(model, paths["search"], staging / INT8_FILE,
+                                                     template_path=paths["template"], progress=not args.quiet,
+                                                     pairs=calibration))
+                steps.update(1)
+            written.append(staging / MANIFEST)
     finally:
         steps.close()  # before any error line, which would otherwise share the bar's line
-    print(f"hift export: wrote {', '.join(str(p) for p in written)}")
+    print(f"hift export: wrote {', '.join(str(out / path.name) for path in written)}")
     return 0
 
 
@@ -104,6 +116,7 @@ def _export_checkpoint(args) -> int:
 
     if args.int8:
         raise InputError("--int8 is for --format onnx")
+    _refuse_folder_name(args.out_dir)
     source = resolve_weights(args.weights)
     data = read_checkpoint(source)
     params = tracker_params_from_checkpoint(data, source).with_overrides(parse_params(args.param), "--param")
@@ -111,3 +124,17 @@ def _export_checkpoint(args) -> int:
     print(f"hift export: wrote {path} (tracker parameters: "
           f"{', '.join(f'{k}={v}' for k, v in params.to_dict().items())})")
     return 0
+
+
+def _refuse_folder_name(out) -> None:
+    """InputError where OUT of ``--format checkpoint`` names a folder: an existing one, or a path
+    ending in a separator (``somedir/``), which would otherwise become a file of that name."""
+    import os
+
+    text = os.fspath(out)
+    if text.endswith(tuple(sep for sep in (os.sep, os.altsep) if sep)):
+        raise InputError(f"OUT {text}: ends in a path separator, so names a folder; --format checkpoint writes "
+                         f"a file: give its name (e.g. {os.path.join(text, 'model.pt')})")
+    if os.path.isdir(text):
+        raise InputError(f"OUT {text}: is a folder; --format checkpoint writes a file: give its name "
+                         f"(e.g. {os.path.join(text, 'model.pt')})")

@@ -16,10 +16,12 @@ convolutions when it loads them. Needs the ``onnx`` extra (onnx, onnxruntime).
 
 from __future__ import annotations
 
+import contextlib
 import json
+import re
 import warnings
 from pathlib import Path
-from typing import Dict, Optional, Union
+from typing import Dict, Iterator, Optional, Union
 
 import torch
 from torch import nn
@@ -69,6 +71,14 @@ def _export(module: nn.Module, inputs, path: Path, input_names, output_names) ->
 MANIFEST = "hift_onnx.json"
 #: the manifest's ``format``: ONNX graphs only, or with their OpenVINO IR (``hift export --format openvino``)
 ONNX_FORMAT, IR_FORMAT = "hift-onnx", "hift-openvino-ir"
+INT8_FILE = "search_int8.onnx"
+IR_FILES = ("template.xml", "template.bin", "search.xml", "search.bin")
+#: every file ``hift export --format onnx|openvino [--int8]`` writes into its folder
+EXPORT_FILES = (MANIFEST, "template.onnx", "search.onnx", INT8_FILE, *IR_FILES)
+# what an interrupted writer of those files may leave beside them: an atomic write's temporary
+# file, the IR's staging folder, the int8 graph's pre-processed copy
+_EXPORT_LEFTOVERS = re.compile(r"^(?:\.(?:hift_onnx|template|search|search_int8)\..+\.tmp(?:\.\w+)?"
+                               r"|\.(?:template|search)-ir-\w+|search_int8_prepared\.onnx)$")
 
 
 def read_manifest(directory: Union[str, Path]) -> dict:
@@ -84,22 +94,69 @@ def read_manifest(directory: Union[str, Path]) -> dict:
     return manifest
 
 
+def check_export_folder(out_dir: Union[str, Path]) -> None:
+    """InputError (one line) unless ``out_dir`` may take a new export whole: it does not exist, is an
+    empty folder, or is a folder an earlier export wrote (it holds the manifest and only the files
+    an export writes). Any other folder may hold a user's files, which replacing it would lose."""
+    out_dir = Path(out_dir)
+    if not out_dir.is_dir():
+        return  # absent (a file is refused by the command's output guard)
+    try:
+        names = sorted(entry.name for entry in out_dir.iterdir())
+    except OSError as error:
+        raise InputError(f"{out_dir}: cannot read the output folder ({error.strerror or error})") from None
+    if not names:
+        return
+    if MANIFEST not in names:
+        raise InputError(f"{out_dir}: holds files but no {MANIFEST}, so it is not a folder hift export wrote; "
+                         "refusing to replace it (give a new or empty folder)")
+    foreign = [name for name in names if name not in EXPORT_FILES and not _EXPORT_LEFTOVERS.match(name)]
+    if foreign:
+        raise InputError(f"{out_dir}: an exported model folder that also holds {foreign[0]!r}, which hift export "
+                         "does not write; refusing to replace it (move that out, or give another folder)")
+
+
+@contextlib.contextmanager
+def staged_export_folder(out_dir: Union[str, Path]) -> Iterator[Path]:
+    """A new empty folder beside ``out_dir`` to export into, which replaces ``out_dir`` whole when
+    the block succeeds (:func:`hift.io.atomic.atomic_folder`): an export that fails or is
+    interrupted leaves the earlier export in ``out_dir`` as it was, and no file of it outlives a
+    later export. ``out_dir`` is checked first (:func:`check_export_folder`)."""
+    from hift.io.atomic import atomic_folder
+
+    check_export_folder(out_dir)
+    with atomic_folder(out_dir) as staging:
+        yield staging
+
+
+def _fresh_output_folder(out_dir: Path) -> Path:
+    """``out_dir``, made if missing, without an earlier export's int8 graph and OpenVINO IR."""
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise InputError(f"{out_dir}: cannot create the output folder ({error.strerror})") from None
+    for name in (INT8_FILE, *IR_FILES):
+        try:
+            (out_dir / name).unlink(missing_ok=True)
+        except OSError as error:
+            raise InputError(f"{out_dir / name}: cannot remove an earlier export's file ({error.strerror})") from None
+    return out_dir
+
+
 def export_onnx(model: nn.Module, out_dir: Union[str, Path], exemplar_size: int = 127,
                 instance_size: int = 287, tracker_params: Optional[dict] = None) -> Dict[str, Path]:
     """Write ``template.onnx`` and ``search.onnx`` (and the manifest ``hift_onnx.json`` describing
     them, with the model's ``tracker_params`` when given) into ``out_dir``; returns
-    {"template": path, "search": path}."""
+    {"template": path, "search": path}. An earlier export's int8 graph and OpenVINO IR there are
+    removed (they would be run with the new graphs); each file is written atomically, the folder
+    as a whole is not (:func:`staged_export_folder` is)."""
     try:
         import onnx
     except ImportError:
         raise InputError("ONNX export needs the 'onnx' extra: pip install 'hift-tracker[onnx]'") from None
     from hift.io.atomic import atomic_path, write_text_atomic
 
-    out_dir = Path(out_dir)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise InputError(f"{out_dir}: cannot create the output folder ({error.strerror})") from None
+    out_dir = _fresh_output_folder(Path(out_dir))
     # The wrappers are put in eval mode too: the exporter restores the wrapper's mode afterwards,
     # recursively, which would leave a fresh (training-mode) wrapper's model in training mode.
     was_training = model.training

@@ -100,6 +100,16 @@ def calibration_crops(root: Optional[Union[str, Path]] = None, frames: int = DEF
     return pairs[:frames]
 
 
+def calibration_pairs(root: Optional[Union[str, Path]] = None, frames: Optional[int] = None
+                      ) -> List[Tuple[np.ndarray, np.ndarray]]:
+    """:func:`calibration_crops` (``frames`` or the default count); an InputError when none could be
+    made. Cheap next to an export: a command checks its calibration data with it before any work."""
+    pairs = calibration_crops(root, frames or DEFAULT_CALIBRATION_FRAMES)
+    if not pairs:
+        raise InputError("no calibration crops could be made from the calibration data")
+    return pairs
+
+
 def _patch_input(patch: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(patch.transpose(2, 0, 1)[None], dtype=np.float32)
 
@@ -180,9 +190,11 @@ def excluded_nodes(model, graph_path: Union[str, Path]) -> List[str]:
 
 def quantize_search_graph(model, search_path: Union[str, Path], out_path: Union[str, Path],
                           template_path: Union[str, Path], frames: Optional[int] = None,
-                          data_root: Optional[Union[str, Path]] = None, progress: bool = False) -> Path:
+                          data_root: Optional[Union[str, Path]] = None, progress: bool = False,
+                          pairs: Optional[List[Tuple[np.ndarray, np.ndarray]]] = None) -> Path:
     """Write the int8 search graph to ``out_path`` (calibrated on real frames) and return its path;
-    ``progress``: a bar over the calibration crops."""
+    ``pairs``: the calibration crops (:func:`calibration_pairs`), read from ``data_root`` when not
+    given; ``progress``: a bar over the calibration crops."""
     try:
         from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
         from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -191,9 +203,8 @@ def quantize_search_graph(model, search_path: Union[str, Path], out_path: Union[
     from hift.io.atomic import atomic_path
 
     search_path, out_path, template_path = Path(search_path), Path(out_path), Path(template_path)
-    pairs = calibration_crops(data_root, frames or DEFAULT_CALIBRATION_FRAMES)
-    if not pairs:
-        raise InputError("no calibration crops could be made from the calibration data")
+    if pairs is None:
+        pairs = calibration_pairs(data_root, frames)
     prepared = out_path.with_name(out_path.stem + "_prepared.onnx")
     try:
         quant_pre_process(str(search_path), str(prepared), skip_symbolic_shape=True)

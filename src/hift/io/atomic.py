@@ -238,3 +238,97 @@ def write_text_atomic(path: str | Path, text: str) -> None:
         sys.stdout.flush()
         return
     write_bytes_atomic(path, text.encode())
+
+
+def _folder_sibling(target: Path, suffix: str) -> Path:
+    """A name for a new folder beside ``target`` that names its writer (host and process), so that a
+    later writer can tell a dead writer's leftovers: ``.<name>.<host>-<pid>-<random><suffix>``."""
+    import secrets
+
+    return target.parent / f".{target.name}.{_HOST}-{os.getpid()}-{secrets.token_hex(4)}{suffix}"
+
+
+def stale_temporary_folders(target: str | Path) -> List[Path]:
+    """Staging or set-aside folders :func:`atomic_folder` left beside ``target`` when its process
+    was killed (same host, that process gone); another host's are never taken."""
+    target = Path(target)
+    if not target.parent.is_dir():
+        return []
+    pattern = re.compile(rf"^\.{re.escape(target.name)}\.{re.escape(_HOST)}-(?P<pid>\d+)-[0-9a-f]{{8}}\.(?:tmp|old)$")
+    stale = []
+    for path in target.parent.iterdir():
+        match = pattern.match(path.name)
+        if match and path.is_dir() and not path.is_symlink() and not _alive(int(match.group("pid"))):
+            stale.append(path)
+    return sorted(stale)
+
+
+def _holds_current_folder(target: Path) -> bool:
+    try:
+        current = os.path.realpath(os.getcwd())
+    except OSError:  # the current folder was removed
+        return False
+    return current == str(target) or current.startswith(str(target).rstrip(os.sep) + os.sep)
+
+
+def _remove_folder(folder: Path) -> None:
+    import shutil
+
+    shutil.rmtree(folder, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def atomic_folder(path: str | Path) -> Iterator[Path]:
+    """Yield a new empty folder beside ``path``; when the block succeeds it takes ``path``'s place
+    whole (renamed there; an existing folder ``path`` is first renamed aside, then removed).
+
+    A failure or an interrupt (KeyboardInterrupt included) anywhere removes the new folder and leaves
+    ``path`` as it was, so a reader meets the old folder or the new one, never a mix of both. Deciding
+    whether an existing folder may be replaced is the caller's: this replaces whatever folder is
+    there. A symbolic link to a folder is followed (the link stays). The new folder gets the old
+    one's permissions, or the usual ones. Folders a killed writer left beside ``path`` are removed.
+    """
+    path = Path(path)
+    target = Path(os.path.realpath(_target(path)))
+    if os.path.lexists(target) and not target.is_dir():
+        raise InputError(f"{path}: is not a folder")
+    if _holds_current_folder(target):
+        raise InputError(f"{path}: holds the current folder, which replacing it would remove; run from elsewhere")
+    ensure_folder(target.parent)
+    for leftover in stale_temporary_folders(target):
+        _remove_folder(leftover)
+    staging = _folder_sibling(target, ".tmp")
+    try:
+        staging.mkdir()
+    except OSError as error:
+        raise InputError(f"{path}: cannot make its new folder beside it in {target.parent} ({_reason(error)})") from None
+    try:
+        os.chmod(staging, stat.S_IMODE(os.stat(target).st_mode) if target.is_dir() else 0o777 & ~_UMASK)
+        yield staging
+        _swap_folder(staging, target, path)
+    finally:
+        if staging.exists():
+            _remove_folder(staging)
+
+
+def _swap_folder(staging: Path, target: Path, path: Path) -> None:
+    """Rename ``staging`` to ``target``, an existing ``target`` renamed aside first and removed after;
+    put back where the rename fails or is interrupted."""
+    if not os.path.lexists(target):
+        try:
+            os.rename(staging, target)
+        except OSError as error:
+            raise InputError(f"{path}: cannot write there ({_reason(error)})") from None
+        return
+    aside = _folder_sibling(target, ".old")
+    try:
+        os.rename(target, aside)
+        os.rename(staging, target)
+    except BaseException as error:
+        # the state on disk, not how far the code got, says whether the old folder must come back
+        if not os.path.lexists(target) and os.path.isdir(aside):
+            os.rename(aside, target)
+        if isinstance(error, OSError):
+            raise InputError(f"{path}: cannot replace the folder ({_reason(error)})") from None
+        raise
+    _remove_folder(aside)

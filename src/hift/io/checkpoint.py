@@ -5,7 +5,8 @@ Accepted inputs, all loaded strictly (every name and shape must match):
   a bare state dict, and either with a ``module.`` prefix on every key (DataParallel);
 - files hift writes: ``{'format': 'hift-checkpoint', 'architecture': 'hift', 'model_config': {...},
   'state_dict': {...}, ...}``, which carry their architecture so that loading needs no flags.
-Half-precision weights (used to keep the shipped model small) are cast to float32 on load.
+Half-precision weights (``hift export --format checkpoint --half``, which keeps BatchNorm statistics
+and any tensor out of float16's range in float32) are cast to float32 on load.
 
 Every file is verified before it is used: a zip checkpoint (PyTorch's format since 1.6) has each
 member's CRC checked, and the files hift writes carry a SHA-256 digest of their tensors
@@ -337,15 +338,32 @@ def save_inference_copy(source: Union[str, Path], destination: Union[str, Path],
                         data: Optional[Mapping[str, Any]] = None) -> Path:
     """Copy of a checkpoint with only what tracking needs (format, architecture, model config,
     weights, and the tracker parameters: ``tracker_params`` if given, else the source's, if any),
-    floating-point weights stored as float16 when ``half`` (cast back to float32 on load);
-    optimizer, scheduler and RNG state are dropped. Written atomically. ``data``: the source
-    already read with :func:`read_checkpoint` (not read again)."""
+    floating-point weights stored as float16 when ``half`` (:func:`half_precision_state`; cast
+    back to float32 on load); optimizer, scheduler and RNG state are dropped. Written atomically.
+    ``data``: the source already read with :func:`read_checkpoint` (not read again)."""
     data = read_checkpoint(source) if data is None else data
     state, config, _ = split_checkpoint(data, source)
     model = build_model(ModelConfig(**{**to_dict(config), "backbone_pretrained": False}))
     load_state_strict(model, state, source)
-    stored = {k: (v.half() if half and v.is_floating_point() else v) for k, v in model.state_dict().items()}
+    stored = half_precision_state(model) if half else model.state_dict()
     extra = {key: data[key] for key in ("epoch", "step", "validation_auc", "tracker_params") if key in data}
     if tracker_params is not None:
         extra["tracker_params"] = dict(tracker_params)
     return write_checkpoint_file(destination, _sealed({**checkpoint_dict(model, **extra), "state_dict": stored}))
+
+
+def half_precision_state(model: torch.nn.Module) -> Dict[str, torch.Tensor]:
+    """``model``'s state dict for a float16 file: floating-point tensors as float16, except
+    BatchNorm's running statistics and any tensor float16 cannot hold (values beyond its 65504
+    would become inf), which stay float32. A trained network's running variances reach millions."""
+    from torch.nn.modules.batchnorm import _BatchNorm
+
+    statistics = {f"{name}.{buffer}" if name else buffer for name, module in model.named_modules()
+                  if isinstance(module, _BatchNorm) for buffer in ("running_mean", "running_var")}
+    stored = {}
+    for key, value in model.state_dict().items():
+        if value.is_floating_point() and key not in statistics:
+            half = value.half()
+            value = half if bool(torch.isfinite(half).all()) else value
+        stored[key] = value
+    return stored
