@@ -85,6 +85,23 @@ def test_what_a_failed_read_is_called_follows_the_files_start_not_the_error(rand
             assert lines[0].startswith(f"hift: error: {path}: {wanted}"), lines[0]
 
 
+def test_files_that_are_plainly_something_else_are_named_for_what_they_are(random_checkpoint, tmp_path, capsys):
+    onnx = pytest.importorskip("onnx")
+    graph = onnx.helper.make_graph([onnx.helper.make_node("Identity", ["x"], ["y"])], "g",
+                                   [onnx.helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1])],
+                                   [onnx.helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [1])])
+    files = {"empty.pt": (b"", "is empty (0 bytes), not a PyTorch checkpoint"),
+             "notes.pt": (b"weights: best.pt\n", "is a text file, not a PyTorch checkpoint"),
+             "model.onnx": (onnx.helper.make_model(graph).SerializeToString(), "is an ONNX model"),
+             "cut.pt": (random_checkpoint.read_bytes()[:5000], "not a readable PyTorch checkpoint (truncated")}
+    for name, (data, wanted) in files.items():
+        path = tmp_path / name
+        path.write_bytes(data)
+        code, _, lines = _export(capsys, path, tmp_path / "out.pt")
+        assert code == 2 and len(lines) == 1 and lines[0].startswith(f"hift: error: {path}: {wanted}"), lines
+        assert len(lines[0]) < 300, lines[0]  # PyTorch's paragraphs of advice are left out
+
+
 def test_a_checkpoint_write_that_fails_names_the_file_and_leaves_nothing(random_model, tmp_path, monkeypatch):
     def full_disk(obj, target, *args, **kwargs):  # what PyTorch's writer does on a full disk
         with open(target, "wb") as stream:

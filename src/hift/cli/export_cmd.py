@@ -107,6 +107,10 @@ def _require_extras(export_format: str, int8: bool) -> None:
         except ImportError:
             raise InputError(f"--format {export_format}{' --int8' if int8 else ''} needs {module}, the {extra} "
                              f"extra: pip install \"hift-tracker[{extra}]\"") from None
+        except Exception as error:  # installed but broken (e.g. a shared library that does not load)
+            raise InputError(f"--format {export_format}{' --int8' if int8 else ''} needs {module}, which is "
+                             f"installed but does not import ({type(error).__name__}: "
+                             f"{str(error).splitlines()[0] if str(error) else ''}); `hift doctor` says more") from None
 
 
 def _export_checkpoint(args) -> int:

@@ -35,14 +35,16 @@ CHOICE_VERSION = 1
 def installed_candidates() -> List[str]:
     """The candidates whose packages are installed here, in :data:`CANDIDATES` order."""
     names = ["fused"]
+    # a package that is installed but broken (a missing shared library) raises anything on import:
+    # it is no candidate here, as `hift doctor` reports
     try:
         import onnx  # noqa: F401  (the export needs it for both engines)
-    except ImportError:
+    except Exception:
         return names
     try:
         import onnxruntime  # noqa: F401
         names.append("onnxruntime")
-    except ImportError:
+    except Exception:
         pass
     from hift.deploy.openvino import openvino_available
 

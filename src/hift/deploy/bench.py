@@ -119,7 +119,7 @@ def machine_info() -> dict:
     for module in ("onnxruntime", "cv2"):
         try:
             info[module] = __import__(module).__version__
-        except ImportError:
+        except Exception:  # missing, or installed but broken (it is then no backend either)
             info[module] = None
     if torch.cuda.is_available():
         info["cuda_device"] = torch.cuda.get_device_name(0)

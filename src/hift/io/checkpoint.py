@@ -61,6 +61,9 @@ def read_checkpoint(path: Union[str, Path]) -> Dict[str, Any]:
         raise CheckpointError(f"{path}: no such checkpoint file")
     if not path.is_file():
         raise CheckpointError(f"{path}: is not a file")
+    kind = _other_file_kind(path)
+    if kind:
+        raise CheckpointError(f"{path}: {kind}, not a PyTorch checkpoint")
     verify_zip(path)
     with warnings.catch_warnings(record=True) as caught:  # PyTorch's warnings go into hift's one line
         warnings.simplefilter("always")
@@ -106,6 +109,31 @@ def _starts_as_torch_file(path: Path) -> bool:
     return start.startswith(_TORCH_FILE_STARTS)
 
 
+def _other_file_kind(path: Path) -> str:
+    """What ``path`` is when its first bytes say it is not a checkpoint ('' when they do not):
+    empty, an ONNX model, or text."""
+    try:
+        with open(path, "rb") as stream:
+            start = stream.read(4096)
+    except OSError:
+        return ""
+    if not start:
+        return "is empty (0 bytes)"
+    if start.startswith(_TORCH_FILE_STARTS):
+        return ""
+    # an ONNX model is a protobuf ModelProto: field 1 (ir_version, a small varint) first, then one of its
+    # fields 2-8 (producer, versions, domain, doc string, graph, opsets)
+    if len(start) > 2 and start[0] == 0x08 and 1 <= start[1] <= 30 and start[2] in b"\x12\x1a\x22\x28\x32\x3a\x42":
+        return "is an ONNX model (hift's exports are folders: give the export's folder to --weights)"
+    if b"\x00" not in start:
+        try:
+            start.decode("utf-8")
+            return "is a text file"
+        except UnicodeDecodeError:
+            pass
+    return ""
+
+
 def _load(path: Path, caught) -> Any:
     """``torch.load`` with tensors and plain data only; each failure one CheckpointError line:
     a file that begins as torch.save's and fails to read is damaged (truncated or corrupt); any
@@ -119,7 +147,8 @@ def _load(path: Path, caught) -> Any:
         raise CheckpointError(f"{path}: not a PyTorch checkpoint (the pickle does not read: "
                               f"{_unpickler_reason(error)}{_warned(caught)})") from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError) as error:
-        reason = one_line(error) or type(error).__name__
+        # PyTorch's messages add paragraphs of advice: the first sentence says what failed
+        reason = one_line(error).split(". ")[0][:200] or type(error).__name__
         if isinstance(error, OSError) or _starts_as_torch_file(path):
             raise CheckpointError(f"{path}: not a readable PyTorch checkpoint (truncated or corrupt? {reason})") from None
         raise CheckpointError(f"{path}: not a PyTorch checkpoint ({type(error).__name__}: {reason})") from None

@@ -1,0 +1,27 @@
+"""An extra that is installed but does not import (a shared library that fails to load raises
+anything, not only ImportError) is no backend for ``auto`` and ``hift bench``, and a command that
+needs it says so in one line (exit 2), as ``hift doctor`` reports it."""
+
+import os
+import subprocess
+import sys
+
+
+def _run(tmp_path, *args):
+    broken = tmp_path / "site" / "onnxruntime"
+    broken.mkdir(parents=True, exist_ok=True)
+    (broken / "__init__.py").write_text('raise RuntimeError("simulated: libonnxruntime.so cannot be loaded")\n')
+    env = {**os.environ, "PYTHONPATH": str(tmp_path / "site"), "HIFT_CACHE_DIR": str(tmp_path / "cache")}
+    return subprocess.run([sys.executable, "-m", "hift", *args], capture_output=True, text=True, env=env,
+                          cwd=tmp_path, timeout=300)
+
+
+def test_bench_runs_without_a_broken_onnxruntime_and_export_int8_names_it(tmp_path):
+    bench = _run(tmp_path, "bench", "--threads", "1", "--quiet", "--frames", "2", "--repeats", "1")
+    assert bench.returncode == 0, bench.stderr
+    assert bench.stdout.strip().splitlines()[-1].startswith("hift bench:")
+    export = _run(tmp_path, "export", "--format", "onnx", str(tmp_path / "out"), "--int8", "--quiet")
+    lines = export.stderr.strip().splitlines()
+    assert export.returncode == 2 and len(lines) == 1, export.stderr
+    assert "needs onnxruntime, which is installed but does not import (RuntimeError: simulated" in lines[0]
+    assert not (tmp_path / "out").exists()
