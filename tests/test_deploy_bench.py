@@ -115,3 +115,22 @@ def test_a_hift_process_sets_the_wait_policy_before_torch_loads():
     env = {k: v for k, v in os.environ.items() if k not in ("GOMP_SPINCOUNT", "OMP_WAIT_POLICY")}
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, env=env)
     assert proc.returncode == 0 and proc.stdout.strip() == "PASSIVE", proc.stderr
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--backbone", "alexnet"], "--backbone alexnet: the checkpoint --weights names has its own backbone"),
+    (["--compare", "fused", "--backend", "fused"], "--compare fused: that is the --backend timed already"),
+])
+def test_bench_refuses_options_it_would_ignore(random_checkpoint, extra, message, capsys):
+    from hift.cli.main import main
+
+    assert main(["bench", "--weights", str(random_checkpoint), "--frames", "2", "--repeats", "1", *extra]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_bench_says_an_export_folder_is_not_what_it_times(tmp_path, capsys):
+    from hift.cli.main import main
+
+    (tmp_path / "export").mkdir()
+    assert main(["bench", "--weights", str(tmp_path / "export"), "--frames", "2", "--repeats", "1"]) == 2
+    assert "is a folder (an export?); hift bench times a checkpoint" in capsys.readouterr().err

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 
+from pathlib import Path
+
 from hift.errors import InputError
 from hift.factory import BACKEND_NAMES as BACKENDS
 
@@ -45,7 +47,8 @@ def add_parser(subparsers):
                         help="time the published tracker (no online filter, no template update) instead of the "
                              "model's own tracker parameters, which is what hift track runs")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    parser.add_argument("--device", default="cpu", help="cpu (default) or cuda (eager and fused backends)")
+    parser.add_argument("--device", default="cpu", help="cpu (default), cuda, or auto (cuda when present); "
+                                                         "cuda for the eager and fused backends")
     parser.add_argument("--threads", type=int, help="CPU threads for PyTorch, OpenCV and onnxruntime")
     parser.add_argument("--frames", type=int, default=100, help="updates per timed run (default 100)")
     parser.add_argument("--repeats", type=int, default=3,
@@ -93,6 +96,13 @@ def run(args) -> int:
         raise InputError(f"--frames must be at least 2, got {args.frames}")
     if args.repeats < 1:
         raise InputError(f"--repeats must be at least 1, got {args.repeats}")
+    if args.weights and args.backbone:
+        raise InputError(f"--backbone {args.backbone}: the checkpoint --weights names has its own backbone; give one")
+    if args.weights and Path(args.weights).is_dir():
+        raise InputError(f"--weights {args.weights}: is a folder (an export?); hift bench times a checkpoint "
+                         "(.pt), exporting it for each --backend it is given")
+    if args.compare and args.backend in args.compare:
+        raise InputError(f"--compare {args.backend}: that is the --backend timed already; name others")
     set_threads(args.threads)
     from hift.tracking.params import TrackerParams
 
