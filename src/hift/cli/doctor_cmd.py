@@ -114,7 +114,7 @@ def opencv_line() -> str:
 
 def window_line() -> str:
     """What draws ``--show`` here and whether a display is set."""
-    from hift.io.display import has_display_for, window_system
+    from hift.io.display import has_display_for, pygame_display_answers, window_system
 
     system = window_system()
     if system is None:
@@ -122,6 +122,8 @@ def window_line() -> str:
     version = installed_version("pygame") if system == "pygame" else "OpenCV's GUI"
     display = os.environ.get("WAYLAND_DISPLAY") or os.environ.get("DISPLAY") or os.environ.get("SDL_VIDEODRIVER")
     where = f"display {display}" if display else ("the desktop" if has_display_for(system) else "no display set")
+    if system == "pygame" and has_display_for(system) and pygame_display_answers() is None:
+        where += ", which does not answer: --show cannot open a window"
     return f"window for --show: {system} {version or ''} ({where})".replace("  ", " ")
 
 

@@ -81,6 +81,26 @@ def require_live_view(what: str = "--show") -> str:
     return system
 
 
+def pygame_display_answers() -> Optional[str]:
+    """The SDL video driver pygame opens here when it shows windows, None when SDL falls back to one
+    that shows nothing (a DISPLAY set with no server behind it), as the live view would find it."""
+    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    import pygame
+
+    from hift.io.video import _without_stderr
+
+    try:
+        _without_stderr(pygame.display.init)
+        driver = pygame.display.get_driver()
+    except pygame.error:
+        return None
+    finally:
+        pygame.display.quit()
+    if driver in HIDDEN_DRIVERS and os.environ.get("SDL_VIDEODRIVER", "").strip() != driver:
+        return None
+    return driver
+
+
 class RateMeter:
     """Frames per second over the last ``frames`` calls of :meth:`tick` (None before two)."""
 
