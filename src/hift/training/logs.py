@@ -100,7 +100,8 @@ class RunMeter:
 def format_summary(summary: Dict) -> str:
     """The one summary line printed at the end of ``hift train``."""
     best = summary.get("best_auc")
-    parts = [f"hift train: {summary['steps']} steps ({summary['steps_run']} this run), epoch {summary['epoch']}",
+    parts = [f"hift train: {summary['steps']} step{'' if summary['steps'] == 1 else 's'} ({summary['steps_run']} "
+             f"this run), epoch {summary['epoch']}",
              f"loss {summary['loss']:.4f}", f"{summary['pairs_per_s']:.1f} pairs/s",
              f"best val AUC {best:.3f}" if best is not None else "no validation",
              f"{summary['skipped_images']} unreadable images skipped",
