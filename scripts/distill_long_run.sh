@@ -5,14 +5,14 @@
 # seen and remaining time, then the summary line) goes to RUN/train.log.
 #
 # usage, from the repository root (../shared beside it):
-#   scripts/distill_long_run.sh [RUN_FOLDER]      # default ../runs/distill_d64; resumes when RUN holds a run
+#   scripts/distill_long_run.sh [RUN_FOLDER]      # default ../runs/distill_d64; resumes when RUN holds a checkpoint
 # prints the PID; stop it with `kill PID` (it checkpoints and exits; the same command continues it).
 set -euo pipefail
 run=${1:-../runs/distill_d64}
 mkdir -p "$run"
 threads=${THREADS:-1}
 args=(train --out "$run" --threads "$threads")
-if [ -f "$run/config.yaml" ]; then
+if [ -f "$run/checkpoints/latest.pt" ]; then  # (a run that stopped before its first checkpoint starts anew)
   args+=(--resume)
 else
   args+=(--config hift_distill_nanotrack_v3)
