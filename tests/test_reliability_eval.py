@@ -132,7 +132,7 @@ def test_test_input_errors_exit_2(bench, tmp_path, capsys, checkpoint):
     base += ["--sequences", "seq0"]
     cases = [
         (["--tracker", "hift", "--weights", tmp_path / "none.pt"], [tmp_path / "none.pt", "no such checkpoint"]),
-        (["--tracker", "hift", "--weights", root / "seq0" / "groundtruth.txt"], ["groundtruth.txt: not a", "PyTorch checkpoint"]),
+        (["--tracker", "hift", "--weights", root / "seq0" / "groundtruth.txt"], ["groundtruth.txt: is a text file, not a PyTorch checkpoint"]),
         (["--tracker", "kcf", "--weights", checkpoint], ["--weights is for --tracker hift"]),
         (["--tracker", "kcf", "--threads", "0"], ["--threads must be at least 1"]),
         (["--tracker", "nano", "--nano-backbone", tmp_path / "b.onnx", "--nano-head", tmp_path / "h.onnx"],

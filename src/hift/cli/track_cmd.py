@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 from pathlib import Path
@@ -94,14 +95,55 @@ def _check_outputs(args) -> None:
         require_live_view("--show")
 
 
-def _fit_init_box(args, init_box, first_frame):
-    """``init_box`` clipped to the first frame, with a warning line when that changed it."""
-    from hift.io.guard import fit_init_box
+@contextlib.contextmanager
+def new_folders_removed_on_error(*outputs):
+    """Folders on the way to the ``outputs`` (file paths; None skipped) that do not exist yet, and
+    so are made by the output checks, are removed again (where still empty) if the block raises: a
+    refused run leaves nothing behind."""
+    new = set()
+    for output in outputs:
+        if output is None:
+            continue
+        folder = Path(output).parent
+        while folder != folder.parent and not os.path.lexists(folder):
+            new.add(folder)
+            folder = folder.parent
+    try:
+        yield
+    except BaseException:
+        for folder in sorted(new, key=lambda path: len(path.parts), reverse=True):
+            with contextlib.suppress(OSError):
+                folder.rmdir()  # only an empty one
+        raise
 
-    init_box, note = fit_init_box(init_box, first_frame.shape, "--init" if args.init else "the selected box")
+
+def _box_text(box) -> str:
+    return ",".join(f"{float(v):g}" for v in box)
+
+
+def fit_first_box(box, frame_shape, what: str, command: str):
+    """``box`` checked against the first frame (one lying wholly outside it is an InputError now,
+    before the model loads) and clipped to it, with a ``hift COMMAND: warning:`` line when that
+    changed it. A box with less than a pixel inside the frame is clipped to the nearest pixel."""
+    from hift.io.guard import fit_init_box
+    from hift.tracking.boxes import check_init_box, inside_frame
+
+    check_init_box(box, frame_shape, what)
+    fitted, note = fit_init_box(box, frame_shape, what)
+    clipped = inside_frame(fitted, frame_shape)
+    if clipped != tuple(float(v) for v in fitted):  # less than a pixel of it inside: not clipped above
+        height, width = frame_shape[:2]
+        sliver = (f"{what} {_box_text(box)} has less than a pixel inside the first frame ({width}x{height} pixels); "
+                  f"clipped to {_box_text(clipped)}")
+        fitted, note = clipped, "; ".join(part for part in (sliver, note) if part)
     if note:
-        print(f"hift track: warning: {note}", file=sys.stderr)
-    return init_box
+        print(f"hift {command}: warning: {note}", file=sys.stderr)
+    return tuple(float(v) for v in fitted)
+
+
+def _fit_init_box(args, init_box, first_frame):
+    """``init_box`` checked against the first frame and clipped to it (:func:`fit_first_box`)."""
+    return fit_first_box(init_box, first_frame.shape, "--init" if args.init else "the selected box", "track")
 
 
 def _open_window(args, first_frame, init_box):
@@ -149,6 +191,7 @@ class _Outputs:
         self.reader_gone = False  # standard output was closed by its reader
         self.init_box = None  # the box the tracker started from
         self.video_kept = False  # the video was closed holding the frames of the boxes kept
+        self.video_error = ""  # why the video could not be written, where it could not
 
     @property
     def where(self) -> str:
@@ -201,12 +244,18 @@ class _Outputs:
 
     def finish_video(self) -> str:
         """Close the video when it holds exactly the frames of the boxes kept, else drop it; the note
-        for the summary."""
+        for the summary. A video that cannot be written sets ``video_error``."""
+        from hift.errors import HiftError
+
         writer = self.writer
         if writer is None:
             return ""
         if writer.frames == sum(self.drawn) and writer.frames:
-            writer.close()
+            try:
+                writer.close()
+            except HiftError as error:  # a full disk: the boxes are kept all the same
+                self.video_error = str(error)
+                return f"; {error}"
             self.video_kept = True
             if writer.codec_note:
                 print(f"hift track: note: {writer.codec_note}", file=sys.stderr)
@@ -242,6 +291,8 @@ def _ending(outputs: _Outputs, stopped, result) -> str:
         return f"interrupted by {signal.Signals(stopped).name}"
     if result is not None and result.error is not None:
         return f"error: {result.error}"
+    if outputs.video_error:
+        return f"error: {outputs.video_error}"
     if outputs.reader_gone:
         return "standard output closed by its reader"
     if outputs.window is not None and outputs.window.closed_by_user:
@@ -299,6 +350,9 @@ def _report(args, source, result, outputs, video_note: str) -> int:
         summary += f", {len(result.skipped)} bad frames skipped (first: {source.name(result.skipped[0])})"
     if source.warning:
         print(f"hift track: warning: {source.warning}", file=sys.stderr)
+    if outputs.video_error and result.error is None:
+        record = f"; run record in {args.record}" if args.record else ""
+        raise HiftError(f"{outputs.video_error}; the {len(outputs.done)} boxes are in {outputs.where}{record}")
     if outputs.reader_gone:
         return 0
     if outputs.window is not None and outputs.window.closed_by_user:
@@ -321,23 +375,27 @@ def run(args) -> int:
     from hift.io.guard import guard_command
 
     resolve_outputs(args)
-    guard_command("track", args)
-    set_threads(args.threads)
-    init_box = parse_box(args.init) if args.init else None
-    _check_outputs(args)
-    source = FrameSource(args.source)
-    frames = iter(source)
-    first = _first_frame(args.source, frames)
-    if init_box is None:
-        init_box = _select_box(first[1])
-    init_box = _fit_init_box(args, init_box, first[1])
-    window = _open_window(args, first[1], init_box)
-    tracker = build_tracker(args.weights, backend=args.backend, device=args.device, params=args.param)
+    with new_folders_removed_on_error(args.box_file, args.record, args.save_video):  # made by the output checks
+        guard_command("track", args)
+        set_threads(args.threads)
+        init_box = parse_box(args.init) if args.init else None
+        _check_outputs(args)
+        source = FrameSource(args.source)
+        frames = iter(source)
+        first = _first_frame(args.source, frames)
+        if init_box is None:
+            init_box = _select_box(first[1])
+        init_box = _fit_init_box(args, init_box, first[1])
+        window = _open_window(args, first[1], init_box)
+        tracker = build_tracker(args.weights, backend=args.backend, device=args.device, params=args.param)
     outputs = _Outputs(args, tracker, source, window)
     outputs.init_box = init_box
     result, stopped = _track(args, tracker, source, first, frames, outputs, init_box)
-    video_note = outputs.finish_video()
-    outputs.keep(_ending(outputs, stopped, result), result)
+    video_note = ""
+    try:
+        video_note = outputs.finish_video()
+    finally:  # the boxes and the record are kept whatever happens to the video
+        outputs.keep(_ending(outputs, stopped, result), result)
     if stopped:
         return _report_interrupted(outputs, stopped, video_note)
     return _report(args, source, result, outputs, video_note)

@@ -83,6 +83,31 @@ def _declared_frames(path: Path) -> int:
         capture.release()
 
 
+def _last_frame_decodes(path: Path, frames: int) -> bool:
+    """Whether frame ``frames`` of the video at ``path`` decodes. A full disk cuts an AVI or MKV
+    file short while its header still declares every frame; seeking to the last frame costs one
+    group of pictures, and only where that fails are the frames counted from the start (a seek can
+    miss in some containers)."""
+    capture = cv2.VideoCapture(str(path))
+    try:
+        if not capture.isOpened():
+            return False
+        if frames > 1:
+            capture.set(cv2.CAP_PROP_POS_FRAMES, frames - 1)
+        if capture.read()[0]:
+            return True
+    finally:
+        capture.release()
+    capture = cv2.VideoCapture(str(path))
+    try:
+        count = 0
+        while count < frames and capture.grab():
+            count += 1
+        return count >= frames
+    finally:
+        capture.release()
+
+
 def video_failure_reason(path: Union[str, Path]) -> str:
     """Why OpenCV cannot write a video at ``path``: an unknown container, no space, no access."""
     path = Path(path)
@@ -187,18 +212,25 @@ class AnnotatedVideoWriter:
 
     def close(self) -> None:
         """Commit the frames written so far (nothing written: nothing to commit). The file is read
-        back first (its header only): OpenCV drops write errors, a full disk among them."""
+        back first (its header, and its last frame decoded): OpenCV drops write errors, a full disk
+        among them."""
         if self._writer is None:
             return
         self._writer.release()
         self._writer = None
-        if self._tmp != self.path and _declared_frames(self._tmp) != self.frames:
+        if self._tmp != self.path and not self._complete():
             reason = "no space left on the device" if _no_space(self._tmp.parent) else "OpenCV wrote an incomplete file"
             self._abandon()
             raise HiftError(f"{self.path}: the video could not be written ({reason}); an existing file there is "
                             "left as it was")
         context, self._context = self._context, None
         context.__exit__(None, None, None)
+
+    def _complete(self) -> bool:
+        """Whether the temporary file declares and holds every frame written (FFmpeg's complaints
+        about a cut-off file are not shown: the error line says it)."""
+        tmp = self._tmp
+        return _declared_frames(tmp) == self.frames and _without_stderr(lambda: _last_frame_decodes(tmp, self.frames))
 
     def __enter__(self):
         return self

@@ -3,20 +3,33 @@
 from __future__ import annotations
 
 import math
+import re
 from typing import Sequence, Tuple
 
 from hift.errors import InputError
 
 
+_SEPARATOR = re.compile(r"\s*,\s*|\s+")
+
+
 def parse_box(text: str, what: str = "--init") -> Tuple[float, float, float, float]:
-    """Parse ``"x,y,w,h"`` (commas, optional spaces) into four finite floats with w, h > 0."""
-    parts = [p for p in str(text).replace(" ", ",").split(",") if p != ""]
-    if len(parts) != 4:
-        raise InputError(f"{what}: expected 4 comma-separated numbers X,Y,W,H, got {len(parts)} in {text!r}")
-    try:
-        values = tuple(float(p) for p in parts)
-    except ValueError:
-        raise InputError(f"{what}: {text!r} is not four numbers X,Y,W,H") from None
+    """Parse ``"x,y,w,h"`` (commas, optional spaces; or spaces alone) into four finite floats
+    with w, h > 0. An empty field (``1,,2,3``) or a digit separator (``1_0``) is refused: both are
+    more likely typos than the box meant."""
+    parts = _SEPARATOR.split(str(text).strip())
+    if len(parts) != 4 or "" in parts:
+        empty = " (an empty field)" if "" in parts and parts != [""] else ""
+        count = 0 if parts == [""] else len(parts)
+        raise InputError(f"{what}: expected 4 comma-separated numbers X,Y,W,H, got {count}{empty} in {text!r}")
+    values = []
+    for part in parts:
+        try:
+            if "_" in part:  # float() reads 1_0 as 10
+                raise ValueError
+            values.append(float(part))
+        except ValueError:
+            raise InputError(f"{what}: {text!r} is not four numbers X,Y,W,H ({part!r} is not a number)") from None
+    values = tuple(values)
     check_box(values, what)
     return values
 
@@ -40,3 +53,22 @@ def check_init_box(box: Sequence[float], frame_shape: Sequence[int], what: str =
     x, y, w, h = box
     if x >= width or y >= height or x + w <= 0 or y + h <= 0:
         raise InputError(f"{what}: box {tuple(box)} lies entirely outside the {width}x{height} frame")
+
+
+def inside_frame(box: Sequence[float], frame_shape: Sequence[int]) -> Tuple[float, float, float, float]:
+    """The part of ``box`` inside a frame of ``frame_shape`` (height, width, ...), widened to at least
+    one pixel on each side toward the frame's inside where less than that is in it (a box 0.5 px
+    inside the right edge becomes the last pixel column). ``box`` must overlap the frame."""
+    height, width = frame_shape[:2]
+    x, y, w, h = (float(v) for v in box)
+
+    def span(start: float, size: float, limit: int) -> Tuple[float, float]:
+        low, high = max(start, 0.0), min(start + size, float(limit))
+        if high - low < 1:
+            low = min(low, limit - 1.0)
+            high = low + 1.0
+        return low, high - low
+
+    x, w = span(x, w, width)
+    y, h = span(y, h, height)
+    return x, y, w, h
