@@ -173,14 +173,14 @@ def test_eval_input_errors_exit_2(bench, tmp_path, capsys):
                          "--root", root, "--results", results)
     assert code == 2
     one_line_error(lines, "give one --root per --dataset (2) or a single --root, not 3")
-    # outputs that cannot be written: exit 2 naming the path, after the table was printed
+    # outputs that cannot be written: exit 2 naming the path, before anything is scored
     blocker = tmp_path / "blocker"
     blocker.write_text("a file, not a folder")
-    for option, target, needle in (("--json", blocker / "r.json", "cannot create the output folder"),
-                                   ("--json", results, "cannot write there (Is a directory)"),
+    for option, target, needle in (("--json", blocker / "r.json", "is not a folder"),
+                                   ("--json", results, "is a folder, not a file"),
                                    ("--plots", blocker / "plots", "cannot create the output folder")):
         code, out, lines = cli(capsys, *base, "--results", results, "--sequences", "seq0", option, target)
-        assert code == 2 and "Success AUC" in out
+        assert code == 2 and "Success AUC" not in out
         one_line_error(lines, needle)
 
 
@@ -503,8 +503,8 @@ def test_interrupted_hift_test_leaves_no_partial_file_and_resume_finishes(interr
         assert process.returncode == (130 if sig == signal.SIGINT else 143)
         assert leftovers == []  # Ctrl-C and kill unwind: the temporary file is removed
         lines = stderr.strip().splitlines()
-        assert lines[-1] == (f"hift: interrupted: finished sequences are kept in {folder}; "
-                             "run the same command with --resume to finish"), lines
+        assert lines[-1] == (f"hift: interrupted: {len(finished)} of {N_SEQUENCES} sequences finished, kept in "
+                             f"{folder}; run the same command with --resume to finish"), lines
         assert not any("Traceback" in line for line in lines)
     code, out, _ = cli(capsys, *args, "--resume")
     assert code == 0

@@ -78,8 +78,11 @@ def test_eval_refuses_a_folder_whose_sequences_come_from_two_runs(bench, tmp_pat
     root, _ = bench
     results = tmp_path / "res"
     assert cli(capsys, *_test_args(root, results, "kcf"))[0] == 0
-    # a plain new run may replace results, here only one sequence's: the folder now mixes two trackers
-    assert cli(capsys, *_test_args(root, results, "mosse", "--name", "kcf", "--sequences", "seq1"))[0] == 0
+    # hift test refuses to mix runs in one folder; another tool (or an older hift) may have
+    folder = results / "folder" / "kcf"
+    mosse = RunRecords(folder, {"tracker": "mosse"}).start()
+    (folder / "seq1.txt").write_text((folder / "seq0.txt").read_text())
+    mosse.finished("seq1")
     code, out, lines = cli(capsys, "eval", "--dataset", "folder", "--root", root, "--results", results)
     assert code == 2 and out == ""
     line = _error(lines)

@@ -186,9 +186,40 @@ def _prepared(args, benchmark):
     from hift.io.guard import guard_test
 
     guard_test(args, benchmark.name)
+    _refuse_other_runs(args, benchmark)
     make_tracker = _tracker_maker(args)
     make_tracker()
     return make_tracker
+
+
+def _refuse_other_runs(args, benchmark) -> None:
+    """InputError when a plain run (no ``--resume``, no ``--shard``, which
+    :class:`hift.io.run_records.RunRecords` checks) would write into a folder holding results of
+    another run: the folder would mix two runs, which ``hift eval`` refuses to score."""
+    from hift.evaluation.run_record import make_record
+    from hift.io.run_records import first_difference, read_records, record_id
+
+    if args.resume or args.shard:
+        return
+    folder = Path(args.results) / benchmark.name / (args.name or args.tracker)
+    records = read_records(folder) if folder.is_dir() else None
+    if records is None:
+        return
+    record = make_record(args.tracker, args.weights, args.param, args.backend)
+    own, stored = record_id(record), records.get("records", {})
+    owners = dict(records.get("sequences", {}))
+    for path in sorted(folder.glob("*.txt")):  # a result without an entry is the last run's
+        if not path.name.startswith(".") and not path.stem.endswith("_time"):
+            owners.setdefault(path.stem, records.get("current"))
+    for sequence, ident in sorted(owners.items()):
+        if ident is None or ident == own or not (folder / f"{sequence}.txt").is_file():
+            continue
+        other = stored.get(ident, {})
+        key, was, now = (("tracker", other.get("tracker"), record["tracker"]) if other.get("tracker") != record["tracker"]
+                         else first_difference(other, record) or ("record", ident, own))
+        raise InputError(f"--results: {folder} holds results of another run ({sequence}: {key} {was!r}, this run "
+                         f"{now!r}); finish that run with its options and --resume, or write into another "
+                         "--results or --name")
 
 
 def _run_one(args, make_tracker, benchmark) -> int:
@@ -200,11 +231,19 @@ def _run_one(args, make_tracker, benchmark) -> int:
         if getattr(args, "debug", False):
             raise
         # every result file is written atomically: what exists is complete, the rest is absent
-        print(f"hift: interrupted: finished sequences are kept in {Path(args.results) / benchmark.name / name}; "
-              "run the same command with --resume to finish", file=sys.stderr)
+        folder = Path(args.results) / benchmark.name / name
+        print(f"hift: interrupted: {_finished_count(folder, benchmark)} of {len(benchmark)} sequences finished, "
+              f"kept in {folder}; run the same command with --resume to finish", file=sys.stderr)
         return 143 if isinstance(interrupt, _Terminated) else 130
     print(f"hift test: {summary.line()}", file=sys.stdout)
     return 0
+
+
+def _finished_count(folder: Path, benchmark) -> int:
+    """How many sequences of ``benchmark`` have a complete result in ``folder``."""
+    from hift.evaluation.experiment import is_finished
+
+    return sum(is_finished(folder / f"{s.name}.txt", len(s)) for s in benchmark.sequences)
 
 
 def run(args) -> int:

@@ -19,6 +19,7 @@ hift's ``<tracker>/<seq>.txt``.
 from __future__ import annotations
 
 import re
+import warnings
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence as Seq, Tuple
 
@@ -28,7 +29,7 @@ from hift.errors import InputError
 from hift.evaluation.benchmarks import Benchmark, Sequence
 from hift.evaluation.conventions import SequenceScores
 from hift.evaluation.report_data import Report, TrackerScores
-from hift.evaluation.results import find_time_file, read_boxes, read_times
+from hift.evaluation.results import ResultWarning, find_time_file, read_boxes, usable_times
 
 #: got10k's overlap thresholds of the success curve.
 CURVE_THRESHOLDS = np.linspace(0, 1, 101)
@@ -46,13 +47,16 @@ def clip_to_image(boxes: np.ndarray, resolution: Tuple[float, float]) -> np.ndar
 
 
 def box_iou_eps(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU of ``[x, x+w) x [y, y+h)`` as ``inter / (union + eps)``, clipped to [0, 1] (got10k)."""
-    with np.errstate(invalid="ignore"):
+    """IoU of ``[x, x+w) x [y, y+h)`` as ``inter / (union + eps)``, clipped to [0, 1] (got10k);
+    0 where a box is NaN (a failed frame, as the reader's warning says)."""
+    with np.errstate(invalid="ignore", over="ignore"):
         width = np.maximum(np.minimum(a[:, 0] + a[:, 2], b[:, 0] + b[:, 2]) - np.maximum(a[:, 0], b[:, 0]), 0)
         height = np.maximum(np.minimum(a[:, 1] + a[:, 3], b[:, 1] + b[:, 3]) - np.maximum(a[:, 1], b[:, 1]), 0)
         inter = width * height
         union = a[:, 2] * a[:, 3] + b[:, 2] * b[:, 3] - inter
-        return np.clip(inter / (union + np.finfo(float).eps), 0.0, 1.0)
+        iou = np.clip(inter / (union + np.finfo(float).eps), 0.0, 1.0)
+    # NaN passes np.maximum and np.clip and would make the pooled mean (AO) NaN
+    return np.nan_to_num(iou, nan=0.0)
 
 
 def sequence_ious(result: np.ndarray, ground_truth: np.ndarray, visible: np.ndarray,
@@ -126,19 +130,25 @@ def result_files(tracker_dir: Path, name: str) -> List[Path]:
                      f"or {tracker_dir / name}.txt)")
 
 
-def _times(files: List[Path]) -> np.ndarray:
+def _has_time_file(files: List[Path]) -> bool:
+    return (files[0].parent / f"{files[0].parent.name}_time.txt").is_file() or find_time_file(files[0]) is not None
+
+
+def _times(files: List[Path], frames: int) -> Optional[np.ndarray]:
+    """The timed frames' seconds (t > 0, not NaN, as got10k keeps them) of a sequence's time file;
+    None when it has none, and when it cannot time its result (said in a warning)."""
     for candidate in (files[0].parent / f"{files[0].parent.name}_time.txt", find_time_file(files[0])):
         if candidate is not None and candidate.is_file():
-            times = read_times(candidate)
-            return times[np.isfinite(times) & (times > 0)]
-    return np.zeros(0)
+            times = usable_times(candidate, frames, allow_nan=True)
+            return None if times is None else times[np.isfinite(times) & (times > 0)]
+    return None
 
 
 def score_tracker(benchmark: Benchmark, tracker_dir: Path, name: str) -> TrackerScores:
     """One tracker's AO, SR@0.5, SR@0.75, success curve and speed on ``benchmark``."""
     if not tracker_dir.is_dir():
         raise InputError(f"{name}: no results folder {tracker_dir}")
-    all_ious, all_times = [], []
+    all_ious, all_times, untimed = [], [], []
     for sequence in benchmark:
         gt, visible, resolution = sequence_frames(sequence)
         files = result_files(tracker_dir, sequence.name)
@@ -147,9 +157,17 @@ def score_tracker(benchmark: Benchmark, tracker_dir: Path, name: str) -> Tracker
             if len(boxes) != len(gt):
                 raise InputError(f"{path}: {len(boxes)} boxes for {len(gt)} ground-truth frames (got10k needs one per frame)")
             all_ious.append(sequence_ious(boxes, gt, visible, resolution))
-        all_times.append(_times(files))
+        if _has_time_file(files):
+            times = _times(files, len(gt))
+            if times is not None:
+                all_times.append(times)
+        else:
+            untimed.append(files[0])
+    if len(untimed) < len(benchmark):  # results with no time file at all: no FPS, nothing to say
+        for path in untimed:
+            warnings.warn(ResultWarning(f"{path}: no time file; its sequence left out of FPS"))
     ious = np.concatenate(all_ious) if all_ious else np.zeros(0)
-    times = np.concatenate(all_times)
+    times = np.concatenate(all_times) if all_times else np.zeros(0)
     fps = float(np.mean(1.0 / times)) if len(times) else None
     overall = SequenceScores(success_curve(ious), np.zeros(0), np.zeros(0), len(ious))
     return TrackerScores(name, overall, fps, n_sequences=len(benchmark), values=pooled_measures(ious))

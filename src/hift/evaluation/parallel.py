@@ -13,8 +13,8 @@ draws one progress line per worker under the line of the whole run.
 
 from __future__ import annotations
 
+import contextlib
 import os
-import queue as queue_module
 import signal
 import sys
 import time
@@ -85,14 +85,23 @@ def _limit_threads(threads: int) -> None:
     cv2.setNumThreads(threads)
 
 
-def _start_worker(make_tracker: Callable, threads: int, messages, counter) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and ends the workers
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+def _worker_main(connection, make_tracker: Callable, threads: int, number: int) -> None:
+    """A worker: track each sequence the parent sends until it sends None or goes away."""
+    # Only the parent stops a run. Ctrl-C, timeout, Slurm and systemd signal the whole process
+    # group; a worker dying from that signal could leave a half-sent message behind, so workers
+    # ignore it and the parent kills them once it has kept what is finished.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     _limit_threads(threads)
-    with counter.get_lock():
-        number = counter.value
-        counter.value += 1
-    _worker.update(make_tracker=make_tracker, threads=threads, messages=messages, number=number)
+    _worker.update(make_tracker=make_tracker, threads=threads, connection=connection, number=number)
+    try:
+        while True:
+            sequence = connection.recv()
+            if sequence is None:
+                return
+            connection.send(("done", _track_in_worker(sequence)))
+    except (EOFError, BrokenPipeError, ConnectionResetError):
+        return  # the parent is gone: nothing is waiting for the boxes
 
 
 def _track_in_worker(sequence: Sequence):
@@ -100,27 +109,32 @@ def _track_in_worker(sequence: Sequence):
     an exception class with its own constructor may not survive the trip between processes."""
     from hift.evaluation.sequence_run import track_sequence
 
-    messages, number = _worker["messages"], _worker["number"]
+    connection = _worker["connection"]
     pending, last = [0], [time.monotonic()]
 
     def on_frame():
         pending[0] += 1
         now = time.monotonic()
         if now - last[0] >= _PROGRESS_INTERVAL_S:
-            messages.put((number, sequence.name, len(sequence), pending[0]))
+            connection.send(("progress", pending[0]))
             pending[0], last[0] = 0, now
 
     try:
         tracker = _worker["make_tracker"]()
         if "torch" in sys.modules:
             sys.modules["torch"].set_num_threads(_worker["threads"])
-        messages.put((number, sequence.name, len(sequence), 0))
         boxes, seconds = track_sequence(tracker, sequence, on_frame)
     except FrameError as error:
         return sequence.name, None, ("frame", str(error), error.index)
     except HiftError as error:
         return sequence.name, None, ("input" if isinstance(error, InputError) else "runtime", str(error), None)
-    messages.put((number, sequence.name, len(sequence), pending[0]))
+    except (EOFError, BrokenPipeError, ConnectionResetError):
+        raise
+    except Exception:  # a bug: its traceback, as text, for the parent to raise
+        import traceback
+
+        return sequence.name, None, ("bug", traceback.format_exc(), None)
+    connection.send(("progress", pending[0]))
     return sequence.name, (boxes, seconds), None
 
 
@@ -128,10 +142,52 @@ def _raise_worker_error(name: str, error) -> None:
     kind, message, index = error
     if kind == "frame":
         raise FrameError(f"{name}: {message}", index)
+    if kind == "bug":
+        raise RuntimeError(f"{name}: a worker failed:\n{message}")
     raise (InputError if kind == "input" else HiftError)(f"{name}: {message}")
 
 
 # --- parent side -----------------------------------------------------------------------------
+
+_STOP_WAIT_S = 5.0  # how long a worker that was told to stop may take before it is killed
+
+
+class _Worker:
+    """One worker process and the parent's end of its pipe."""
+
+    def __init__(self, context, make_tracker: Callable, threads: int, number: int):
+        self.number = number
+        self.connection, child = context.Pipe()
+        self.process = context.Process(target=_worker_main, args=(child, make_tracker, threads, number),
+                                       name=f"hift-worker-{number + 1}", daemon=True)
+        self.process.start()
+        child.close()  # the worker holds the only other end: its death reads as end of file here
+        self.sequence: Optional[Sequence] = None
+
+    def give(self, sequence: Optional[Sequence]) -> None:
+        self.sequence = sequence
+        with contextlib.suppress(OSError):  # a worker already gone is reported by its pipe
+            self.connection.send(sequence)
+
+    def receive(self):
+        """The worker's next message; a HiftError when it died (killed from outside, out of memory)."""
+        try:
+            return self.connection.recv()
+        except (EOFError, OSError):
+            self.process.join(_STOP_WAIT_S)
+            name = self.sequence.name if self.sequence is not None else "a sequence"
+            raise HiftError(f"{name}: worker {self.number + 1} ended unexpectedly (exit code "
+                            f"{self.process.exitcode}) while tracking it") from None
+
+    def stop(self, kill: bool) -> None:
+        """End the process: at once with ``kill``, else after the None it was sent (killed if it lingers)."""
+        if not kill:
+            self.process.join(_STOP_WAIT_S)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join(_STOP_WAIT_S)
+        self.connection.close()
+
 
 def track_in_workers(make_tracker: Callable, sequences: List[Sequence], workers: int, threads: int,
                      on_done: Callable[[Sequence, list, list], None], label: str, progress: bool = True) -> None:
@@ -139,66 +195,60 @@ def track_in_workers(make_tracker: Callable, sequences: List[Sequence], workers:
     ``on_done(sequence, boxes, seconds)`` in this process as each finishes (longest first).
 
     ``make_tracker`` must pickle (a module-level class or function). A failing sequence stops the
-    run with its error; Ctrl-C or SIGTERM ends the workers and leaves only finished files.
+    run with its error, a worker that dies too. Ctrl-C or SIGTERM (to this process or to its whole
+    process group) kills the workers at once; only this process writes files, so what is written
+    is what finished.
     """
     import multiprocessing
+    from multiprocessing.connection import wait
 
     from tqdm import tqdm
 
     context = multiprocessing.get_context("spawn")
-    messages = context.Queue()
-    counter = context.Value("i", 0)
     by_name = {s.name: s for s in sequences}
     order = sorted(sequences, key=lambda s: (-len(s), s.name))  # longest first: the shares end together
     workers = max(1, min(workers, len(order)))
     total = tqdm(total=len(order), desc=label, unit="seq", disable=not progress, position=0, dynamic_ncols=True)
     lines = [tqdm(total=0, desc=f"worker {k + 1}", unit="frame", disable=not progress, position=k + 1,
                   leave=False, dynamic_ncols=True) for k in range(workers)]
-    current: List[Optional[str]] = [None] * workers
-    pool = context.Pool(workers, _start_worker, (make_tracker, threads, messages, counter))
+    started: List[_Worker] = []
+    finished = False
     try:
-        pending = [pool.apply_async(_track_in_worker, (s,)) for s in order]
-        while pending:
-            _show_progress(messages, lines, current)
-            still = []
-            for job in pending:
-                if not job.ready():
-                    still.append(job)
+        for number in range(workers):
+            started.append(_Worker(context, make_tracker, threads, number))
+        todo = list(order)
+        for worker in started:
+            _give_next(worker, todo, lines)
+        busy = {worker.connection: worker for worker in started if worker.sequence is not None}
+        while busy:
+            for connection in wait(list(busy), timeout=_PROGRESS_INTERVAL_S):
+                worker = busy[connection]
+                kind, payload = worker.receive()
+                if kind == "progress":
+                    lines[worker.number].update(payload)
                     continue
-                name, outcome, error = job.get()
+                name, outcome, error = payload
                 if error is not None:
                     _raise_worker_error(name, error)
                 on_done(by_name[name], *outcome)
                 total.update(1)
-            pending = still
-        pool.close()
-    except BaseException:
-        pool.terminate()  # a worker killed mid-write leaves a temporary file, never a result
-        raise
+                _give_next(worker, todo, lines)
+                if worker.sequence is None:
+                    del busy[connection]
+        finished = True
     finally:
-        pool.join()
+        for worker in started:
+            worker.stop(kill=not finished)
         for line in lines:
             line.close()
         total.close()
 
 
-def _show_progress(messages, lines, current: List[Optional[str]]) -> None:
-    """Move the worker lines by what the workers reported in the last moment (``current``: the
-    sequence each line shows)."""
-    try:
-        item = messages.get(timeout=_PROGRESS_INTERVAL_S / 2)
-    except queue_module.Empty:
-        return
-    while True:
-        number, name, frames, done = item
-        slot = number % len(lines)
-        line = lines[slot]
-        if current[slot] != name:
-            current[slot] = name
-            line.reset(total=frames)
-            line.set_description_str(f"worker {number + 1}: {name}", refresh=False)
-        line.update(done)
-        try:
-            item = messages.get_nowait()
-        except queue_module.Empty:
-            return
+def _give_next(worker: _Worker, todo: List[Sequence], lines) -> None:
+    """Send ``worker`` the next sequence of ``todo`` (None, its signal to end, when none is left)."""
+    sequence = todo.pop(0) if todo else None
+    worker.give(sequence)
+    if sequence is not None:
+        line = lines[worker.number]
+        line.reset(total=len(sequence))
+        line.set_description_str(f"worker {worker.number + 1}: {sequence.name}", refresh=False)

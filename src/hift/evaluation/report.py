@@ -10,8 +10,9 @@ convention used, since the conventions disagree from the 3rd or 4th decimal on.
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence as Seq, Union
+from typing import Dict, List, Optional, Sequence as Seq, Tuple, Union
 
 import numpy as np
 
@@ -20,7 +21,7 @@ from hift.evaluation import conventions as conv
 from hift.evaluation.benchmarks import Benchmark
 from hift.evaluation.oracle import apply_oracle, check_oracle, oracle_name
 from hift.evaluation.report_data import Report, TrackerScores  # noqa: F401 (re-exported)
-from hift.evaluation.results import find_time_file, fit_to_frames, read_boxes, read_times
+from hift.evaluation.results import ResultWarning, find_time_file, fit_to_frames, read_boxes, time_path, usable_times
 
 CONVENTION_NOTES = {
     "hift": "hift (HiFT's bundled toolkit: success needs GT w,h > 0; GT centre not > 0 counts as a hit; all frames in the denominator)",
@@ -106,16 +107,23 @@ def _score_tracker(benchmark: Benchmark, tracker_dir: Path, name: str, conventio
     if not tracker_dir.is_dir():
         raise InputError(f"{name}: no results folder {tracker_dir}")
     per_sequence: Dict[str, conv.SequenceScores] = {}
-    times = []
+    times, untimed = [], []
     for sequence in benchmark:
         path = tracker_dir / f"{sequence.name}.txt"
         if not path.is_file():
             raise InputError(f"{name}: no result for sequence {sequence.name} ({path})")
-        per_sequence[sequence.name] = _score_file(path, sequence, convention, benchmark.dataset, oracle)
+        per_sequence[sequence.name], boxes = _score_file(path, sequence, convention, benchmark.dataset, oracle)
         time_file = None if oracle else find_time_file(path)
         if time_file is not None:
-            times.append(read_times(time_file))
+            seconds = usable_times(time_file, boxes)
+            if seconds is not None:
+                times.append(seconds)
+        elif not oracle:
+            untimed.append(path)
         on_result(1)
+    if len(untimed) < len(per_sequence):  # results with no time file at all: no FPS, nothing to say
+        for path in untimed:
+            warnings.warn(ResultWarning(f"{path}: no time file ({time_path(path).name}); its sequence left out of FPS"))
     attributes: Dict[str, conv.SequenceScores] = {}
     counts: Dict[str, int] = {}
     for attribute in _attribute_order(benchmark):
@@ -129,15 +137,16 @@ def _score_tracker(benchmark: Benchmark, tracker_dir: Path, name: str, conventio
 
 
 def _score_file(path: Path, sequence, convention: str, dataset: str,
-                oracle: Optional[str] = None) -> conv.SequenceScores:
-    """One result file scored under an OPE convention (its boxes under ``oracle`` where given).
-    pytracking sees the file as written (its own length and validity rules) and the annotation
-    file as written (absent frames not blanked)."""
+                oracle: Optional[str] = None) -> Tuple[conv.SequenceScores, int]:
+    """One result file scored under an OPE convention (its boxes under ``oracle`` where given),
+    and the number of boxes the file holds. pytracking sees the file as written (its own length
+    and validity rules) and the annotation file as written (absent frames not blanked)."""
     if convention != "pytracking":
-        boxes = fit_to_frames(read_boxes(path), len(sequence), str(path))
+        written = read_boxes(path)
+        boxes = fit_to_frames(written, len(sequence), str(path))
         if oracle:
             boxes = apply_oracle(oracle, boxes, sequence.ground_truth)
-        return conv.score_sequence(boxes, sequence.ground_truth, convention, dataset, sequence.absent)
+        return conv.score_sequence(boxes, sequence.ground_truth, convention, dataset, sequence.absent), len(written)
     from hift.evaluation import pytracking
 
     gt = sequence.ground_truth
@@ -145,9 +154,10 @@ def _score_file(path: Path, sequence, convention: str, dataset: str,
         gt = read_boxes(sequence.annotation_path, warn_nan=False)
     visible = None if sequence.absent is None else ~sequence.absent
     boxes = read_boxes(path, warn_nan=False)
+    written = len(boxes)
     if oracle:
         boxes = apply_oracle(oracle, boxes, gt)
-    return pytracking.score_sequence(boxes, gt, pytracking.rule_for(dataset), visible, source=str(path))
+    return pytracking.score_sequence(boxes, gt, pytracking.rule_for(dataset), visible, source=str(path)), written
 
 
 def _attribute_order(benchmark: Benchmark) -> List[str]:

@@ -61,14 +61,13 @@ def write_times(path: Union[str, Path], seconds: Iterable[float]) -> None:
     write_text_atomic(path, "".join(f"{float(t):.6f}\n" for t in seconds))
 
 
-def read_times(path: Union[str, Path]) -> np.ndarray:
-    """Read a time file (seconds per frame, one per line)."""
-    path = Path(path)
+def _time_lines(path: Path):
+    """(seconds, line numbers) of a time file: the first value of each non-blank line."""
     try:
         text = path.read_text()
     except OSError as error:
         raise InputError(f"{path}: cannot read ({error.strerror or error})") from None
-    values = []
+    values, lines = [], []
     for number, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
             continue
@@ -76,7 +75,39 @@ def read_times(path: Union[str, Path]) -> np.ndarray:
             values.append(float(line.strip().split(",")[0]))
         except ValueError:
             raise InputError(f"{path}:{number}: not a number: {line.strip()[:60]!r}") from None
-    return np.asarray(values, dtype=np.float64)
+        lines.append(number)
+    return np.asarray(values, dtype=np.float64), lines
+
+
+def read_times(path: Union[str, Path]) -> np.ndarray:
+    """Read a time file (seconds per frame, one per line)."""
+    return _time_lines(Path(path))[0]
+
+
+def usable_times(path: Union[str, Path], frames: Optional[int] = None, allow_nan: bool = False,
+                 left_out: str = "its sequence left out of FPS") -> Optional[np.ndarray]:
+    """The seconds per frame of the time file ``path``, or None, with one warning naming the file
+    (and ``left_out`` saying what follows), when they cannot time their result: no values, a
+    count other than ``frames`` (the result's boxes), a negative value, or one not finite (NaN
+    allowed with ``allow_nan``, got10k's mark of an untimed frame). A wrong time would move the
+    FPS without a word; a sequence without a usable one is left out of it instead."""
+    path = Path(path)
+    times, lines = _time_lines(path)
+    where, problem = str(path), None
+    if len(times) == 0:
+        problem = "holds no times"
+    elif frames is not None and len(times) != frames:
+        problem = f"{len(times)} times for {frames} result boxes"
+    else:
+        with np.errstate(invalid="ignore"):
+            bad = (times < 0) | (np.isinf(times) if allow_nan else ~np.isfinite(times))
+        if np.any(bad):
+            index = int(np.argmax(bad))
+            where, problem = f"{path}:{lines[index]}", f"time {times[index]:g} is negative or not finite"
+    if problem is None:
+        return times
+    warnings.warn(ResultWarning(f"{where}: {problem}; {left_out}"))
+    return None
 
 
 def result_path(results_dir: Union[str, Path], dataset: str, tracker: str, sequence: str) -> Path:

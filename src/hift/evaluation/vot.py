@@ -430,13 +430,14 @@ def trajectory_files(tracker_dir: Path, sequence: str) -> List[Path]:
 
 
 def read_seconds(trajectory_file: Path) -> Optional[np.ndarray]:
-    """Seconds per frame from ``<seq>_NNN_time.value`` beside a trajectory (None when absent)."""
+    """Seconds per frame from ``<seq>_NNN_time.value`` beside a trajectory (None when absent or
+    unusable: :func:`hift.evaluation.results.usable_times`)."""
     path = trajectory_file.with_name(trajectory_file.stem + "_time.value")
     if not path.is_file():
         return None
-    from hift.evaluation.results import read_times
+    from hift.evaluation.results import usable_times
 
-    return read_times(path)
+    return usable_times(path)  # None, with a warning, for a time file that cannot time the run
 
 
 def run_benchmark_supervised(make_tracker: Callable, benchmark: Benchmark, results_dir: Union[str, Path], name: str,

@@ -135,11 +135,16 @@ def _check_output_folder(label: str, path: str) -> None:
 
 
 def _check_parents(label: str, path: str) -> None:
-    """InputError when a folder above ``path`` exists as a file: the output folder cannot be made."""
+    """InputError when the nearest existing folder above ``path`` is a file, or one where no
+    folder can be made (no permission, a read-only file system): the output folder cannot be made."""
+    if os.path.isdir(path):
+        return
     for parent in Path(os.path.abspath(path)).parents:
         if os.path.exists(parent):
             if not os.path.isdir(parent):
                 raise InputError(f"{label} {path}: cannot create the output folder ({parent} is a file, not a folder)")
+            if not os.access(parent, os.W_OK | os.X_OK):  # access() also says EROFS, for root too
+                raise InputError(f"{label} {path}: cannot create the output folder ({parent} is not writable)")
             return
 
 
@@ -379,9 +384,7 @@ def _eval(args) -> Dict:
             check_consistent(folder)
     files = [(f"--{name}", _arg(args, name)) for name in ("json", "markdown", "latex", "html")]
     roots = [("--root", root) for root in args.root]
-    # the scores print first, then a write that fails says so: eval's outputs are not tried up front
-    return dict(files=files, folders=[("--plots", args.plots)], input_folders=roots + results + _results_datasets(results),
-                writable=False)
+    return dict(files=files, folders=[("--plots", args.plots)], input_folders=roots + results + _results_datasets(results))
 
 
 def test_output_folder(args, dataset: str) -> Path:

@@ -143,6 +143,23 @@ class NanoTrackOnnxBackend(NanoTrackBackend):
         return _prediction(logits[0], distances[0])
 
 
+def _check_weights_file(path: Path, given) -> None:
+    """A CheckpointError of one line naming ``path`` (and where it came from) when it does not
+    read as a PyTorch checkpoint: PyTorch's own message runs to paragraphs of advice."""
+    import re
+
+    from hift.errors import CheckpointError
+    from hift.io.checkpoint import read_checkpoint
+
+    option = "--nano3-dir" if given is not None else f"${NANO3_ENV}"
+    try:
+        read_checkpoint(path)
+    except CheckpointError as error:
+        # the reader's advice for an ONNX file is about hift's --weights, not this option
+        reason = re.sub(r" \(hift's exports are folders[^)]*\)", "", str(error))
+        raise CheckpointError(f"nano3: {reason} ({option} needs NanoTrack v3's {NANO3_WEIGHTS})") from None
+
+
 class NanoTrackV3Tracker:
     """NanoTrack v3 with its authors' tracker; ``init(frame, box)``, ``update(frame) -> (box, score)``.
 
@@ -161,6 +178,7 @@ class NanoTrackV3Tracker:
             raise InputError(f"nano3: unknown backend {backend!r} (use {' or '.join(BACKENDS)})")
         path = model_file(weights, default_weights_path(), NANO3_WEIGHTS, "nano3", "--nano3-dir", NANO3_ENV,
                           "NanoTrack v3 weights")
+        _check_weights_file(path, weights)
         model = nanotrack_v3_from_state(read_nanotrack_v3_state(path), str(path))
         self.network = (NanoTrackBackend(model, device) if backend == "torch"
                         else NanoTrackOnnxBackend(model, path.parent, threads))

@@ -61,6 +61,10 @@ PEERS: Dict[str, Tuple[str, bool]] = {
     "vit": ("TrackerVit_create", True),
 }
 
+#: (peer, model files) that ran once in this process (:meth:`OpenCVTracker._probe`)
+_PROBED: set = set()
+
+
 def _factory(name: str) -> Callable:
     import cv2
 
@@ -107,12 +111,19 @@ class OpenCVTracker:
         self._create = _factory(name)
         self._integer_boxes = PEERS[name][1]
         self._model_files: Tuple[Path, ...] = ()
+        self._options: Tuple[str, ...] = ()  # the option (or variable) that named each model file
         if name == "nano":
             self._model_files = nanotrack_paths(files.nano_backbone, files.nano_head, files.nano_dir)
+            folder = "--nano-dir" if files.nano_dir else f"${NANO_ENV}"
+            self._options = ("--nano-backbone" if files.nano_backbone else folder,
+                             "--nano-head" if files.nano_head else folder)
         elif name == "vit":
             self._model_files = (vittrack_path(files.vit_dir),)
+            self._options = ("--vit-dir" if files.vit_dir else f"${VIT_ENV}",)
         self._tracker = None
         self._box: Box = (0.0, 0.0, 0.0, 0.0)
+        if self._model_files:
+            self._probe()
 
     def _params(self):
         import cv2
@@ -125,6 +136,11 @@ class OpenCVTracker:
             params.net = str(self._model_files[0])
         return params
 
+    def _files_text(self) -> str:
+        """The model files with what named each: ``--vit-dir v.onnx``, ``v.onnx (from $HIFT_VITTRACK_DIR)``."""
+        return " and ".join(f"{path} (from {option})" if option.startswith("$") else f"{option} {path}"
+                            for option, path in zip(self._options, self._model_files))
+
     def _new(self):
         if not self._model_files:
             return self._create()
@@ -134,8 +150,28 @@ class OpenCVTracker:
             # OpenCV 5 logs a harmless "targets not supported" warning per network; keep stderr clean
             return _quietly(lambda: self._create(self._params()))
         except cv2.error as error:
-            raise InputError(f"{self.name}: OpenCV cannot load {' / '.join(map(str, self._model_files))} "
+            raise InputError(f"{self.name}: {self._files_text()}: OpenCV cannot load it "
                              f"({_cv_reason(error)})") from None
+
+    def _probe(self) -> None:
+        """Run the model once on a made-up frame (once per process and files): a file OpenCV
+        cannot load, or a model of another network, fails when the tracker is built, naming the
+        file, not at the first frame of a run."""
+        import cv2
+
+        key = (self.name, self._model_files)
+        if key in _PROBED:
+            return
+        tracker = self._new()
+        frame = np.random.default_rng(0).integers(0, 256, (240, 320, 3), dtype=np.uint8)
+        try:
+            _quietly(lambda: tracker.init(frame, (140, 100, 40, 40)))
+            _quietly(lambda: tracker.update(frame))
+        except cv2.error as error:
+            what = "NanoTrack v2's backbone and head" if self.name == "nano" else "VitTrack's model"
+            raise InputError(f"{self.name}: {self._files_text()}: not {what} (OpenCV cannot run it: "
+                             f"{_cv_reason(error)})") from None
+        _PROBED.add(key)
 
     def init(self, frame: np.ndarray, box: Sequence[float]) -> None:
         """Start on ``box`` (x, y, w, h); a fresh OpenCV tracker each time (they do not re-init cleanly)."""
