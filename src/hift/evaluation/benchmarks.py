@@ -36,10 +36,20 @@ UAVDT, VisDrone, OTB100, GOT-10k and LaSOT are read without attributes.
 When no layout matches, the error says what was expected where. A root holding only some
 sequences of a benchmark works: select them with ``sequences`` (``--sequences``), otherwise a
 warning says that the scores are not comparable with the full benchmark.
+
+Names: for the benchmarks with a fixed list (UAV123, UAV123_10fps, UAV20L, DTB70) a file or
+folder is matched to the list without regard to case and the sequence takes the benchmark's
+spelling (``gull2/`` is DTB70's ``Gull2``); one that is no sequence of the benchmark is left out
+with a warning naming it (never scored into the mean), and two for one sequence are an
+InputError. ``--sequences`` names are matched the same way, a name given twice counts once, and
+an unknown one is an InputError suggesting the nearest names. Frames are listed as every hift
+command lists them (:func:`hift.io.frames.list_frames`): hidden files (macOS ``._00001.jpg``)
+skipped, numbers in names in numeric order (``2.jpg`` before ``10.jpg``).
 """
 
 from __future__ import annotations
 
+import difflib
 import json
 import warnings
 from dataclasses import dataclass, field
@@ -51,7 +61,7 @@ import numpy as np
 
 from hift.errors import InputError
 from hift.evaluation.results import ResultWarning, read_boxes
-from hift.io.frames import IMAGE_SUFFIXES
+from hift.io.frames import IMAGE_SUFFIXES, list_frames
 
 TABLES = Path(__file__).parent / "tables"
 
@@ -145,11 +155,18 @@ def _read_gt(path: Path) -> np.ndarray:
 
 
 def _images(folder: Path) -> List[Path]:
-    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    """The frames of ``folder`` in the order every hift command uses (:func:`list_frames`: hidden
+    files skipped, digits by value, so ``2.jpg`` comes before ``10.jpg``); for the benchmarks'
+    zero-padded names this is the plain name order of HiFT's toolkits; [] when there is none."""
+    if not any(p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".") and p.is_file()
+               for p in folder.iterdir()):
+        return []  # the callers say how many frames the ground truth wanted
+    return list_frames(folder)
 
 
 def _first_frames(folder: Path, n: int, sequence: str) -> List[Path]:
-    """The first ``n`` images of ``folder`` by file name (HiFT's toolkits do the same)."""
+    """The first ``n`` frames of ``folder`` in :func:`_images` order (HiFT's toolkits take the
+    first ``n`` files of the sorted listing, the same for zero-padded names)."""
     if not folder.is_dir():
         raise InputError(f"{sequence}: no frame folder {folder}")
     files = _images(folder)
@@ -166,17 +183,60 @@ def _range_frames(folder: Path, start: int, end: int, sequence: str, pattern: st
     return paths
 
 
+def _suggest(name: str, candidates: Seq[str]) -> str:
+    """`` (did you mean A, B?)`` for the names of ``candidates`` closest to ``name``, or ``""``."""
+    by_key = {c.lower(): c for c in candidates}
+    close = difflib.get_close_matches(name.lower(), list(by_key), n=3, cutoff=0.6)
+    return f" (did you mean {', '.join(by_key[c] for c in close)}?)" if close else ""
+
+
+def _resolve(name: str, candidates: Seq[str]) -> Optional[str]:
+    """``name`` as spelled in ``candidates``: itself, else its only match without regard to case."""
+    if name in candidates:
+        return name
+    matches = [c for c in candidates if c.lower() == name.lower()]
+    return matches[0] if len(matches) == 1 else None
+
+
+def _match_known(found: Seq[str], known: Seq[str], dataset: str, where: Path) -> Dict[str, str]:
+    """``{sequence: name on disk}`` for the names ``found`` on disk that are sequences of
+    ``dataset`` (``known``), matched without regard to case, sorted by sequence name. A name that
+    is no sequence of the benchmark is left out with a warning naming it (scoring it would change
+    the benchmark's mean); two names for one sequence (``Gull2`` and ``gull2``) are an InputError."""
+    by_key = {k.lower(): k for k in known}
+    matched: Dict[str, str] = {}
+    extra: List[str] = []
+    for name in found:
+        sequence = name if name in known else by_key.get(name.lower())
+        if sequence is None:
+            extra.append(name)
+        elif sequence in matched:
+            raise InputError(f"{dataset}: {where} holds {matched[sequence]!r} and {name!r}, both sequence "
+                             f"{sequence}; keep one")
+        else:
+            matched[sequence] = name
+    if extra and matched:
+        shown = ", ".join(extra[:5]) + (f" and {len(extra) - 5} more" if len(extra) > 5 else "")
+        warnings.warn(ResultWarning(f"{dataset}: {where} holds {len(extra)} name(s) that are no {dataset} "
+                                    f"sequence, left out: {shown}"))
+    return {name: matched[name] for name in sorted(matched)}
+
+
 def _select(available: Seq[str], known: Optional[Seq[str]], select: Optional[Seq[str]],
             dataset: str, root: Path, expected: str) -> Tuple[List[str], bool]:
-    """Sequence names to read: ``select`` if given (each must exist), else all available."""
+    """Sequence names to read: ``select`` if given (each must exist; matched without regard to
+    case where that is unambiguous, a repeated name read once), else all available."""
     if select:
-        names = []
-        for name in select:
-            if known is not None and name not in known:
-                raise InputError(f"{dataset}: no sequence {name!r} in this benchmark")
-            if name not in available:
-                raise InputError(f"{dataset}: sequence {name!r} not found under {root} (expected {expected})")
-            names.append(name)
+        names: List[str] = []
+        for asked in select:
+            name = _resolve(asked, known) if known is not None else _resolve(asked, available)
+            if name is None and known is not None:
+                raise InputError(f"{dataset}: no sequence {asked!r} in this benchmark{_suggest(asked, known)}")
+            if name is None or name not in available:
+                raise InputError(f"{dataset}: sequence {asked!r} not found under {root} (expected {expected})"
+                                 f"{_suggest(asked, available)}")
+            if name not in names:
+                names.append(name)
         return names, known is not None and set(known) <= set(names)
     if not available:
         raise InputError(f"{dataset}: no sequences under {root} (expected {expected})")
@@ -212,16 +272,17 @@ def _read_uav(dataset: str, root: Path, select, frames: bool) -> Benchmark:
     ]
     expected = (f"{root}/anno/{dataset}/<seq>.txt (official layout), {root}/anno/<seq>.txt "
                 f"(HiFT's flattened layout) or {root}/<seq>.txt (annotations only)")
+    lowered = {k.lower() for k in known}
     for layout, anno_dir, frame_dir in layouts:
-        available = [n for n in _txt_names(anno_dir) if n in table]
-        if available:
+        if any(n.lower() in lowered for n in _txt_names(anno_dir)):
             break
     else:
         raise InputError(f"{dataset}: no annotation files found; expected {expected}")
-    chosen, complete = _select(available, known, select, dataset, root, expected)
+    on_disk = _match_known(_txt_names(anno_dir), known, dataset, anno_dir)
+    chosen, complete = _select(list(on_disk), known, select, dataset, root, expected)
     sequences = []
     for name in chosen:
-        path = anno_dir / f"{name}.txt"
+        path = anno_dir / f"{on_disk[name]}.txt"
         gt = _read_gt(path)
         entry = table[name]
         length = entry["end_frame"] - entry["start_frame"] + 1
@@ -235,7 +296,7 @@ def _read_uav(dataset: str, root: Path, select, frames: bool) -> Benchmark:
             if layout == "official":
                 paths = _range_frames(frame_dir / entry["folder"], entry["start_frame"], entry["end_frame"], name)
             else:
-                paths = _first_frames(frame_dir / name, len(gt), name)
+                paths = _first_frames(frame_dir / on_disk[name], len(gt), name)
         sequences.append(Sequence(name, paths, gt, tuple(attributes.get(name, ())), None, path))
     return Benchmark(dataset, root, sequences, layout, dict(names), complete)
 
@@ -248,23 +309,25 @@ def _read_dtb70(dataset: str, root: Path, select, frames: bool) -> Benchmark:
     known = list(attributes)
     official = sorted(p.parent.name for p in root.glob("*/groundtruth_rect.txt")) if root.is_dir() else []
     expected = f"{root}/<Seq>/img/*.jpg with {root}/<Seq>/groundtruth_rect.txt, or {root}/<Seq>.txt"
-    if official:
-        layout, available = "official", official
+    lowered = {k.lower() for k in known}
+    if any(n.lower() in lowered for n in official):
+        layout, on_disk = "official", _match_known(official, known, dataset, root)
     else:
-        layout, available = "annotations", _txt_names(root)
-        available = [n for n in available if n in attributes]
-        if not available:
-            raise InputError(f"DTB70: no sequences found; expected {expected}")
-    chosen, complete = _select(available, known, select, dataset, root, expected)
+        layout, on_disk = "annotations", _match_known(_txt_names(root), known, dataset, root)
+        if not on_disk:
+            found = f" ({len(official)} folders with groundtruth_rect.txt, none a DTB70 sequence)" if official else ""
+            raise InputError(f"DTB70: no sequences found{found}; expected {expected}")
+    chosen, complete = _select(list(on_disk), known, select, dataset, root, expected)
     sequences = []
     for name in chosen:
-        path = root / name / "groundtruth_rect.txt" if layout == "official" else root / f"{name}.txt"
+        disk = on_disk[name]
+        path = root / disk / "groundtruth_rect.txt" if layout == "official" else root / f"{disk}.txt"
         gt = _read_gt(path)
         paths: List[Path] = []
         if frames:
             if layout != "official":
                 raise InputError(f"DTB70: {root} holds only annotations; frames are expected in {root}/<Seq>/img/")
-            paths = _first_frames(root / name / "img", len(gt), name)
+            paths = _first_frames(root / disk / "img", len(gt), name)
         sequences.append(Sequence(name, paths, gt, tuple(attributes.get(name, ())), None, path))
     return Benchmark(dataset, root, sequences, layout, dict(names), complete)
 
@@ -424,15 +487,22 @@ def _read_lasot(dataset: str, root: Path, select, frames: bool) -> Benchmark:
 
 def _read_folder(dataset: str, root: Path, select, frames: bool) -> Benchmark:
     entries: Dict[str, Path] = {}
+    without: List[str] = []
     if root.is_dir():
-        for folder in sorted(p for p in root.iterdir() if p.is_dir()):
+        for folder in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
             for gt_name in ("groundtruth.txt", "groundtruth_rect.txt"):
                 if (folder / gt_name).is_file():
                     entries[folder.name] = folder / gt_name
                     break
+            else:
+                without.append(folder.name)
     expected = f"{root}/<seq>/img/* (or images in {root}/<seq>/) with groundtruth.txt or groundtruth_rect.txt"
     if not entries:
         raise InputError(f"folder: no sequences found; expected {expected}")
+    if without and not select:  # a sequence left out without a word would change the mean
+        shown = ", ".join(without[:5]) + (f" and {len(without) - 5} more" if len(without) > 5 else "")
+        warnings.warn(ResultWarning(f"folder: {len(without)} folder(s) of {root} without groundtruth.txt or "
+                                    f"groundtruth_rect.txt, left out: {shown}"))
     chosen, complete = _select(sorted(entries), None, select, dataset, root, expected)
     sequences = []
     for name in chosen:
@@ -457,13 +527,18 @@ _READERS: Dict[str, Callable[..., Benchmark]] = {
 
 
 def parse_sequence_list(values: Union[None, str, Seq[str]]) -> Optional[List[str]]:
-    """``--sequences a,b`` (possibly repeated) as a list of names, or None."""
-    if not values:
+    """``--sequences a,b`` (possibly repeated) as a list of names, or None when not given. Given
+    but naming no sequence (``--sequences ""``, say from an empty shell variable) is an
+    InputError: read as "not given" it would run or score the whole benchmark."""
+    if values is None or (not isinstance(values, str) and len(values) == 0):
         return None
     if isinstance(values, str):
         values = [values]
     names = [n.strip() for v in values for n in v.split(",") if n.strip()]
-    return names or None
+    if not names:
+        raise InputError(f"--sequences names no sequence ({', '.join(repr(v) for v in values)}); "
+                         "give A,B or leave the option out")
+    return names
 
 
 def load_benchmark(dataset: str, root: Union[str, Path], sequences: Union[None, str, Seq[str]] = None,
