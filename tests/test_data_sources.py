@@ -190,3 +190,15 @@ def test_track_visibility():
                   np.arange(4))
     assert list(track.visible()) == [0, 3]
     assert not math.isnan(track.boxes[0, 0])
+
+
+def test_sequence_frames_in_natural_order_without_hidden_files(tmp_path):
+    """Frame i meets ground-truth row i as in ``hift track`` and the benchmark readers: 2.jpg
+    before 10.jpg (string order would put 10 second), macOS's ._1.jpg not a frame."""
+    root = tmp_path / "seqs"
+    for k in range(1, 12):
+        write_jpg(root / "one" / "img" / f"{k}.jpg", value=k)
+    (root / "one" / "img" / "._1.jpg").write_bytes(b"\x00\x05\x16\x07 AppleDouble")
+    (root / "one" / "groundtruth.txt").write_text("".join(f"{k},2,10,12\n" for k in range(1, 12)))
+    track = build_source(SourceConfig(kind="sequences", root=str(root))).track(0)
+    assert [name.rsplit("/", 1)[-1] for name in map(str, track.frames)] == [f"{k}.jpg" for k in range(1, 12)]

@@ -42,7 +42,7 @@ import numpy as np
 
 from hift.errors import FrameError, InputError
 from hift.data.track import Source, Track  # noqa: F401  (the base classes, here for the sources' users)
-from hift.io.frames import IMAGE_SUFFIXES, read_image
+from hift.io.frames import IMAGE_SUFFIXES, frames_in_order, read_image
 
 logger = logging.getLogger(__name__)
 
@@ -117,6 +117,13 @@ def _load_json(path: Path, what: str) -> Any:
 
 def _image_files(folder: Path) -> List[Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+
+
+def _sequence_frames(folder: Path) -> List[Path]:
+    """A sequence's frames in the order ``hift track`` and the benchmark readers take them (names
+    in natural order, 2.jpg before 10.jpg; hidden files, such as macOS's ._0001.jpg, skipped), so
+    frame i meets ground-truth row i; [] for a folder without frames."""
+    return frames_in_order(folder.iterdir())
 
 
 def _has_image(folder: Path) -> bool:
@@ -289,7 +296,7 @@ class GOT10kSource(_SequenceListSource):
 
     def _parse(self, folder):
         boxes = read_box_lines(folder / "groundtruth.txt")
-        frames = _image_files(folder) if folder.is_dir() else []
+        frames = _sequence_frames(folder) if folder.is_dir() else []
         frames, boxes = self._pair(folder, frames, boxes)
         absent = read_flags(folder / "absence.label", len(boxes))
         boxes = boxes.copy()
@@ -318,7 +325,7 @@ class LaSOTSource(_SequenceListSource):
     def _parse(self, folder):
         boxes = read_box_lines(folder / "groundtruth.txt")
         image_dir = folder / "img"
-        frames = _image_files(image_dir) if image_dir.is_dir() else []
+        frames = _sequence_frames(image_dir) if image_dir.is_dir() else []
         frames, boxes = self._pair(folder, frames, boxes)
         absent = read_flags(folder / "full_occlusion.txt", len(boxes)) | read_flags(folder / "out_of_view.txt", len(boxes))
         boxes = boxes.copy()
@@ -348,7 +355,7 @@ class SequenceFolderSource(_SequenceListSource):
         gt = next(folder / g for g in self.GROUNDTRUTH if (folder / g).is_file())
         boxes = read_box_lines(gt)
         image_dir = folder / "img" if (folder / "img").is_dir() else folder
-        frames, boxes = self._pair(folder, _image_files(image_dir), boxes)
+        frames, boxes = self._pair(folder, _sequence_frames(image_dir), boxes)
         return Track(folder.name, [str(f) for f in frames], boxes, np.arange(len(frames)))
 
 

@@ -367,10 +367,11 @@ def load_vot(name: str, root: Path, select: Optional[Seq[str]] = None, frames: b
 
 
 def _frame_paths(folder: Path, n: int) -> List[Path]:
-    from hift.io.frames import IMAGE_SUFFIXES
+    from hift.io.frames import frames_in_order
 
     images = folder / "color" if (folder / "color").is_dir() else folder
-    files = sorted(p for p in images.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    # the order hift track takes a folder's frames in: natural (2 before 10), hidden files skipped
+    files = frames_in_order(images.iterdir())
     if len(files) < n:
         raise InputError(f"{folder.name}: {images} holds {len(files)} frames, the ground truth has {n}")
     return files[:n]

@@ -73,9 +73,15 @@ def natural_key(name: str) -> list:
     return [int(part) if i % 2 else part.casefold() for i, part in enumerate(_DIGITS.split(name))]
 
 
-def _is_frame_file(path: Path) -> bool:
+def is_frame_file(path: Path) -> bool:
+    """Whether ``path`` is an image file that counts as a frame."""
     # hidden files are skipped: macOS leaves ._0001.jpg beside 0001.jpg (not an image, sorted first)
     return path.suffix.lower() in IMAGE_SUFFIXES and not path.name.startswith(".") and path.is_file()
+
+
+def frames_in_order(paths) -> List[Path]:
+    """The frame files among ``paths`` (hidden ones skipped) in :func:`natural_key` order."""
+    return [path for _, _, path in sorted((natural_key(p.stem), p.name, p) for p in paths if is_frame_file(p))]
 
 
 def list_frames(folder: Union[str, Path]) -> List[Path]:
@@ -84,7 +90,7 @@ def list_frames(folder: Union[str, Path]) -> List[Path]:
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(f"{folder}: no such folder")
-    keyed = sorted((natural_key(p.stem), p.name, p) for p in folder.iterdir() if _is_frame_file(p))
+    keyed = sorted((natural_key(p.stem), p.name, p) for p in folder.iterdir() if is_frame_file(p))
     if not keyed:
         raise InputError(f"{folder}: no frames ({', '.join(IMAGE_SUFFIXES)}) in this folder")
     for (key, name, _), (next_key, next_name, _) in zip(keyed, keyed[1:]):
@@ -108,7 +114,7 @@ def is_stream_url(text: str) -> bool:
 def frames_folder(folder: Path) -> Path:
     """``folder``, or its ``img/`` when the frames are there (the benchmarks' sequence layout)."""
     inner = folder / "img"
-    has_frames = any(_is_frame_file(p) for p in folder.iterdir())
+    has_frames = any(is_frame_file(p) for p in folder.iterdir())
     return inner if not has_frames and inner.is_dir() else folder
 
 
