@@ -115,3 +115,31 @@ def test_shared_dtb70_in_lower_case_scores_as_the_original(tmp_path):
     ours, theirs = evaluate(lower, results, ["SiamAPN++"]), evaluate(original, results, ["SiamAPN++"])
     assert ours.trackers["SiamAPN++"].overall.success_auc == theirs.trackers["SiamAPN++"].overall.success_auc
     assert np.isfinite(ours.trackers["SiamAPN++"].overall.success_auc)
+
+
+def test_result_files_match_sequences_ignoring_case_and_strays_are_named(tmp_path, capsys):
+    """Results written as ``SEQ0.txt`` score as seq0's; a file of no sequence of a complete
+    benchmark is named in a warning (results of another dataset are not scored silently); two
+    spellings of one sequence's result are an error."""
+    from test_reliability_eval import cli, make_benchmark, write_gt
+
+    gts = make_benchmark(tmp_path / "bench")
+    exact, other = tmp_path / "res" / "folder" / "exact", tmp_path / "res" / "folder" / "other"
+    for folder, names in ((exact, ["seq0", "seq1"]), (other, ["SEQ0", "seq1", "Gull2"])):
+        folder.mkdir(parents=True)
+        for name in names:
+            write_gt(folder / f"{name}.txt", gts.get(name.lower(), gts["seq0"]) + 1.0)
+    code, out, lines = cli(capsys, "eval", "--dataset", "folder", "--root", tmp_path / "bench",
+                           "--results", tmp_path / "res", "--json", tmp_path / "scores.json")
+    assert code == 0, lines
+    assert any("1 result file(s) of no folder sequence, not scored: Gull2.txt" in line for line in lines), lines
+    import json
+
+    trackers = json.loads((tmp_path / "scores.json").read_text())["trackers"]
+    for key in ("success_auc", "precision_20", "sequences"):
+        assert trackers["other"][key] == trackers["exact"][key], key  # SEQ0.txt scored as seq0's result
+    write_gt(other / "seq0.txt", gts["seq0"])
+    code, _, lines = cli(capsys, "eval", "--dataset", "folder", "--root", tmp_path / "bench",
+                         "--results", tmp_path / "res")
+    assert code == 2 and any("SEQ0.txt and seq0.txt" in line and "results of one sequence" in line
+                             for line in lines), lines

@@ -108,8 +108,9 @@ def _score_tracker(benchmark: Benchmark, tracker_dir: Path, name: str, conventio
         raise InputError(f"{name}: no results folder {tracker_dir}")
     per_sequence: Dict[str, conv.SequenceScores] = {}
     times, untimed = [], []
+    results = _result_files(tracker_dir, benchmark, name)
     for sequence in benchmark:
-        path = tracker_dir / f"{sequence.name}.txt"
+        path = results.get(sequence.name.casefold(), tracker_dir / f"{sequence.name}.txt")
         if not path.is_file():
             raise InputError(f"{name}: no result for sequence {sequence.name} ({path})")
         per_sequence[sequence.name], boxes = _score_file(path, sequence, convention, benchmark.dataset, oracle)
@@ -134,6 +135,29 @@ def _score_tracker(benchmark: Benchmark, tracker_dir: Path, name: str, conventio
     return TrackerScores(name, conv.mean_scores(per_sequence.values()),
                          conv.mean_fps(times, convention) if times else None,
                          per_sequence, attributes, counts, len(per_sequence))
+
+
+def _result_files(tracker_dir: Path, benchmark: Benchmark, name: str) -> Dict[str, Path]:
+    """The result files ``<seq>.txt`` of a tracker folder by their sequence name, matched ignoring
+    case (another toolkit may write ``gull2.txt`` for DTB70's Gull2; two spellings of one name are
+    an InputError). Where the benchmark is complete, files that match none of its sequences are
+    named in a warning: results of another dataset, or of sequences renamed since, are not scored."""
+    found: Dict[str, Path] = {}
+    for path in sorted(tracker_dir.glob("*.txt")):
+        if path.stem.endswith("_time") or path.name.startswith("."):
+            continue
+        key = path.stem.casefold()
+        if key in found and found[key].name != path.name:
+            raise InputError(f"{name}: {found[key].name} and {path.name} in {tracker_dir} are results of one "
+                             "sequence; keep one of them")
+        found[key] = path
+    known = {sequence.name.casefold() for sequence in benchmark}
+    unmatched = sorted(p.name for key, p in found.items() if key not in known)
+    if benchmark.complete and unmatched:
+        shown = ", ".join(unmatched[:5]) + (f" and {len(unmatched) - 5} more" if len(unmatched) > 5 else "")
+        warnings.warn(ResultWarning(f"{tracker_dir}: {len(unmatched)} result file(s) of no {benchmark.dataset} "
+                                    f"sequence, not scored: {shown}"))
+    return found
 
 
 def _score_file(path: Path, sequence, convention: str, dataset: str,
