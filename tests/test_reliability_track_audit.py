@@ -215,7 +215,7 @@ def test_a_box_less_than_a_pixel_inside_is_clipped_to_the_nearest_pixel(frames, 
     assert ("hift track: warning: --init 63.5,2,30,4 has less than a pixel inside the first frame (64x48 pixels); "
             "clipped to 63,2,1,4") in lines
     assert boxes.read_text().splitlines()[0] == "63.0,2.0,1.0,4.0"
-    from hift.tracking.boxes import inside_frame
+    from hift.io.guard import fit_init_box
 
-    assert inside_frame((-29.5, 2, 30, 4), (48, 64)) == (0.0, 2.0, 1.0, 4.0)
-    assert inside_frame((50, 40, 30, 30), (48, 64)) == (50.0, 40.0, 14.0, 8.0)
+    assert fit_init_box((-29.5, 2, 30, 4), (48, 64))[0] == (0.0, 2.0, 1.0, 4.0)
+    assert fit_init_box((50, 40, 30, 30), (48, 64))[0] == (50.0, 40.0, 14.0, 8.0)

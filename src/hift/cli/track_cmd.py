@@ -117,25 +117,15 @@ def new_folders_removed_on_error(*outputs):
         raise
 
 
-def _box_text(box) -> str:
-    return ",".join(f"{float(v):g}" for v in box)
-
-
 def fit_first_box(box, frame_shape, what: str, command: str):
     """``box`` checked against the first frame (one lying wholly outside it is an InputError now,
-    before the model loads) and clipped to it, with a ``hift COMMAND: warning:`` line when that
-    changed it. A box with less than a pixel inside the frame is clipped to the nearest pixel."""
+    before the model loads) and fitted to it (:func:`hift.io.guard.fit_init_box`), with a
+    ``hift COMMAND: warning:`` line when that changed it."""
     from hift.io.guard import fit_init_box
-    from hift.tracking.boxes import check_init_box, inside_frame
+    from hift.tracking.boxes import check_init_box
 
     check_init_box(box, frame_shape, what)
     fitted, note = fit_init_box(box, frame_shape, what)
-    clipped = inside_frame(fitted, frame_shape)
-    if clipped != tuple(float(v) for v in fitted):  # less than a pixel of it inside: not clipped above
-        height, width = frame_shape[:2]
-        sliver = (f"{what} {_box_text(box)} has less than a pixel inside the first frame ({width}x{height} pixels); "
-                  f"clipped to {_box_text(clipped)}")
-        fitted, note = clipped, "; ".join(part for part in (sliver, note) if part)
     if note:
         print(f"hift {command}: warning: {note}", file=sys.stderr)
     return tuple(float(v) for v in fitted)

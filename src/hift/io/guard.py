@@ -177,10 +177,20 @@ def _box_text(box) -> str:
     return ",".join(f"{v:g}" for v in box)
 
 
+def _at_least_a_pixel(low: float, high: float, limit: int) -> Tuple[float, float]:
+    """The span [low, high) inside [0, limit), widened to the nearest whole pixel toward the
+    frame's inside where less than one is in it (0.5 px inside the right edge: the last column)."""
+    if high - low < 1:
+        low = min(low, limit - 1.0)
+        high = low + 1.0
+    return low, high
+
+
 def fit_init_box(box, frame_shape, what: str = "--init", where: str = "the first frame"):
     """``box`` (x, y, w, h, 0-based pixels) fitted to a frame of ``frame_shape`` (height, width, ...):
     (the box, a note or None). A box reaching outside the frame is clipped to it, and the note says
-    so; a frame with a side under :data:`MIN_FRAME_SIDE` is tracked, and the note says that its
+    so; one with less than a pixel inside the frame along a side is clipped to the nearest pixel
+    there. A frame with a side under :data:`MIN_FRAME_SIDE` is tracked, and the note says that its
     boxes may reach outside it. A box that misses the frame, or has no pixel, is returned as it is,
     for the tracker's own check to refuse."""
     height, width = int(frame_shape[0]), int(frame_shape[1])
@@ -188,10 +198,15 @@ def fit_init_box(box, frame_shape, what: str = "--init", where: str = "the first
     x0, y0, x1, y1 = max(x, 0.0), max(y, 0.0), min(x + w, float(width)), min(y + h, float(height))
     notes = []
     fitted = (x, y, w, h)
-    if w >= 1 and h >= 1 and x1 - x0 >= 1 and y1 - y0 >= 1 and (x0, y0, x1 - x0, y1 - y0) != fitted:
-        fitted = (x0, y0, x1 - x0, y1 - y0)
-        notes.append(f"{what} {_box_text(box)} reaches outside {where} ({width}x{height} pixels); clipped to "
-                     f"{_box_text(fitted)}")
+    if w >= 1 and h >= 1 and x1 > x0 and y1 > y0:
+        sliver = x1 - x0 < 1 or y1 - y0 < 1
+        x0, x1 = _at_least_a_pixel(x0, x1, width)
+        y0, y1 = _at_least_a_pixel(y0, y1, height)
+        if (x0, y0, x1 - x0, y1 - y0) != fitted:
+            fitted = (x0, y0, x1 - x0, y1 - y0)
+            how = "has less than a pixel inside" if sliver else "reaches outside"
+            notes.append(f"{what} {_box_text(box)} {how} {where} ({width}x{height} pixels); clipped to "
+                         f"{_box_text(fitted)}")
     if min(height, width) < MIN_FRAME_SIDE:
         notes.append(f"{where} is {width}x{height} pixels, smaller than the tracker's smallest box "
                      f"({MIN_FRAME_SIDE} pixels): its boxes may reach outside the frames")

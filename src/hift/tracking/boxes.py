@@ -54,21 +54,3 @@ def check_init_box(box: Sequence[float], frame_shape: Sequence[int], what: str =
     if x >= width or y >= height or x + w <= 0 or y + h <= 0:
         raise InputError(f"{what}: box {tuple(box)} lies entirely outside the {width}x{height} frame")
 
-
-def inside_frame(box: Sequence[float], frame_shape: Sequence[int]) -> Tuple[float, float, float, float]:
-    """The part of ``box`` inside a frame of ``frame_shape`` (height, width, ...), widened to at least
-    one pixel on each side toward the frame's inside where less than that is in it (a box 0.5 px
-    inside the right edge becomes the last pixel column). ``box`` must overlap the frame."""
-    height, width = frame_shape[:2]
-    x, y, w, h = (float(v) for v in box)
-
-    def span(start: float, size: float, limit: int) -> Tuple[float, float]:
-        low, high = max(start, 0.0), min(start + size, float(limit))
-        if high - low < 1:
-            low = min(low, limit - 1.0)
-            high = low + 1.0
-        return low, high - low
-
-    x, w = span(x, w, width)
-    y, h = span(y, h, height)
-    return x, y, w, h
