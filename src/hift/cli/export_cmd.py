@@ -38,7 +38,8 @@ def add_parser(subparsers):
 def run(args) -> int:
     from pathlib import Path
 
-    from hift.deploy.onnx_export import INT8_FILE, MANIFEST, check_export_folder, export_onnx, staged_export_folder
+    from hift.deploy.onnx_export import INT8_FILE, MANIFEST, check_export_folder, export_onnx
+    from hift.io.atomic import atomic_folder
     from hift.factory import resolve_weights
     from hift.io.checkpoint import load_model
     from hift.io.guard import guard_command
@@ -52,7 +53,7 @@ def run(args) -> int:
         raise InputError(f"--calibration-frames must be at least 1, got {args.calibration_frames}")
     _require_extras(args.format, args.int8)  # before the model loads
     out = Path(args.out_dir)
-    check_export_folder(out)
+    check_export_folder(out)  # a folder of a user's files is refused before any work
     calibration = None
     if args.int8:  # bad calibration data is found before the model loads or anything is written
         from hift.deploy.quantize import calibration_pairs
@@ -66,7 +67,7 @@ def run(args) -> int:
     steps = tqdm(total=2 + args.int8, desc="hift export", unit="step", disable=args.quiet, dynamic_ncols=True)
     try:
         # built whole beside OUT, then put in its place: a failure or ^C leaves the earlier export as it was
-        with staged_export_folder(out) as staging:
+        with atomic_folder(out) as staging:
             steps.set_postfix_str("loading the model")
             source = resolve_weights(args.weights)
             model = load_model(source)

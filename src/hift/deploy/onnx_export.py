@@ -16,12 +16,11 @@ convolutions when it loads them. Needs the ``onnx`` extra (onnx, onnxruntime).
 
 from __future__ import annotations
 
-import contextlib
 import json
 import re
 import warnings
 from pathlib import Path
-from typing import Dict, Iterator, Optional, Union
+from typing import Dict, Optional, Union
 
 import torch
 from torch import nn
@@ -116,19 +115,6 @@ def check_export_folder(out_dir: Union[str, Path]) -> None:
                          "does not write; refusing to replace it (move that out, or give another folder)")
 
 
-@contextlib.contextmanager
-def staged_export_folder(out_dir: Union[str, Path]) -> Iterator[Path]:
-    """A new empty folder beside ``out_dir`` to export into, which replaces ``out_dir`` whole when
-    the block succeeds (:func:`hift.io.atomic.atomic_folder`): an export that fails or is
-    interrupted leaves the earlier export in ``out_dir`` as it was, and no file of it outlives a
-    later export. ``out_dir`` is checked first (:func:`check_export_folder`)."""
-    from hift.io.atomic import atomic_folder
-
-    check_export_folder(out_dir)
-    with atomic_folder(out_dir) as staging:
-        yield staging
-
-
 def _fresh_output_folder(out_dir: Path) -> Path:
     """``out_dir``, made if missing, without an earlier export's int8 graph and OpenVINO IR."""
     try:
@@ -149,7 +135,7 @@ def export_onnx(model: nn.Module, out_dir: Union[str, Path], exemplar_size: int 
     them, with the model's ``tracker_params`` when given) into ``out_dir``; returns
     {"template": path, "search": path}. An earlier export's int8 graph and OpenVINO IR there are
     removed (they would be run with the new graphs); each file is written atomically, the folder
-    as a whole is not (:func:`staged_export_folder` is)."""
+    as a whole is not (``hift export`` builds it in :func:`hift.io.atomic.atomic_folder`)."""
     try:
         import onnx
     except ImportError:
