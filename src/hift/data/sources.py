@@ -42,7 +42,7 @@ import numpy as np
 
 from hift.errors import FrameError, InputError
 from hift.data.track import Source, Track  # noqa: F401  (the base classes, here for the sources' users)
-from hift.io.frames import IMAGE_SUFFIXES, frames_in_order, read_image
+from hift.io.frames import IMAGE_SUFFIXES, frames_in_order, is_frame_file, read_image
 
 logger = logging.getLogger(__name__)
 
@@ -127,10 +127,11 @@ def _sequence_frames(folder: Path) -> List[Path]:
 
 
 def _has_image(folder: Path) -> bool:
-    """Whether ``folder`` holds an image file (stops at the first one)."""
+    """Whether ``folder`` holds a frame file, as :func:`hift.io.frames.is_frame_file` counts them
+    (stops at the first one)."""
     try:
         with os.scandir(folder) as entries:
-            return any(Path(e.name).suffix.lower() in IMAGE_SUFFIXES and e.is_file() for e in entries)
+            return any(is_frame_file(Path(e.path)) for e in entries)
     except OSError:  # missing, or not a folder
         return False
 

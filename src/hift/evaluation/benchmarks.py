@@ -60,8 +60,8 @@ from typing import Callable, Dict, Iterator, List, Optional, Sequence as Seq, Tu
 import numpy as np
 
 from hift.errors import InputError
-from hift.evaluation.results import ResultWarning, read_boxes
-from hift.io.frames import IMAGE_SUFFIXES, list_frames
+from hift.evaluation.results import ResultWarning, read_boxes, some_names
+from hift.io.frames import is_frame_file, list_frames
 
 TABLES = Path(__file__).parent / "tables"
 
@@ -158,8 +158,7 @@ def _images(folder: Path) -> List[Path]:
     """The frames of ``folder`` in the order every hift command uses (:func:`list_frames`: hidden
     files skipped, digits by value, so ``2.jpg`` comes before ``10.jpg``); for the benchmarks'
     zero-padded names this is the plain name order of HiFT's toolkits; [] when there is none."""
-    if not any(p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".") and p.is_file()
-               for p in folder.iterdir()):
+    if not any(is_frame_file(p) for p in folder.iterdir()):
         return []  # the callers say how many frames the ground truth wanted
     return list_frames(folder)
 
@@ -216,9 +215,8 @@ def _match_known(found: Seq[str], known: Seq[str], dataset: str, where: Path) ->
         else:
             matched[sequence] = name
     if extra and matched:
-        shown = ", ".join(extra[:5]) + (f" and {len(extra) - 5} more" if len(extra) > 5 else "")
         warnings.warn(ResultWarning(f"{dataset}: {where} holds {len(extra)} name(s) that are no {dataset} "
-                                    f"sequence, left out: {shown}"))
+                                    f"sequence, left out: {some_names(extra)}"))
     return {name: matched[name] for name in sorted(matched)}
 
 
@@ -500,9 +498,8 @@ def _read_folder(dataset: str, root: Path, select, frames: bool) -> Benchmark:
     if not entries:
         raise InputError(f"folder: no sequences found; expected {expected}")
     if without and not select:  # a sequence left out without a word would change the mean
-        shown = ", ".join(without[:5]) + (f" and {len(without) - 5} more" if len(without) > 5 else "")
         warnings.warn(ResultWarning(f"folder: {len(without)} folder(s) of {root} without groundtruth.txt or "
-                                    f"groundtruth_rect.txt, left out: {shown}"))
+                                    f"groundtruth_rect.txt, left out: {some_names(without)}"))
     chosen, complete = _select(sorted(entries), None, select, dataset, root, expected)
     sequences = []
     for name in chosen:

@@ -90,13 +90,13 @@ def list_frames(folder: Union[str, Path]) -> List[Path]:
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(f"{folder}: no such folder")
-    keyed = sorted((natural_key(p.stem), p.name, p) for p in folder.iterdir() if is_frame_file(p))
-    if not keyed:
+    files = frames_in_order(folder.iterdir())
+    if not files:
         raise InputError(f"{folder}: no frames ({', '.join(IMAGE_SUFFIXES)}) in this folder")
-    for (key, name, _), (next_key, next_name, _) in zip(keyed, keyed[1:]):
-        if key == next_key:  # both would be tracked, one after the other, doubling a frame
-            raise InputError(f"{folder}: {name} and {next_name} are the same frame by name; keep one of them")
-    return [path for _, _, path in keyed]
+    for path, following in zip(files, files[1:]):
+        if natural_key(path.stem) == natural_key(following.stem):  # both would be tracked, doubling a frame
+            raise InputError(f"{folder}: {path.name} and {following.name} are the same frame by name; keep one of them")
+    return files
 
 
 STREAM_SCHEMES = ("rtsp", "rtsps", "rtmp", "http", "https", "udp", "tcp")
