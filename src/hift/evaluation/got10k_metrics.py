@@ -19,7 +19,6 @@ hift's ``<tracker>/<seq>.txt``.
 from __future__ import annotations
 
 import re
-import warnings
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence as Seq, Tuple
 
@@ -29,7 +28,7 @@ from hift.errors import InputError
 from hift.evaluation.benchmarks import Benchmark, Sequence
 from hift.evaluation.conventions import SequenceScores
 from hift.evaluation.report_data import Report, TrackerScores
-from hift.evaluation.results import ResultWarning, find_time_file, read_boxes, usable_times
+from hift.evaluation.results import find_time_file, read_boxes, usable_times, warn_untimed
 
 #: got10k's overlap thresholds of the success curve.
 CURVE_THRESHOLDS = np.linspace(0, 1, 101)
@@ -130,18 +129,20 @@ def result_files(tracker_dir: Path, name: str) -> List[Path]:
                      f"or {tracker_dir / name}.txt)")
 
 
-def _has_time_file(files: List[Path]) -> bool:
-    return (files[0].parent / f"{files[0].parent.name}_time.txt").is_file() or find_time_file(files[0]) is not None
-
-
-def _times(files: List[Path], frames: int) -> Optional[np.ndarray]:
-    """The timed frames' seconds (t > 0, not NaN, as got10k keeps them) of a sequence's time file;
-    None when it has none, and when it cannot time its result (said in a warning)."""
+def _time_file(files: List[Path]) -> Optional[Path]:
+    """A sequence's time file: got10k's ``<seq>/<seq>_time.txt`` beside its runs, else hift's or
+    got10k's ``times/`` place (:func:`hift.evaluation.results.find_time_file`); None without one."""
     for candidate in (files[0].parent / f"{files[0].parent.name}_time.txt", find_time_file(files[0])):
         if candidate is not None and candidate.is_file():
-            times = usable_times(candidate, frames, allow_nan=True)
-            return None if times is None else times[np.isfinite(times) & (times > 0)]
+            return candidate
     return None
+
+
+def _times(time_file: Path, frames: int) -> Optional[np.ndarray]:
+    """The timed frames' seconds (t > 0, not NaN, as got10k keeps them) of a sequence's time file;
+    None when it cannot time its result (said in a warning)."""
+    times = usable_times(time_file, frames, allow_nan=True)
+    return None if times is None else times[np.isfinite(times) & (times > 0)]
 
 
 def score_tracker(benchmark: Benchmark, tracker_dir: Path, name: str) -> TrackerScores:
@@ -157,15 +158,13 @@ def score_tracker(benchmark: Benchmark, tracker_dir: Path, name: str) -> Tracker
             if len(boxes) != len(gt):
                 raise InputError(f"{path}: {len(boxes)} boxes for {len(gt)} ground-truth frames (got10k needs one per frame)")
             all_ious.append(sequence_ious(boxes, gt, visible, resolution))
-        if _has_time_file(files):
-            times = _times(files, len(gt))
-            if times is not None:
-                all_times.append(times)
-        else:
+        time_file = _time_file(files)
+        times = None if time_file is None else _times(time_file, len(gt))
+        if time_file is None:
             untimed.append(files[0])
-    if len(untimed) < len(benchmark):  # results with no time file at all: no FPS, nothing to say
-        for path in untimed:
-            warnings.warn(ResultWarning(f"{path}: no time file; its sequence left out of FPS"))
+        elif times is not None:
+            all_times.append(times)
+    warn_untimed(untimed, len(benchmark))
     ious = np.concatenate(all_ious) if all_ious else np.zeros(0)
     times = np.concatenate(all_times) if all_times else np.zeros(0)
     fps = float(np.mean(1.0 / times)) if len(times) else None

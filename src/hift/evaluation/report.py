@@ -21,7 +21,9 @@ from hift.evaluation import conventions as conv
 from hift.evaluation.benchmarks import Benchmark
 from hift.evaluation.oracle import apply_oracle, check_oracle, oracle_name
 from hift.evaluation.report_data import Report, TrackerScores  # noqa: F401 (re-exported)
-from hift.evaluation.results import ResultWarning, find_time_file, fit_to_frames, read_boxes, time_path, usable_times
+from hift.evaluation.results import (
+    ResultWarning, find_time_file, fit_to_frames, read_boxes, some_names, time_path, usable_times, warn_untimed,
+)
 
 CONVENTION_NOTES = {
     "hift": "hift (HiFT's bundled toolkit: success needs GT w,h > 0; GT centre not > 0 counts as a hit; all frames in the denominator)",
@@ -122,9 +124,7 @@ def _score_tracker(benchmark: Benchmark, tracker_dir: Path, name: str, conventio
         elif not oracle:
             untimed.append(path)
         on_result(1)
-    if len(untimed) < len(per_sequence):  # results with no time file at all: no FPS, nothing to say
-        for path in untimed:
-            warnings.warn(ResultWarning(f"{path}: no time file ({time_path(path).name}); its sequence left out of FPS"))
+    warn_untimed(untimed, len(per_sequence), lambda path: time_path(path).name)
     attributes: Dict[str, conv.SequenceScores] = {}
     counts: Dict[str, int] = {}
     for attribute in _attribute_order(benchmark):
@@ -154,9 +154,8 @@ def _result_files(tracker_dir: Path, benchmark: Benchmark, name: str) -> Dict[st
     known = {sequence.name.casefold() for sequence in benchmark}
     unmatched = sorted(p.name for key, p in found.items() if key not in known)
     if benchmark.complete and unmatched:
-        shown = ", ".join(unmatched[:5]) + (f" and {len(unmatched) - 5} more" if len(unmatched) > 5 else "")
         warnings.warn(ResultWarning(f"{tracker_dir}: {len(unmatched)} result file(s) of no {benchmark.dataset} "
-                                    f"sequence, not scored: {shown}"))
+                                    f"sequence, not scored: {some_names(unmatched)}"))
     return found
 
 

@@ -14,7 +14,7 @@ import contextlib
 import sys
 import warnings
 from pathlib import Path
-from typing import Iterable, Iterator, Optional, Sequence, Union
+from typing import Callable, Iterable, Iterator, Optional, Sequence, Union
 
 import numpy as np
 
@@ -82,6 +82,21 @@ def _time_lines(path: Path):
 def read_times(path: Union[str, Path]) -> np.ndarray:
     """Read a time file (seconds per frame, one per line)."""
     return _time_lines(Path(path))[0]
+
+
+def some_names(names: Sequence[str], most: int = 5) -> str:
+    """``names`` for a warning line: the first ``most``, then how many more (``a, b and 3 more``)."""
+    return ", ".join(names[:most]) + (f" and {len(names) - most} more" if len(names) > most else "")
+
+
+def warn_untimed(untimed: Sequence[Path], sequences: int, expected: Optional[Callable[[Path], str]] = None) -> None:
+    """One warning per result of ``untimed`` (of ``sequences`` scored) that has no time file, its
+    sequence left out of FPS (``expected``: the time file's name to say for a result). Results of
+    which none has a time file (another toolkit's) have no FPS, and nothing is said."""
+    if len(untimed) < sequences:
+        for path in untimed:
+            named = f" ({expected(path)})" if expected else ""
+            warnings.warn(ResultWarning(f"{path}: no time file{named}; its sequence left out of FPS"))
 
 
 def usable_times(path: Union[str, Path], frames: Optional[int] = None, allow_nan: bool = False,
