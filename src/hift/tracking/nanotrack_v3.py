@@ -143,21 +143,24 @@ class NanoTrackOnnxBackend(NanoTrackBackend):
         return _prediction(logits[0], distances[0])
 
 
-def _check_weights_file(path: Path, given) -> None:
-    """A CheckpointError of one line naming ``path`` (and where it came from) when it does not
-    read as a PyTorch checkpoint: PyTorch's own message runs to paragraphs of advice."""
+def _read_weights(path: Path, given) -> dict:
+    """NanoTrack v3's state dict from ``path``, read by :func:`hift.io.checkpoint.read_checkpoint`,
+    so a file that is no PyTorch checkpoint is one CheckpointError line naming it (and where it
+    came from): PyTorch's own message runs to paragraphs of advice."""
     import re
 
     from hift.errors import CheckpointError
     from hift.io.checkpoint import read_checkpoint
+    from hift.models.backbones.mobilenetv3 import nanotrack_v3_state
 
     option = "--nano3-dir" if given is not None else f"${NANO3_ENV}"
     try:
-        read_checkpoint(path)
+        data = read_checkpoint(path)
     except CheckpointError as error:
         # the reader's advice for an ONNX file is about hift's --weights, not this option
         reason = re.sub(r" \(hift's exports are folders[^)]*\)", "", str(error))
         raise CheckpointError(f"nano3: {reason} ({option} needs NanoTrack v3's {NANO3_WEIGHTS})") from None
+    return nanotrack_v3_state(data, path)
 
 
 class NanoTrackV3Tracker:
@@ -171,15 +174,14 @@ class NanoTrackV3Tracker:
 
     def __init__(self, weights: Union[None, str, Path] = None, backend: str = "torch", device: str = "cpu",
                  threads: Optional[int] = None):
-        from hift.models.backbones.mobilenetv3 import default_weights_path, read_nanotrack_v3_state
+        from hift.models.backbones.mobilenetv3 import default_weights_path
         from hift.models.nanotrack import nanotrack_v3_from_state
 
         if backend not in BACKENDS:
             raise InputError(f"nano3: unknown backend {backend!r} (use {' or '.join(BACKENDS)})")
         path = model_file(weights, default_weights_path(), NANO3_WEIGHTS, "nano3", "--nano3-dir", NANO3_ENV,
                           "NanoTrack v3 weights")
-        _check_weights_file(path, weights)
-        model = nanotrack_v3_from_state(read_nanotrack_v3_state(path), str(path))
+        model = nanotrack_v3_from_state(_read_weights(path, weights), str(path))
         self.network = (NanoTrackBackend(model, device) if backend == "torch"
                         else NanoTrackOnnxBackend(model, path.parent, threads))
         self.window = cosine_window(OUTPUT_SIZE)

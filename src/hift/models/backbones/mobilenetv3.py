@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Dict, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import torch
 from torch import nn
@@ -144,6 +144,14 @@ def read_nanotrack_v3_state(path: Union[None, str, Path] = None) -> Dict[str, to
         data = torch.load(str(path), map_location="cpu", weights_only=True)
     except Exception as error:  # a torch.load failure names no path: add it
         raise CheckpointError(f"{path}: not a NanoTrack v3 weights file ({type(error).__name__}: {error})") from None
+    return nanotrack_v3_state(data, path)
+
+
+def nanotrack_v3_state(data: Any, path: Union[str, Path]) -> Dict[str, torch.Tensor]:
+    """The state dict of a loaded ``nanotrackv3_state_dict.pt`` (``{'epoch', 'state_dict'}`` or the
+    bare dict), ``module.`` prefixes dropped; a CheckpointError naming ``path`` when it holds none."""
+    from hift.errors import CheckpointError
+
     state = data.get("state_dict", data) if isinstance(data, Mapping) else None
     if not isinstance(state, Mapping):
         raise CheckpointError(f"{path}: holds no state dict")
