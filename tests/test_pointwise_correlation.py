@@ -1,6 +1,7 @@
 """The point-wise correlation branch (``ModelConfig.pointwise_correlation``): what it computes,
-checked against a loop written from its definition; its zero start; fine-tuning a checkpoint
-without it; and the deploy paths, which run it like eager PyTorch."""
+checked against a loop written from its definition; its zero start at either join
+(``pointwise_join``); fine-tuning a checkpoint without it; and the deploy paths, which run it
+like eager PyTorch."""
 
 import numpy as np
 import pytest
@@ -74,10 +75,11 @@ def test_a_search_cell_moves_the_output_cell_whose_window_it_centres():
     assert set(map(tuple, torch.nonzero(change > 1e-6).tolist())) == {(3, 3), (3, 4), (4, 3), (4, 4)}
 
 
-def test_the_branch_starts_at_zero_so_the_network_is_unchanged():
+@pytest.mark.parametrize("join", ["correlation", "features"])
+def test_the_branch_starts_at_zero_so_the_network_is_unchanged(join):
     torch.manual_seed(2)
     without = build_model(ModelConfig(**SMALL)).eval()
-    with_branch = build_model(ModelConfig(**SMALL, pointwise_correlation=True)).eval()
+    with_branch = build_model(ModelConfig(**SMALL, pointwise_correlation=True, pointwise_join=join)).eval()
     assert with_branch.pointwise_low.centre[0].weight.shape[0] == 64  # the 8 x 8 template map's cells
     state = dict(with_branch.state_dict())
     state.update(without.state_dict())
@@ -89,20 +91,46 @@ def test_the_branch_starts_at_zero_so_the_network_is_unchanged():
         assert torch.equal(a[name], b[name])
 
 
-def test_a_checkpoint_without_the_branch_initialises_a_model_with_it(tmp_path):
+@pytest.mark.parametrize("join", ["correlation", "features"])
+def test_a_checkpoint_without_the_branch_initialises_a_model_with_it(tmp_path, join):
     torch.manual_seed(3)
     trained = build_model(ModelConfig(**SMALL)).eval()
     path = tmp_path / "trained.pt"
     save_checkpoint(path, trained)
-    model = build_model(ModelConfig(**SMALL, pointwise_correlation=True))
+    model = build_model(ModelConfig(**SMALL, pointwise_correlation=True, pointwise_join=join))
     load_initial_weights(model, str(path))
     for key, value in trained.state_dict().items():
         assert torch.equal(model.state_dict()[key], value), key
-    assert torch.count_nonzero(model.pointwise_low.project.weight) == 0
+    zero_start = model.pointwise_low.project if join == "correlation" else model.pointwise_low.scale
+    assert torch.count_nonzero(zero_start.weight) == 0
     # every other missing weight is still an error: a network without the transformer
     save_checkpoint(tmp_path / "baseline.pt", build_model(ModelConfig(**SMALL, variant="baseline")))
     with pytest.raises(CheckpointError, match="missing key 'transformer"):
         load_initial_weights(build_model(ModelConfig(**SMALL, pointwise_correlation=True)), str(tmp_path / "baseline.pt"))
+
+
+def test_joined_at_the_features_the_branch_bypasses_the_downsample_at_a_bn_scale():
+    """``pointwise_join: features``: the downsample sees the depth-wise map alone, the branch is
+    added after it, and its output has the unit scale of the BN it ends in once that BN's scale is
+    1, where the depth-wise map it would join at the correlation is tens of times larger."""
+    torch.manual_seed(6)
+    model = build_model(ModelConfig(**SMALL, pointwise_correlation=True, pointwise_join="features"))
+    plain = build_model(ModelConfig(**SMALL)).eval()
+    plain.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("pointwise_low.")})
+    with torch.no_grad():
+        model.pointwise_low.scale.weight.fill_(1.0)
+    seen = {}
+    for name, network in (("branch", model), ("plain", plain)):
+        network.downsample_low.register_forward_hook(lambda module, args, out, name=name: seen.__setitem__(name, (args[0], out)))
+    template, search = torch.rand(2, 3, 127, 127) * 255, torch.rand(2, 3, 287, 287) * 255
+    with torch.no_grad():
+        model.train()(template, search)  # batch statistics: the branch's BN output is unit-scale
+        branch_out = model.pointwise_low(model.extract(search)[-1], model.extract(template)[-1])
+        plain.train()(template, search)
+    assert torch.equal(seen["branch"][0], seen["plain"][0])  # the downsample's input: no branch in it
+    assert branch_out.shape == seen["branch"][1].shape  # d_model channels on the 11 x 11 grid
+    assert 0.5 < float(branch_out.std()) < 2.0
+    assert float(seen["branch"][0].std()) > 5 * float(branch_out.std())
 
 
 def _trained_branch(model):
@@ -111,11 +139,15 @@ def _trained_branch(model):
         model.pointwise_low.project.weight.normal_(std=0.05)
         model.pointwise_low.centre[1].running_mean.uniform_(-0.5, 0.5)
         model.pointwise_low.centre[1].running_var.uniform_(0.5, 2.0)
+        if isinstance(model.pointwise_low.scale, torch.nn.BatchNorm2d):
+            model.pointwise_low.scale.weight.uniform_(0.5, 1.5)
+            model.pointwise_low.scale.running_var.uniform_(0.5, 2.0)
     return model.eval()
 
 
+@pytest.mark.parametrize("join", ["correlation", "features"])
 @pytest.mark.parametrize("name", ["fused", "onnxruntime", "openvino"])
-def test_the_deploy_backends_run_the_branch_like_eager(name, tmp_path, monkeypatch):
+def test_the_deploy_backends_run_the_branch_like_eager(name, join, tmp_path, monkeypatch):
     from hift.deploy.registry import make_backend
     from hift.tracking.eager import EagerBackend
 
@@ -123,7 +155,7 @@ def test_the_deploy_backends_run_the_branch_like_eager(name, tmp_path, monkeypat
         pytest.importorskip(name, reason=f"the {name!r} package is not installed")
     monkeypatch.setenv("HIFT_CACHE_DIR", str(tmp_path))
     torch.manual_seed(5)
-    model = _trained_branch(build_model(ModelConfig(**SMALL, pointwise_correlation=True)))
+    model = _trained_branch(build_model(ModelConfig(**SMALL, pointwise_correlation=True, pointwise_join=join)))
     rng = np.random.default_rng(0)
     template = rng.integers(0, 256, (127, 127, 3), dtype=np.uint8)
     search = rng.integers(0, 256, (287, 287, 3), dtype=np.uint8)

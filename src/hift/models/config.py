@@ -41,6 +41,13 @@ class ModelConfig:
     # NanoTrack teacher's head has; it starts at zero, so a checkpoint without it fine-tunes from
     # its own outputs.
     pointwise_correlation: bool = False
+    # Where that branch joins: "correlation" adds its maps (1x1 convolution to the level's
+    # channels, starting at zero) to the depth-wise correlation map before the downsample, whose
+    # values are tens of times larger, so the branch learns slowly; "features" adds them to the
+    # downsampled low-resolution map (d_model channels, after BN and ReLU) through a 1x1
+    # convolution and a BN whose scale starts at zero: the same zero start, at the scale of
+    # the map it joins.
+    pointwise_join: Literal["correlation", "features"] = "correlation"
 
     def __post_init__(self):
         if self.d_model % self.num_heads:

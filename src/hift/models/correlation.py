@@ -52,16 +52,25 @@ class PointwiseCorrelation(torch.nn.Module):
     away. A 2 x 2 depth-wise convolution + BN + ReLU centres the maps on the depth-wise
     correlation's windows, a crop brings them to its size and a 1 x 1 convolution to its channels.
     That convolution starts at zero, so a network with this branch added first computes what it
-    computed without it (a trained checkpoint fine-tunes from where it was)."""
+    computed without it (a trained checkpoint fine-tunes from where it was).
 
-    def __init__(self, template_cells: int, out_channels: int):
+    ``normalised``: the convolution (no bias, default initialisation) is followed by a BN whose
+    scale and shift start at zero instead, so the branch still starts at zero but its output
+    keeps a BN's unit scale as it grows (for adding to a normalised map; ``ModelConfig.pointwise_join``)."""
+
+    def __init__(self, template_cells: int, out_channels: int, normalised: bool = False):
         super().__init__()
         self.centre = torch.nn.Sequential(
             torch.nn.Conv2d(template_cells, template_cells, 2, groups=template_cells, bias=False),
             torch.nn.BatchNorm2d(template_cells), torch.nn.ReLU(inplace=True))
-        self.project = torch.nn.Conv2d(template_cells, out_channels, 1)
-        torch.nn.init.zeros_(self.project.weight)
-        torch.nn.init.zeros_(self.project.bias)
+        self.project = torch.nn.Conv2d(template_cells, out_channels, 1, bias=not normalised)
+        if normalised:
+            self.scale = torch.nn.BatchNorm2d(out_channels)
+            torch.nn.init.zeros_(self.scale.weight)
+        else:
+            self.scale = torch.nn.Identity()
+            torch.nn.init.zeros_(self.project.weight)
+            torch.nn.init.zeros_(self.project.bias)
 
     def forward(self, search: torch.Tensor, template: torch.Tensor) -> torch.Tensor:
         """(B, C, Hx, Wx) search and (B, C, Hz, Wz) template maps (Hz, Wz even) -> (B, out, Hx - Hz + 1,
@@ -73,4 +82,4 @@ class PointwiseCorrelation(torch.nn.Module):
         # the 2 x 2 output k covers search cells k, k + 1: the window i + (Hz - 1) / 2 is output i + Hz / 2 - 1
         top, left = template_height // 2 - 1, template_width // 2 - 1
         height, width = search.shape[-2] - template_height + 1, search.shape[-1] - template_width + 1
-        return self.project(maps[..., top:top + height, left:left + width])
+        return self.scale(self.project(maps[..., top:top + height, left:left + width]))

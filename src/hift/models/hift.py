@@ -142,7 +142,9 @@ class HiFT(nn.Module):
         self.variant = variant_of(config.variant)
         self.transformer = self.variant.transformer(config)
         self.head = HiFTHead(d_model, config.head_groups)
-        self.pointwise_low = (PointwiseCorrelation(self._template_cells(), low_channels)
+        on_features = config.pointwise_join == "features"
+        self.pointwise_low = (PointwiseCorrelation(self._template_cells(), d_model if on_features else low_channels,
+                                                   normalised=on_features)
                               if config.pointwise_correlation else None)
         # The FFT form of the correlation when gradients flow (faster backward on a CPU, equal to
         # rounding); False keeps the exact grouped convolution in training too (the training
@@ -181,10 +183,14 @@ class HiFT(nn.Module):
         """Correlation, transformer and heads: dict of ``cls1`` (B,2,11,11), ``cls2`` (B,1,11,11), ``loc`` (B,4,11,11)."""
         fft = self.training and self.fft_correlation_in_training
         maps = [correlate(search, template, fft) for search, template in zip(search_features, template_features)]
-        if self.pointwise_low is not None:
-            maps[-1] = maps[-1] + self.pointwise_low(search_features[-1], template_features[-1])
+        pointwise = (self.pointwise_low(search_features[-1], template_features[-1])
+                     if self.pointwise_low is not None else None)
+        if pointwise is not None and self.config.pointwise_join == "correlation":
+            maps[-1] = maps[-1] + pointwise
         high, middle, low = (downsample(level) for downsample, level in
                              zip((self.downsample_high, self.downsample_middle, self.downsample_low), maps))
+        if pointwise is not None and self.config.pointwise_join == "features":
+            low = low + pointwise
         fused = self.variant.fuse(self, high, middle, low)
         return self.head(fused)
 
