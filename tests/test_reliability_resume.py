@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -142,3 +143,58 @@ def test_sigterm_ends_training_with_a_resumable_checkpoint(tmp_path):
     step = torch.load(out / "checkpoints" / "latest.pt", weights_only=True)["step"]
     assert step == max(_steps(out)) and f"at step {step}" in line
     assert [p.name for p in (out / "checkpoints").iterdir() if p.name.startswith(".")] == []
+
+
+def test_sigterm_to_the_process_group_ends_training_with_a_resumable_checkpoint(tmp_path):
+    """``kill -- -PGID``, ``pkill -f`` or a scheduler signal the data-loading worker too: it dies
+    of the SIGTERM, and the run still ends with its own interrupted line and a checkpoint that
+    resumes, not with the DataLoader's 'worker killed by signal' error."""
+    out = tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": str(REPO / "src"), "OMP_NUM_THREADS": "1"}
+    held = HeldRun(tmp_path / "barrier", ["train", "--config", "cpu_smoke", "--out", out, *SMOKE,
+                                          "--set", "num_workers=1", "--set", "epochs=200",
+                                          "--set", "checkpoint.every_steps=1000"],
+                   stop_check=3, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                   start_new_session=True)
+    held.wait_held()
+    proc = held.process
+    os.killpg(proc.pid, signal.SIGTERM)
+    time.sleep(0.5)  # the worker is gone before the run goes on
+    held.release()
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 143, stderr
+    line = stderr.strip().splitlines()[-1]
+    assert "interrupted by SIGTERM" in line and "--resume" in line, stderr
+    step = torch.load(out / "checkpoints" / "latest.pt", weights_only=True)["step"]
+    assert f"step {step}" in line and step >= 3
+    resumed = subprocess.run([sys.executable, "-m", "hift", "train", "--out", str(out), "--resume", "--threads", "1",
+                              "--no-progress", "--max-steps", str(step + 1)], env=env, capture_output=True, text=True,
+                             timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    assert max(_steps(out)) == step + 1
+
+
+def test_a_stop_that_cuts_a_step_keeps_the_last_checkpoint_and_says_which_step_it_holds(tmp_path, train, monkeypatch):
+    """The worker's death can surface inside a step (the DataLoader raises from its SIGCHLD
+    handler wherever this process is): that step's state is not whole, so nothing is saved from
+    it and the line names the step the last checkpoint holds."""
+    import signal as signals
+
+    from hift.training.loop import Trainer
+
+    real_step, calls = Trainer.train_step, []
+
+    def cut_on_the_fourth(self, batch):
+        calls.append(1)
+        if len(calls) == 4:
+            self.stop.signum = signals.SIGTERM
+            raise RuntimeError("DataLoader worker (pid 1) is killed by signal: Terminated. ")
+        return real_step(self, batch)
+
+    monkeypatch.setattr(Trainer, "train_step", cut_on_the_fourth)
+    out = tmp_path / "run"
+    cut = train("--config", "cpu_smoke", "--out", out, *SMOKE, "--set", "epochs=200", "--set", "checkpoint.every_steps=2")
+    assert cut.returncode == 143, cut.stderr
+    line = cut.stderr.strip().splitlines()[-1]
+    assert "interrupted by SIGTERM at step 3" in line and "holds step 2" in line and "--resume" in line
+    assert torch.load(out / "checkpoints" / "latest.pt", weights_only=True)["step"] == 2

@@ -249,6 +249,15 @@ def _train(args, config, out_dir: Path, changes: str, context):
             os.close(lock)
 
 
+def _what_the_checkpoint_holds(summary) -> str:
+    held = summary.get("checkpoint_step")
+    if held == summary["steps"]:
+        return f"{summary['checkpoint']} holds it: the same command with --resume continues"
+    if held is None:
+        return "no checkpoint holds a step of this run yet: the same command starts it again"
+    return f"{summary['checkpoint']} holds step {held}: the same command with --resume continues from there"
+
+
 def run(args) -> int:
     from hift.cli.common import set_threads
     from hift.training.distributed import cleanup, init_distributed
@@ -277,7 +286,7 @@ def run(args) -> int:
     if summary.get("stopped_by"):
         if context.is_main:
             print(f"hift train: interrupted by {summary['stopped_by']} at step {summary['steps']}; "
-                  f"{summary['checkpoint']} holds it: the same command with --resume continues", file=sys.stderr)
+                  f"{_what_the_checkpoint_holds(summary)}", file=sys.stderr)
         return trainer.stop.exit_code if trainer.stop.requested else 130
     if context.is_main:
         print(format_summary(summary))

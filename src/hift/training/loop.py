@@ -186,6 +186,7 @@ class Trainer:
         self._resumed_step: Optional[int] = None
         self.stop = None  # a hift.io.signals.StopRequest: stop after the current step, resumable
         self.stopped_by = ""
+        self.cut_inside_step = False  # a stop signal ended a step half-way: latest.pt holds an earlier one
         self._trainable: Optional[List[int]] = None
         self.net = self.model
         self._csv = None
@@ -476,20 +477,43 @@ class Trainer:
             self.epoch, self.batch_in_epoch = epoch + 1, 0
             return
         lr, iterator = self._begin_epoch(epoch)
-        for batch in iterator:
-            self._run_batch(batch, epoch, lr, progress, meter)
-            if (max_steps and self.step >= max_steps) or self._stop_requested():
-                meter.stopped = True
-                break
+        self._in_batch = False
+        try:
+            for batch in iterator:
+                self._run_batch(batch, epoch, lr, progress, meter)
+                if (max_steps and self.step >= max_steps) or self._stop_requested():
+                    meter.stopped = True
+                    break
+        except RuntimeError as error:
+            if not self._worker_lost_to_stop(error):
+                raise
+            meter.stopped = True
+            if self._in_batch:  # cut inside a step: its state is not whole, the last checkpoint is
+                self.cut_inside_step = True
+                return
         if self.batch_in_epoch >= self.steps_per_epoch:
             self.epoch, self.batch_in_epoch = epoch + 1, 0
             self._end_of_epoch(epoch)
         elif meter.stopped:
             self.save_checkpoint(self.checkpoint_dir / "latest.pt")
 
+    def _worker_lost_to_stop(self, error: RuntimeError) -> bool:
+        """Whether ``error`` is the DataLoader's 'worker killed by signal' raised because the stop
+        signal reached the worker too (``kill`` of the process group, ``pkill -f``): the signal
+        reaches this process at about the same moment, so a second is allowed for it."""
+        if "DataLoader worker" not in str(error) or self.stop is None:
+            return False
+        deadline = time.monotonic() + 1.0
+        while not self.stop.requested and time.monotonic() < deadline:
+            time.sleep(0.01)
+        if self.stop.requested and not self.stopped_by:  # this process only: the others may be inside a step
+            self.stopped_by = self.stop.name
+        return self.stop.requested
+
     def _run_batch(self, batch: Dict, epoch: int, lr: float, progress, meter: RunMeter) -> None:
         """One step on ``batch``, then its bookkeeping: counters, history, logs, ``on_step``, the
         periodic checkpoint."""
+        self._in_batch = True
         skipped = batch.pop("skipped", None)
         batch = {k: v for k, v in batch.items() if isinstance(v, torch.Tensor)}
         losses = self.train_step(batch)
@@ -507,6 +531,7 @@ class Trainer:
         every = self.config.checkpoint.every_steps
         if every and self.step % every == 0 and self.batch_in_epoch < self.steps_per_epoch:
             self.save_checkpoint(self.checkpoint_dir / "latest.pt")
+        self._in_batch = False
 
     def _run_summary(self, meter: RunMeter) -> Dict:
         elapsed = time.perf_counter() - meter.start_time
@@ -518,6 +543,7 @@ class Trainer:
             "best_auc": self.best_auc if math.isfinite(self.best_auc) else None,
             "last_auc": self.last_auc, "skipped_images": self.skipped_images, "skipped_steps": self.skipped_steps,
             "checkpoint": str(self.checkpoint_dir / "latest.pt"), "stopped_by": self.stopped_by,
+            "checkpoint_step": getattr(self, "_saved_step", None) if self.cut_inside_step else self.step,
             "pairs_seen": self.step * self.config.batch_size,
             "eta_s": (self.planned_steps - self.step) * elapsed / steps_run if steps_run else None,
         }
