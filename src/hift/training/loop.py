@@ -186,7 +186,8 @@ class Trainer:
         self._resumed_step: Optional[int] = None
         self.stop = None  # a hift.io.signals.StopRequest: stop after the current step, resumable
         self.stopped_by = ""
-        self.cut_inside_step = False  # a stop signal ended a step half-way: latest.pt holds an earlier one
+        self._saved_step: Optional[int] = None  # the step latest.pt holds (None: none written or read yet)
+        self._in_batch = False  # inside _run_batch: a stop that cuts in there leaves the step half-done
         self._trainable: Optional[List[int]] = None
         self.net = self.model
         self._csv = None
@@ -228,7 +229,7 @@ class Trainer:
             except HiftError:  # no log row may claim a step that no checkpoint holds
                 from hift.io.logs import truncate_rows_after
 
-                truncate_rows_after(self.out_dir / "train_log.csv", int(getattr(self, "_saved_step", 0) or 0))
+                truncate_rows_after(self.out_dir / "train_log.csv", int(self._saved_step or 0))
                 raise
             if Path(path).name == "latest.pt":
                 self._saved_step = self.step
@@ -477,7 +478,6 @@ class Trainer:
             self.epoch, self.batch_in_epoch = epoch + 1, 0
             return
         lr, iterator = self._begin_epoch(epoch)
-        self._in_batch = False
         try:
             for batch in iterator:
                 self._run_batch(batch, epoch, lr, progress, meter)
@@ -489,7 +489,6 @@ class Trainer:
                 raise
             meter.stopped = True
             if self._in_batch:  # cut inside a step: its state is not whole, the last checkpoint is
-                self.cut_inside_step = True
                 return
         if self.batch_in_epoch >= self.steps_per_epoch:
             self.epoch, self.batch_in_epoch = epoch + 1, 0
@@ -543,7 +542,7 @@ class Trainer:
             "best_auc": self.best_auc if math.isfinite(self.best_auc) else None,
             "last_auc": self.last_auc, "skipped_images": self.skipped_images, "skipped_steps": self.skipped_steps,
             "checkpoint": str(self.checkpoint_dir / "latest.pt"), "stopped_by": self.stopped_by,
-            "checkpoint_step": getattr(self, "_saved_step", None) if self.cut_inside_step else self.step,
+            "checkpoint_step": self._saved_step,
             "pairs_seen": self.step * self.config.batch_size,
             "eta_s": (self.planned_steps - self.step) * elapsed / steps_run if steps_run else None,
         }
