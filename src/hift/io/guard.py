@@ -326,6 +326,21 @@ def _config_path(value, base_dir) -> Path:
     return path if path.is_absolute() else Path(base_dir) / path
 
 
+# The training config's keys that name files or folders training reads, one table for the guard
+# and for ``hift.training.config.with_absolute_paths``: a data source's (``data.sources.N.<key>``),
+# the validation clips' folder, and the weights a run starts from or distils from, as
+# (section or None for a top-level key, key).
+SOURCE_PATH_KEYS = ("root", "annotation", "split")
+VALIDATION_ROOT_KEY = ("validation", "root")
+WEIGHTS_PATH_KEYS = ((None, "init_weights"), (None, "init_backbone"), ("model", "backbone_weights"),
+                     ("distillation", "teacher_weights"))
+
+
+def config_key_value(config, section: Optional[str], key: str):
+    """The value at ``section.key`` (``key`` alone when ``section`` is None) of a dataclass config."""
+    return getattr(config if section is None else getattr(config, section), key)
+
+
 def train_inputs(config, base_dir) -> Tuple[Labelled, Labelled]:
     """(input files, input dataset folders) a training config names: each data source's root
     (or, for image sources without one, its annotation's folder, where the images are), its
@@ -342,14 +357,14 @@ def train_inputs(config, base_dir) -> Tuple[Labelled, Labelled]:
                 folders.append((f"{where}.annotation's folder", annotation.parent))
         if source.split:
             files.append((f"{where}.split", _config_path(source.split, base_dir)))
-    if config.validation.root:
-        folders.append(("validation.root", _config_path(config.validation.root, base_dir)))
-    for key, value in (("init_weights", config.init_weights), ("init_backbone", config.init_backbone),
-                       ("model.backbone_weights", config.model.backbone_weights),
-                       ("distillation.teacher_weights", config.distillation.teacher_weights)):
+    if config_key_value(config, *VALIDATION_ROOT_KEY):
+        folders.append((".".join(VALIDATION_ROOT_KEY),
+                        _config_path(config_key_value(config, *VALIDATION_ROOT_KEY), base_dir)))
+    for section, key in WEIGHTS_PATH_KEYS:
+        value = config_key_value(config, section, key)
         if value:
             path = _config_path(value, base_dir)
-            (folders if path.is_dir() else files).append((key, path))
+            (folders if path.is_dir() else files).append((key if section is None else f"{section}.{key}", path))
     return files, folders
 
 

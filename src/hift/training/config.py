@@ -31,6 +31,7 @@ import yaml
 from hift.config import from_dict, preset_path, read_yaml, to_dict
 from hift.data.pairs import DataConfig
 from hift.errors import ConfigError
+from hift.io.guard import SOURCE_PATH_KEYS, VALIDATION_ROOT_KEY, WEIGHTS_PATH_KEYS, config_key_value
 from hift.models.config import ModelConfig
 
 
@@ -470,10 +471,8 @@ def is_resumable_change(key: str) -> bool:
     return any(key == k or (k.endswith(".") and key.startswith(k)) for k in RESUMABLE_CHANGES)
 
 
-# the keys that name files or folders (``data.sources.N.<key>`` for a source's)
-_SOURCE_PATH_KEYS = ("root", "annotation", "split")
-_PATH_KEYS = (("validation", "root"), (None, "init_weights"), (None, "init_backbone"),
-              ("model", "backbone_weights"), ("distillation", "teacher_weights"), ("feature_cache", "dir"))
+# the keys that name files or folders: those training reads (the guard's table) and the feature cache's
+_PATH_KEYS = (VALIDATION_ROOT_KEY, *WEIGHTS_PATH_KEYS, ("feature_cache", "dir"))
 
 
 def with_absolute_paths(config: TrainConfig, base_dir: Path) -> TrainConfig:
@@ -489,15 +488,15 @@ def with_absolute_paths(config: TrainConfig, base_dir: Path) -> TrainConfig:
         path = Path(value).expanduser()
         return value if path.is_absolute() else os.path.abspath(Path(base_dir) / path)
 
-    sources = [replace(source, **{key: absolute(getattr(source, key)) for key in _SOURCE_PATH_KEYS})
+    sources = [replace(source, **{key: absolute(getattr(source, key)) for key in SOURCE_PATH_KEYS})
                for source in config.data.sources]
     config = replace(config, data=replace(config.data, sources=sources))
     for section, key in _PATH_KEYS:
+        value = absolute(config_key_value(config, section, key))
         if section is None:
-            config = replace(config, **{key: absolute(getattr(config, key))})
+            config = replace(config, **{key: value})
         else:
-            part = getattr(config, section)
-            config = replace(config, **{section: replace(part, **{key: absolute(getattr(part, key))})})
+            config = replace(config, **{section: replace(getattr(config, section), **{key: value})})
     return config
 
 
