@@ -104,3 +104,27 @@ def _visit(node: str, state: dict) -> None:
 
 def test_no_import_cycles_between_modules():
     assert _cycles() == []
+
+
+def _code_strings(tree: ast.AST) -> List[str]:
+    """The string constants of a module that are not docstrings (those describe; code uses the rest)."""
+    docstrings = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and node.body:
+            first = node.body[0]
+            if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant):
+                docstrings.add(id(first.value))
+    return [node.value for node in ast.walk(tree)
+            if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docstrings]
+
+
+def test_library_code_never_names_the_development_data_folder():
+    # ../shared exists beside the development checkout, not on a user's machine: only tests and the
+    # options a user passes may name it, so no default, constant or message of the package holds it
+    offenders = [f"{name}: {text!r}" for name, path in MODULES.items()
+                 for text in _code_strings(ast.parse(path.read_text(), str(path)))
+                 if "../shared" in text or "shared/data" in text or "shared/peers" in text or "shared/reference" in text]
+    assert not offenders, offenders
+    # the check sees string constants at all
+    assert any("HIFT_NANOTRACK_V3_DIR" in text for text in
+               _code_strings(ast.parse(MODULES["hift.tracking.peer_files"].read_text())))

@@ -276,3 +276,12 @@ def test_config_guards_and_yaml_file(tmp_path):
     cfg = load_yaml(DataConfig, tmp_path / "data.yaml")
     dataset = build_pair_dataset(cfg, base_dir=tmp_path)
     assert len(dataset) == 8 and dataset[0]["search"].shape == (3, 287, 287)
+
+
+def test_the_pipeline_bench_needs_a_data_folder(tmp_path, capsys):
+    from hift.data.pairs import main as pairs_main
+
+    assert pairs_main(["--bench"]) == 2
+    assert "--data-root: not given" in capsys.readouterr().err
+    assert pairs_main(["--bench", "--data-root", str(tmp_path / "missing")]) == 2
+    assert f"--data-root: {tmp_path / 'missing'} is not a folder" in capsys.readouterr().err

@@ -39,6 +39,7 @@ import argparse
 import dataclasses
 import logging
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -404,7 +405,7 @@ def build_pair_dataset(cfg: DataConfig, base_dir: Optional[Path] = None, epoch: 
 
 
 # ----------------------------------------------------------------------------------------------
-# throughput measurement: python -m hift.data.pairs --bench [--data-root ../shared/data/train]
+# throughput measurement: python -m hift.data.pairs --bench --data-root DATA/train
 
 
 def _bench_config(data_root: Path, seed: int) -> DataConfig:
@@ -442,7 +443,8 @@ def bench(data_root: Path, pairs: int, workers: Sequence[int], batch_size: int, 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m hift.data.pairs", description="data pipeline tools")
     parser.add_argument("--bench", action="store_true", help="measure pairs/s of the data pipeline alone")
-    parser.add_argument("--data-root", default="../shared/data/train", help="shared/data/train folder")
+    parser.add_argument("--data-root", type=Path, help="the training data folder: images/annotations.json, "
+                        "imagenet_sample/index.json and sequences/, each used where present (required with --bench)")
     parser.add_argument("--pairs", type=int, default=512, help="pairs to time per setting")
     parser.add_argument("--workers", type=int, nargs="+", default=[0, 2], help="DataLoader worker counts")
     parser.add_argument("--batch-size", type=int, default=16)
@@ -450,9 +452,13 @@ def main(argv=None) -> int:
     if not args.bench:
         parser.print_help()
         return 2
+    if args.data_root is None or not args.data_root.is_dir():
+        print(f"python -m hift.data.pairs: --data-root: {'not given' if args.data_root is None else f'{args.data_root} is not a folder'}",
+              file=sys.stderr)
+        return 2
     cv2.setNumThreads(1)
     torch.set_num_threads(1)
-    root = Path(args.data_root)
+    root = args.data_root
     for num_workers, rate in bench(root, args.pairs, args.workers, args.batch_size):
         label = "main process" if num_workers == 0 else f"{num_workers} workers"
         print(f"data pipeline: {rate:.1f} pairs/s ({label}, batch {args.batch_size}, {args.pairs} pairs, "

@@ -156,8 +156,8 @@ class LossConfig:
 @dataclass
 class DistillationConfig:
     """Distillation from NanoTrack v3 (:mod:`hift.training.distill`): ``enabled`` adds its terms to
-    the loss; ``teacher_weights``: its ``nanotrackv3_state_dict.pt`` (empty: ``$HIFT_NANOTRACK_V3_DIR``
-    or ``../shared/peers/nanotrack_v3``); ``score_weight`` / ``box_weight``: the weights of the
+    the loss; ``teacher_weights``: its ``nanotrackv3_state_dict.pt`` or the folder that holds it (empty: the
+    folder ``$HIFT_NANOTRACK_V3_DIR`` names); ``score_weight`` / ``box_weight``: the weights of the
     score and box terms in the total loss."""
 
     enabled: bool = False
