@@ -357,9 +357,9 @@ def train_inputs(config, base_dir) -> Tuple[Labelled, Labelled]:
                 folders.append((f"{where}.annotation's folder", annotation.parent))
         if source.split:
             files.append((f"{where}.split", _config_path(source.split, base_dir)))
-    if config_key_value(config, *VALIDATION_ROOT_KEY):
-        folders.append((".".join(VALIDATION_ROOT_KEY),
-                        _config_path(config_key_value(config, *VALIDATION_ROOT_KEY), base_dir)))
+    validation_root = config_key_value(config, *VALIDATION_ROOT_KEY)
+    if validation_root:
+        folders.append((".".join(VALIDATION_ROOT_KEY), _config_path(validation_root, base_dir)))
     for section, key in WEIGHTS_PATH_KEYS:
         value = config_key_value(config, section, key)
         if value:
