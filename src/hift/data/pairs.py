@@ -452,13 +452,13 @@ def main(argv=None) -> int:
     if not args.bench:
         parser.print_help()
         return 2
-    if args.data_root is None or not args.data_root.is_dir():
-        print(f"python -m hift.data.pairs: --data-root: {'not given' if args.data_root is None else f'{args.data_root} is not a folder'}",
-              file=sys.stderr)
+    root = args.data_root
+    if root is None or not root.is_dir():
+        problem = "not given" if root is None else f"{root} is not a folder"
+        print(f"python -m hift.data.pairs: --data-root: {problem}", file=sys.stderr)
         return 2
     cv2.setNumThreads(1)
     torch.set_num_threads(1)
-    root = args.data_root
     for num_workers, rate in bench(root, args.pairs, args.workers, args.batch_size):
         label = "main process" if num_workers == 0 else f"{num_workers} workers"
         print(f"data pipeline: {rate:.1f} pairs/s ({label}, batch {args.batch_size}, {args.pairs} pairs, "
