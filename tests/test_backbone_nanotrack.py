@@ -141,6 +141,20 @@ def test_distillation_terms_are_zero_only_for_the_teachers_own_maps():
     assert distillation_terms(flipped, targets)["distill_score"] > terms["distill_score"] + 1
 
 
+def test_the_label_gate_keeps_the_teachers_score_only_inside_the_target_box():
+    from hift.training.distill import gate_by_label
+
+    score = torch.rand(3, 1, 11, 11) * 0.9 + 0.05
+    corners = torch.tensor([[100.0, 100.0, 150.0, 130.0], [0.0, 0.0, 286.0, 286.0], [100.0, 100.0, 150.0, 130.0]])
+    gated = gate_by_label(score, corners, torch.tensor([0.0, 0.0, 1.0]))
+    # cells at 16 j + 63: x in 100..150 -> columns 3, 4, 5; y in 100..130 -> rows 3, 4
+    inside = torch.zeros(11, 11, dtype=torch.bool)
+    inside[3:5, 3:6] = True
+    assert torch.equal(gated[0, 0][inside], score[0, 0][inside]) and not gated[0, 0][~inside].any()
+    assert torch.equal(gated[1], score[1])  # a box over the whole crop keeps every cell
+    assert not gated[2].any()  # a negative pair: the teacher's score is wrong everywhere
+
+
 def test_one_training_step_with_the_teacher(tmp_path, v3_dir, one_torch_thread):
     from hift.training.config import load_train_config
     from hift.training.loop import Trainer

@@ -135,6 +135,46 @@ def test_a_pair_stretch_gives_both_crops_the_same_new_aspect(target_images):
         check_train_config(train_config_from_dict({"data": {"pair_stretch": -0.1}}))
 
 
+LOOK_ALIKE = (181.0, 91.0, 50.0, 36.0)  # the target's twin, 40 px above it
+FAR_LOOK_ALIKE = (1.0, 1.0, 50.0, 36.0)  # so far that the target leaves the label grid
+
+
+@pytest.mark.parametrize("twin, on_grid", [(LOOK_ALIKE, True), (FAR_LOOK_ALIKE, False)])
+def test_a_window_centred_on_a_look_alike_keeps_the_labels_on_the_target(tmp_path, twin, on_grid):
+    rng = np.random.default_rng(0)
+    image = (rng.random((300, 420, 3)) * 60).astype(np.uint8)
+    for x, y, w, h in (TARGET, twin):
+        image[int(y):int(y + h), int(x):int(x + w)] = (0, 255, 0)
+    cv2.imwrite(str(tmp_path / "twins.png"), image)
+    entries = [{"file": "twins.png", "boxes": [list(TARGET), list(twin)], "labels": ["box", "box"]}]
+    (tmp_path / "annotations.json").write_text(json.dumps(entries))
+    cfg = image_config(tmp_path, template=TemplateAugmentConfig(**NO_AUG), search=SearchAugmentConfig(**NO_AUG),
+                       distractor_centre=1.0, samples_per_epoch=2)
+    dataset = build_pair_dataset(cfg)
+    plan = dataset.sampler.plan(0)[1]
+    pair = dataset[int(np.flatnonzero(plan == 0)[0])]  # the pair whose target is TARGET
+    k = 287 / round(context_size(TARGET[2], TARGET[3]) * 287 / 127)  # the target's scale, not the twin's
+    box = pair["bbox"]
+    assert box[2] - box[0] == pytest.approx(TARGET[2] * k, abs=1e-3)
+    for axis in (0, 1):  # the window's centre (143 on the crop) is the twin's; the box is on the target
+        offset = (TARGET[axis] - twin[axis]) * k
+        assert (box[axis] + box[axis + 2]) / 2 == pytest.approx(143 + offset, abs=1.5 * k + 1e-3)
+    assert bool(pair["negative"]) is not on_grid
+    if on_grid:
+        positive = np.argwhere(pair["cls1_label"][0] == 1)
+        assert len(positive) and ((16 * positive[:, 1] + 63 >= box[0] - 16) & (16 * positive[:, 1] + 63 <= box[2] + 16)).all()
+    else:
+        assert not (pair["cls1_label"] == 1).any() and not pair["cls2_target"].any() and not pair["loc_weight"].any()
+    plain = build_pair_dataset(image_config(tmp_path, template=TemplateAugmentConfig(**NO_AUG),
+                                            search=SearchAugmentConfig(**NO_AUG), samples_per_epoch=2))
+    centred = plain[int(np.flatnonzero(plan == 0)[0])]["bbox"]
+    assert 143 < (centred[0] + centred[2]) / 2 < 143 + 1.5 * k + 1e-3  # without the option: on the target
+    with pytest.raises(ConfigError, match="distractor_centre"):
+        from hift.training.config import check_train_config, train_config_from_dict
+
+        check_train_config(train_config_from_dict({"data": {"distractor_centre": 1.5}}))
+
+
 def test_pairs_are_a_function_of_seed_epoch_index():
     a = build_pair_dataset(synthetic_config())
     b = build_pair_dataset(synthetic_config())

@@ -140,6 +140,27 @@ def test_image_boxes_json(tmp_path):
         build_source(SourceConfig(kind="image_boxes", annotation=str(tmp_path / "broken.json")))
 
 
+def test_look_alikes_are_the_other_boxes_of_the_same_image_and_class(tmp_path):
+    write_jpg(tmp_path / "a.jpg")
+    write_jpg(tmp_path / "b.jpg")
+    entries = [{"file": "a.jpg", "boxes": [[1, 2, 10, 12], [20, 5, 8, 8], [30, 30, 9, 9]],
+                "labels": ["sheep", "dog", "sheep"]},
+               {"file": "b.jpg", "boxes": [[3, 4, 8, 9], [0, 0, 20, 20]]}]  # no labels: every box alike
+    (tmp_path / "annotations.json").write_text(json.dumps(entries))
+    source = build_source(SourceConfig(kind="image_boxes", annotation=str(tmp_path / "annotations.json")))
+    np.testing.assert_array_equal(source.distractors(0, 0), [[30, 30, 9, 9]])
+    assert source.distractors(1, 0).shape == (0, 4)  # the only dog
+    np.testing.assert_array_equal(source.distractors(2, 0), [[1, 2, 10, 12]])
+    np.testing.assert_array_equal(source.distractors(3, 0), [[0, 0, 20, 20]])
+    synthetic = build_source(SourceConfig(kind="synthetic", seed=0, num_sequences=8, num_frames=10))
+    counts = [len(synthetic.distractors(i, 4)) for i in range(8)]
+    assert counts == [len(synthetic.scene(i).distractors) for i in range(8)] and max(counts) > 0
+    sequences = tmp_path / "seqs" / "one"
+    write_jpg(sequences / "img" / "000001.jpg")
+    (sequences / "groundtruth.txt").write_text("1,2,10,12\n")
+    assert build_source(SourceConfig(kind="sequences", root=str(sequences.parent))).distractors(0, 0).shape == (0, 4)
+
+
 def test_images_without_boxes_draw_regions(tmp_path):
     for name in ("a.jpg", "b.jpg"):
         write_jpg(tmp_path / "photos" / name)

@@ -53,7 +53,7 @@ from hift.data.augmentation import Augmentation
 from hift.data.labels import make_targets
 from hift.data.sources import Source, SourceConfig, Track, build_source
 from hift.errors import HiftError, InputError
-from hift.models.grid import SEARCH_SIZE
+from hift.models.grid import GRID_SIZE, OFFSET, SEARCH_SIZE, STRIDE
 from hift.tracking.crop import context_size
 
 logger = logging.getLogger(__name__)
@@ -96,6 +96,14 @@ class DataConfig:
     pair_stretch), so its object appears with its log aspect (log w / h) moved by -a; the teacher
     of a distillation sees the stretched crops too. It makes the targets' aspects varied where
     the sources' are not (people are tall, cars wide).
+
+    ``distractor_centre`` (0 = off, not in the published training): probability that a positive
+    pair's search window is centred on a similar-looking object of the search frame (another box of
+    the target's class in a photo, a synthetic scene's distractor; :meth:`Source.distractors`)
+    instead of on the target, at the target's scale. The labels follow the target: it lies off
+    centre beside the object a tracker would jump to, and a pair whose target falls off the label
+    grid becomes a negative. Frames without such an object keep the usual window. DaSiamRPN's
+    distractor-aware training uses such pairs to teach the target apart from its look-alikes.
     """
 
     sources: List[SourceConfig] = field(default_factory=list)
@@ -112,6 +120,7 @@ class DataConfig:
     seed: int = 0
     max_tries: int = 20
     pair_stretch: float = 0.0
+    distractor_centre: float = 0.0
 
 
 # Published per-source settings (HiFT's pysot config): frame range and tracks per epoch.
@@ -150,6 +159,14 @@ def choose_frames(track: Track, frame_range: int, rng: np.random.Generator) -> T
     ids = track.frame_ids
     near = visible[np.abs(ids[visible] - ids[template_pos]) <= frame_range]
     return template_pos, int(near[rng.integers(near.size)])
+
+
+def on_label_grid(corners: Sequence[float]) -> bool:
+    """Whether the centre of a box (x1, y1, x2, y2) on the search crop lies within half a cell of
+    the 11 x 11 label grid (cells at 16 j + 63): where the tracker could find it."""
+    low, high = OFFSET - STRIDE / 2, OFFSET + STRIDE * (GRID_SIZE - 1) + STRIDE / 2
+    x1, y1, x2, y2 = (float(c) for c in corners)
+    return low <= (x1 + x2) / 2 <= high and low <= (y1 + y2) / 2 <= high
 
 
 class PairSampler:
@@ -265,21 +282,39 @@ class PairSampler:
                 search_image, search_box = self._read(search_source, search_track, search_pos)
                 if search_image is None:
                     continue
+            centre = None
+            if not negative and cfg.distractor_centre and cfg.distractor_centre > rng.random():
+                centre = self._distractor_centre(source, track_index, track, search_pos, search_image, rng)
             return self._make_pair(template_image, template_box, search_image, search_box, rng, gray, negative,
-                                   self.skipped - skipped_before)
+                                   self.skipped - skipped_before, centre)
         where = f"source {source.name!r} track {track_index}"
         raise HiftError(f"data: no readable pair after {cfg.max_tries} tries ({where}; "
                         f"{self.skipped - skipped_before} unreadable images)")
 
+    @staticmethod
+    def _distractor_centre(source: Source, track_index: int, track: Track, position: int, image: np.ndarray,
+                           rng: np.random.Generator) -> Optional[Tuple[float, float]]:
+        """The centre (x, y) of one of the search frame's look-alikes of the target, or None."""
+        boxes = np.asarray(source.distractors(track_index, position), dtype=np.float64).reshape(-1, 4)
+        boxes = boxes[np.isfinite(boxes).all(axis=1) & (boxes[:, 2] > 0) & (boxes[:, 3] > 0)]
+        if not len(boxes):
+            return None
+        x, y, w, h = boxes[rng.integers(len(boxes))]
+        if track.relative:
+            height, width = image.shape[:2]
+            x, y, w, h = x * width, y * height, w * width, h * height
+        return (x + (w - 1) / 2, y + (h - 1) / 2)
+
     def _crop(self, aug: Augmentation, image, box, output_size: int, side_factor: float, rng, gray,
-              stretch=(1.0, 1.0)):
+              stretch=(1.0, 1.0), centre=None):
         _, _, w, h = box
         s_z = context_size(w, h, self.cfg.context_amount)
         side = max(1, int(round(s_z * side_factor)))
         pad = np.array(cv2.mean(image)[:3], dtype=np.float64)
-        return aug(image, box, side, output_size, pad, rng, gray=gray, stretch=stretch)
+        return aug(image, box, side, output_size, pad, rng, gray=gray, stretch=stretch, center=centre)
 
-    def _make_pair(self, template_image, template_box, search_image, search_box, rng, gray, negative, skipped):
+    def _make_pair(self, template_image, template_box, search_image, search_box, rng, gray, negative, skipped,
+                   search_centre=None):
         cfg = self.cfg
         stretch = (1.0, 1.0)
         if cfg.pair_stretch:
@@ -288,7 +323,9 @@ class PairSampler:
         template, _ = self._crop(self.template_aug, template_image, template_box, cfg.exemplar_size, 1.0, rng, gray,
                                  stretch)
         search, bbox = self._crop(self.search_aug, search_image, search_box, cfg.instance_size,
-                                  cfg.instance_size / cfg.exemplar_size, rng, gray, stretch)
+                                  cfg.instance_size / cfg.exemplar_size, rng, gray, stretch, search_centre)
+        if search_centre is not None and not on_label_grid(bbox):
+            negative = True
         label_negative = negative and cfg.negative_labels == "background"
         targets = make_targets(bbox, rng, negative=label_negative, cls2_label=cfg.cls2_label)
         pair = {

@@ -21,8 +21,9 @@ Supported layouts (``kind`` in :class:`SourceConfig`):
 - ``coco``: COCO images with an instances json (``bbox`` = [x, y, w, h]; crowd boxes skipped).
 - ``sequences``: generic sequence folder ``<root>/<seq>/img/*.jpg`` + ``<root>/<seq>/groundtruth.txt``
   (``groundtruth_rect.txt`` also accepted; ``nan`` lines = absent).
-- ``image_boxes``: a json list of ``{"file", "boxes": [[x, y, w, h], ...]}`` (files relative to
-  the json's folder or ``root``), like ``shared/data/train/images/annotations.json``.
+- ``image_boxes``: a json list of ``{"file", "boxes": [[x, y, w, h], ...]}`` and optionally
+  ``"labels"`` (one class name per box; the boxes of one class are each other's distractors), files
+  relative to the json's folder or ``root``, like ``shared/data/train/images/annotations.json``.
 - ``images``: images without boxes (a json list of ``{"file", ...}`` or a folder); each use draws
   a random target region.
 - ``synthetic``: procedural sequences (:mod:`hift.data.synthetic`).
@@ -367,6 +368,15 @@ class _ImageTargetsSource(Source):
         super().__init__(name, 1, num_use)
         self._files: List[str] = []
         self._boxes = np.zeros((0, 4))
+        self._classes: List[Any] = []  # per target; None where the annotation names no class
+        self._by_file: Dict[str, List[int]] = {}
+
+    def _set_targets(self, files: List[str], boxes: List[tuple], classes: List[Any]) -> None:
+        self._files, self._classes = files, classes
+        self._boxes = np.array(boxes, dtype=np.float64).reshape(-1, 4)
+        self._by_file = {}
+        for index, file in enumerate(files):
+            self._by_file.setdefault(file, []).append(index)
 
     def __len__(self):
         return len(self._files)
@@ -374,6 +384,14 @@ class _ImageTargetsSource(Source):
     def track(self, index, rng=None) -> Track:
         return Track(f"{Path(self._files[index]).name}#{index}", [self._files[index]],
                      self._boxes[index:index + 1], np.zeros(1, dtype=np.int64))
+
+    def distractors(self, index: int, position: int) -> np.ndarray:
+        """The other targets of the same image and class (every other target of the image where
+        the annotation names no class)."""
+        own = self._classes[index]
+        others = [j for j in self._by_file.get(self._files[index], ()) if j != index
+                  and (own is None or self._classes[j] is None or self._classes[j] == own)]
+        return self._boxes[others].reshape(-1, 4)
 
 
 class COCOSource(_ImageTargetsSource):
@@ -384,17 +402,17 @@ class COCOSource(_ImageTargetsSource):
         meta = _load_json(Path(annotation), "COCO instances")
         try:
             images = {im["id"]: im["file_name"] for im in meta["images"]}
-            files, boxes = [], []
+            files, boxes, classes = [], [], []
             for ann in meta["annotations"]:
                 x, y, w, h = (float(v) for v in ann["bbox"])
                 if ann.get("iscrowd", 0) or w < 1 or h < 1:
                     continue
                 files.append(str(Path(root) / images[ann["image_id"]]))
                 boxes.append((x, y, w, h))
+                classes.append(ann.get("category_id"))
         except (KeyError, TypeError, ValueError) as error:
             raise InputError(f"{annotation}: not a COCO instances file ({error!r})") from None
-        self._files = files
-        self._boxes = np.array(boxes, dtype=np.float64).reshape(-1, 4)
+        self._set_targets(files, boxes, classes)
 
 
 class ImageBoxesSource(_ImageTargetsSource):
@@ -405,20 +423,21 @@ class ImageBoxesSource(_ImageTargetsSource):
         annotation = Path(annotation)
         root = Path(root) if root else annotation.parent
         entries = _load_json(annotation, "image annotations")
-        files, boxes = [], []
+        files, boxes, classes = [], [], []
         for number, entry in enumerate(entries if isinstance(entries, list) else []):
             try:
-                for box in entry["boxes"]:
+                labels = entry.get("labels") or []
+                for position, box in enumerate(entry["boxes"]):
                     x, y, w, h = (float(v) for v in box)
                     if w > 0 and h > 0:
                         files.append(str(root / entry["file"]))
                         boxes.append((x, y, w, h))
-            except (KeyError, TypeError, ValueError):
+                        classes.append(labels[position] if position < len(labels) else None)
+            except (AttributeError, KeyError, TypeError, ValueError):
                 raise InputError(f"{annotation}: entry {number} is not {{'file', 'boxes': [[x,y,w,h]...]}}") from None
         if not isinstance(entries, list):
             raise InputError(f"{annotation}: expected a list of {{'file', 'boxes'}}")
-        self._files = files
-        self._boxes = np.array(boxes, dtype=np.float64).reshape(-1, 4)
+        self._set_targets(files, boxes, classes)
 
 
 def random_region(rng: np.random.Generator, min_area: float = 0.02, max_area: float = 0.25,

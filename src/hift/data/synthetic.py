@@ -264,6 +264,10 @@ class SyntheticScene:
     def boxes(self) -> np.ndarray:
         return np.stack([self.box(t) for t in range(self.num_frames)])
 
+    def distractor_boxes(self, t: int) -> np.ndarray:
+        """(k, 4) boxes (x, y, w, h) of the similar-looking distractors in frame t."""
+        return np.array([self._object_box(obj, t) for obj in self.distractors], dtype=np.float64).reshape(-1, 4)
+
     # -- rendering ------------------------------------------------------------------------------
 
     def _camera(self, t: int) -> np.ndarray:
@@ -413,3 +417,6 @@ class SyntheticSource(Source):
     def load(self, key) -> np.ndarray:
         index, t = key
         return self.scene(index).frame(t)
+
+    def distractors(self, index: int, position: int) -> np.ndarray:
+        return self.scene(index).distractor_boxes(position)

@@ -64,6 +64,13 @@ class Source:
     def load(self, key: Any) -> np.ndarray:
         return read_image(key)
 
+    def distractors(self, index: int, position: int) -> np.ndarray:
+        """Boxes (k, 4), in the convention of ``track(index).boxes``, of the objects in frame
+        ``position`` of track ``index`` that look like its target (another box of the same class in
+        a photo, a synthetic scene's distractors): where a tracker may jump. Sources that do not
+        know them return none."""
+        return np.zeros((0, 4))
+
     def read(self, key: Any) -> Optional[np.ndarray]:
         """The frame as BGR uint8, or None (counted in ``skipped``) when it cannot be read."""
         try:

@@ -158,12 +158,16 @@ class DistillationConfig:
     """Distillation from NanoTrack v3 (:mod:`hift.training.distill`): ``enabled`` adds its terms to
     the loss; ``teacher_weights``: its ``nanotrackv3_state_dict.pt`` or the folder that holds it (empty: the
     folder ``$HIFT_NANOTRACK_V3_DIR`` names); ``score_weight`` / ``box_weight``: the weights of the
-    score and box terms in the total loss."""
+    score and box terms in the total loss. ``label_gate``: the ground truth overrides the teacher
+    where they disagree on where the target is: the teacher's score is kept only at the cells
+    inside the pair's target box and is zero elsewhere and on negative pairs, so a look-alike the
+    teacher scores is taught as background (:func:`hift.training.distill.gate_by_label`)."""
 
     enabled: bool = False
     teacher_weights: str = ""
     score_weight: float = 1.0
     box_weight: float = 1.0
+    label_gate: bool = False
 
 
 @dataclass
@@ -512,7 +516,7 @@ _POSITIVE = ("schedule.warmup_start_lr", "schedule.warmup_end_lr", "schedule.sta
              "schedule.lr_scale")
 _AT_LEAST = {"validation.every_epochs": 1, "validation.frame_height": 16, "validation.frame_width": 16}
 _UNIT_INTERVAL = ("optimizer.momentum", "data.negative", "data.gray", "data.template.blur", "data.template.flip",
-                  "data.search.blur", "data.search.flip")  # probabilities
+                  "data.search.blur", "data.search.flip", "data.distractor_centre")  # probabilities
 _SIGNED = ("seed", "validation.seed")  # ints that may be negative
 # the data section: keys of one source (``data.sources.N.key``) are checked by their last part
 _DATA_POSITIVE = ("context_amount",)

@@ -12,7 +12,8 @@ and the student is pulled towards its outputs beside the ground-truth labels:
   weighted by p (where the teacher sees the target, its box is worth copying).
 
 total += score_weight x distill_score + box_weight x distill_box. The teacher is frozen (eval mode,
-no gradient) and never leaves this module; checkpoints hold only the student.
+no gradient) and never leaves this module; checkpoints hold only the student. With ``label_gate``
+the ground truth corrects the teacher before both terms (:func:`gate_by_label`).
 """
 
 from __future__ import annotations
@@ -50,6 +51,19 @@ def teacher_targets_from_features(teacher, template_features: torch.Tensor, sear
         return _on_grid(*teacher.head(template_features.float(), search_features.float()))
 
 
+def gate_by_label(score: torch.Tensor, corners: torch.Tensor, negative: torch.Tensor) -> torch.Tensor:
+    """The teacher's ``score`` (B, 1, g, g) kept at the cells whose position (16 j + 63) lies inside
+    the pair's target box ``corners`` (B, 4: x1, y1, x2, y2 on the search crop), zero at every other
+    cell and on every pair whose ``negative`` (B,) is set. The teacher's answers carry its mistakes:
+    on a crop with a look-alike it may score both objects, and the labels say which one is the target."""
+    positions = torch.as_tensor(cell_positions(score.shape[-1]), dtype=score.dtype, device=score.device)
+    xs, ys = positions[0][None], positions[1][None]
+    box = corners.to(score.device, score.dtype)[:, :, None, None]
+    inside = (xs >= box[:, 0]) & (xs <= box[:, 2]) & (ys >= box[:, 1]) & (ys <= box[:, 3])
+    keep = inside & (negative.to(score.device) < 0.5)[:, None, None]
+    return score * keep[:, None].to(score.dtype)
+
+
 def distillation_terms(outputs: Mapping[str, torch.Tensor], targets: Mapping[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
     """``distill_score`` and ``distill_box`` of the student's ``outputs`` against ``targets``
     (:func:`teacher_targets`); see the module docstring."""
@@ -65,7 +79,8 @@ class Distiller:
     """Adds the distillation terms to a batch's losses (``add_terms``), the teacher loaded from
     ``weights`` (NanoTrack v3's ``nanotrackv3_state_dict.pt``; empty: the default place)."""
 
-    def __init__(self, weights: str, score_weight: float, box_weight: float, device: torch.device):
+    def __init__(self, weights: str, score_weight: float, box_weight: float, device: torch.device,
+                 label_gate: bool = False):
         from hift.models.backbones.mobilenetv3 import read_nanotrack_v3_state
         from hift.models.nanotrack import nanotrack_v3_from_state
 
@@ -73,6 +88,7 @@ class Distiller:
         self.teacher.to(device).requires_grad_(False)
         self.score_weight = score_weight
         self.box_weight = box_weight
+        self.label_gate = label_gate
 
     def shares_trunk(self, trunk: torch.nn.Module) -> bool:
         """True when ``trunk`` holds the teacher's own trunk weights (then the teacher's maps can be
@@ -84,8 +100,12 @@ class Distiller:
         """The teacher's maps for ``batch``: stored ones (``teacher_score``, ``teacher_boxes``, from a
         feature cache) or computed from its crops."""
         if "teacher_score" in batch:
-            return {"score": batch["teacher_score"], "boxes": batch["teacher_boxes"]}
-        return teacher_targets(self.teacher, batch["template"], batch["search"])
+            targets = {"score": batch["teacher_score"], "boxes": batch["teacher_boxes"]}
+        else:
+            targets = teacher_targets(self.teacher, batch["template"], batch["search"])
+        if self.label_gate:
+            targets["score"] = gate_by_label(targets["score"].float(), batch["bbox"], batch["negative"])
+        return targets
 
     def add_terms(self, losses: Dict[str, torch.Tensor], outputs: Mapping[str, torch.Tensor],
                   batch: Mapping[str, torch.Tensor]) -> Dict[str, torch.Tensor]:

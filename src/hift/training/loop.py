@@ -144,7 +144,8 @@ class Trainer:
 
             distill = config.distillation
             teacher = str(resolve_path(distill.teacher_weights, self.base_dir)) if distill.teacher_weights else ""
-            self.distiller = Distiller(teacher, distill.score_weight, distill.box_weight, self.device)
+            self.distiller = Distiller(teacher, distill.score_weight, distill.box_weight, self.device,
+                                      distill.label_gate)
             self.loss_keys = LOSS_KEYS + DISTILL_KEYS
         self.loss_semantics = LossSemantics(config.loss.cls1_pooling, config.loss.cls1_single_positive,
                                             config.loss.loc_decode)
