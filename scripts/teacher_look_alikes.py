@@ -37,6 +37,7 @@ def main():
     args = parse_args()
     torch.set_num_threads(args.threads)
     from hift.data.pairs import build_pair_dataset
+    from hift.models.grid import GRID_SIZE
     from hift.training.config import load_train_config
     from hift.training.distill import Distiller, gate_by_label
 
@@ -55,7 +56,7 @@ def main():
         pairs = [dataset[i] for i in range(args.pairs)]
         batch = {k: torch.as_tensor(np.stack([p[k] for p in pairs])) for k in ("template", "search", "bbox", "negative")}
         score = teacher.targets(batch)["score"].flatten(1)
-        outside = score - gate_by_label(score.view(-1, 1, 11, 11), batch["bbox"], batch["negative"]).flatten(1)
+        outside = score - gate_by_label(score.view(-1, 1, GRID_SIZE, GRID_SIZE), batch["bbox"], batch["negative"]).flatten(1)
         negative = batch["negative"] > 0.5
         positive = ~negative
         print(f"distractor_centre {value:g}: {int(negative.sum())} of {args.pairs} pairs negative; "

@@ -169,6 +169,15 @@ def on_label_grid(corners: Sequence[float]) -> bool:
     return low <= (x1 + x2) / 2 <= high and low <= (y1 + y2) / 2 <= high
 
 
+def _in_pixels(box, image: np.ndarray, relative: bool) -> np.ndarray:
+    """A box (x, y, w, h) of a track in pixels of ``image``: a relative one is scaled by its size."""
+    box = np.array(box, dtype=np.float64)
+    if relative:
+        height, width = image.shape[:2]
+        box *= np.array([width, height, width, height], dtype=np.float64)
+    return box
+
+
 class PairSampler:
     """Makes training pairs from ``sources`` as ``cfg`` says (see the module docstring)."""
 
@@ -242,11 +251,7 @@ class PairSampler:
         image = source.read(track.frames[position])
         if image is None:
             return None, None
-        box = np.array(track.boxes[position], dtype=np.float64)
-        if track.relative:
-            h, w = image.shape[:2]
-            box *= np.array([w, h, w, h], dtype=np.float64)
-        return image, box
+        return image, _in_pixels(track.boxes[position], image, track.relative)
 
     def sample(self, epoch: int, index: int) -> Dict[str, np.ndarray]:
         """Pair ``index`` of ``epoch`` (index wraps around the epoch length)."""
@@ -299,10 +304,7 @@ class PairSampler:
         boxes = boxes[np.isfinite(boxes).all(axis=1) & (boxes[:, 2] > 0) & (boxes[:, 3] > 0)]
         if not len(boxes):
             return None
-        x, y, w, h = boxes[rng.integers(len(boxes))]
-        if track.relative:
-            height, width = image.shape[:2]
-            x, y, w, h = x * width, y * height, w * width, h * height
+        x, y, w, h = _in_pixels(boxes[rng.integers(len(boxes))], image, track.relative)
         return (x + (w - 1) / 2, y + (h - 1) / 2)
 
     def _crop(self, aug: Augmentation, image, box, output_size: int, side_factor: float, rng, gray,
